@@ -1,0 +1,62 @@
+"""The ``piezo-hil`` command line: one subcommand per module.
+
+Each subcommand lives in its own module, which provides ``configure_<name>(parser)``
+and ``run_<name>(args) -> int``; only the invoked module is imported, so
+``piezo-hil status`` does not pay for numba or matplotlib.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+__all__ = ["main", "COMMANDS"]
+
+COMMANDS: dict[str, tuple[str, str]] = {
+    "demo": ("piezo_hil.demo", "reproduce the paper on the simulated cantilever"),
+    "serve": ("piezo_hil.daemon", "run the lab daemon (fixed-rate loop, Zenoh, MCAP)"),
+    "send": ("piezo_hil.client", "send one command to a daemon"),
+    "status": ("piezo_hil.client", "print a daemon's status"),
+    "runs": ("piezo_hil.client", "list recorded runs"),
+    "plant": ("piezo_hil.plant", "serve a simulated plant to a daemon's remote driver"),
+    "analyze": ("piezo_hil.analysis.session", "analyse recorded runs"),
+    "calibrate": ("piezo_hil.calibrate", "identify both compensators through a running daemon"),
+    "bench": ("piezo_hil.bench", "benchmarks with baselines measured in the same run"),
+}
+
+
+def _parser(selected: str | None) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="piezo-hil", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=_version())
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (module, help_text) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        if name == selected:
+            getattr(importlib.import_module(module), f"configure_{name}")(p)
+    return parser
+
+
+def _version() -> str:
+    from . import __version__
+
+    return __version__
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``piezo-hil`` console script."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    selected = next((a for a in argv if not a.startswith("-")), None)
+    if selected not in COMMANDS:
+        selected = None
+    parser = _parser(selected)
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 2
+    module = importlib.import_module(COMMANDS[args.command][0])
+    return int(getattr(module, f"run_{args.command}")(args) or 0)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
