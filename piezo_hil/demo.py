@@ -1,0 +1,300 @@
+"""``piezo-hil demo``: the paper's experiments on the simulated cantilever.
+
+1. Identification: a 40 V, 1 Hz sine (PI model, 15 operators) and a voltage
+   step (omega_n, zeta), measured through the simulated sensor only.
+2. Hysteresis compensation: sine tracking at 7.5 and 15 um, 1 Hz, and a few
+   other frequencies, uncompensated (linear gain) and with the PI inverse.
+3. Vibration compensation: 15 um steps with no shaper, 2, 3 and 4 impulses
+   (ZV family, eq. 5-6) and the robust shapers.
+4. The harmonic response with and without shaping (Fig. 12).
+
+Prints a table with the paper's value beside each simulated one, writes PNG
+plots into ``--out`` and, with ``--json``, prints the same figures as JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .analysis import step_metrics
+from .hysteresis import hysteresis_percent
+from .identify import identify_model, sine_drive, step_drive
+from .modelfile import CompensationModel, save_model
+from .shaping import shaper as make_shaper
+from .stages import PIStage, ShaperStage
+
+__all__ = ["run_experiments", "identify_simulated", "format_table", "configure_demo", "run_demo", "PAPER"]
+
+#: Table I and section 4 of the paper (NOTES.md).
+PAPER = {
+    "amplitude_um_at_40v": 15.0,
+    "hysteresis_before_percent": 18.6,
+    "hysteresis_after_percent": 0.0,
+    "omega_n_rad_s": 3092.0,
+    "zeta": 0.029,
+    "steps": {
+        "none": (50.8, "> 28.5"),
+        "zv": (3.65, "10.7"),
+        "zvd": (0.0, "3.95"),
+        "zvdd": (0.0, "~4"),
+    },
+}
+
+STEP_SHAPERS = ("none", "zv", "zvd", "zvdd", "mzv", "ei", "2hump_ei", "3hump_ei")
+HARMONIC_SHAPERS = ("none", "zv", "zvd", "zvdd")
+_IMPULSES = {"none": 1, "zv": 2, "zvd": 3, "zvdd": 4}
+
+
+@dataclass
+class _Rig:
+    """Runs voltage or reference sequences through fresh simulated cantilevers."""
+
+    sample_rate_hz: float
+    seed: int
+    block: int = 2000
+
+    def _driver(self):
+        from drivers.sim import create
+
+        self.seed += 1
+        drv = create({"seed": self.seed})
+        drv.open(self.sample_rate_hz, self.block)
+        return drv
+
+    def voltage(self, u: np.ndarray) -> np.ndarray:
+        """Deflection (um) measured for the voltage sequence ``u`` from rest."""
+        drv = self._driver()
+        y = np.empty_like(u)
+        try:
+            for k in range(0, len(u), self.block):
+                drv.write_block(k, np.ascontiguousarray(u[k:k + self.block]))
+                drv.read_block(k, y[k:k + self.block])
+        finally:
+            drv.close()
+        return y
+
+    def compensated(self, ref: np.ndarray, model: CompensationModel, shaper_name: str = "none",
+                    hysteresis: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """Run a reference (um) through shaper -> PI inverse (or linear gain) -> plant.
+
+        Returns the voltage sequence and the measured deflection.
+        """
+        sh = make_shaper(shaper_name, model.dynamics.omega_n, model.dynamics.zeta)
+        shaper = ShaperStage(sh, self.sample_rate_hz)
+        inverse = PIStage.inverse_of(model.pi)
+        lo, hi = model.output_range_um
+        shaped = np.empty_like(ref)
+        shaper.process(np.clip(ref, lo, hi), shaped)
+        u = np.empty_like(ref)
+        if hysteresis:
+            inverse.process(shaped, u)
+        else:
+            u[:] = shaped / model.gain_um_per_v
+        return u, self.voltage(u)
+
+
+def _tail_mean(y: np.ndarray, n: int) -> float:
+    return float(np.nanmean(y[-n:]))
+
+
+def identify_simulated(sample_rate_hz: float = 20_000.0, seed: int = 1) -> tuple[CompensationModel, dict]:
+    """Identify a model from the simulated cantilever's measurements (sine and step).
+
+    Returns the model and the raw identification data.
+    """
+    return _identify(_Rig(float(sample_rate_hz), seed), float(sample_rate_hz))
+
+
+def _identify(rig: _Rig, fs: float) -> tuple[CompensationModel, dict]:
+    u_sine = sine_drive(40.0, 1.0, 2.0, fs)
+    y_sine = rig.voltage(u_sine)
+    pre = 0.005
+    u_step = step_drive(40.0, 0.12, fs, pre_s=pre)
+    y_step = rig.voltage(u_step)
+    k0 = int(round(pre * fs))
+    t_step = np.arange(len(u_step) - k0) / fs
+    model = identify_model(u_sine, y_sine, t_step, y_step[k0:],
+                           provenance={"source": "piezo-hil demo, simulated cantilever",
+                                       "sample_rate_hz": fs})
+    last = slice(len(u_sine) // 2, None)  # the second cycle: the major loop
+    raw = {"u_sine": u_sine, "y_sine": y_sine, "t_step": t_step, "y_step": y_step[k0:],
+           "hysteresis_before_percent": hysteresis_percent(u_sine[last], y_sine[last]),
+           "amplitude_um_at_40v": float(np.ptp(y_sine[last]) / 2)}
+    return model, raw
+
+
+def _tracking(rig: _Rig, model: CompensationModel, fs: float) -> list[dict]:
+    rows = []
+    for amp, freq in ((7.5, 1.0), (15.0, 1.0), (7.5, 10.0), (7.5, 50.0)):
+        ref = sine_drive(amp, freq, 2.0, fs)
+        last = slice(len(ref) // 2, None)
+        row = {"amplitude_um": amp, "frequency_hz": freq}
+        for label, comp in (("uncompensated", False), ("compensated", True)):
+            u, y = rig.compensated(ref, model, "none", hysteresis=comp)
+            err = y[last] - ref[last]
+            row[label] = {
+                "hysteresis_percent": float(hysteresis_percent(ref[last], y[last])),
+                "tracking_rms_um": float(np.sqrt(np.nanmean(err**2))),
+                "tracking_peak_um": float(np.nanmax(np.abs(err))),
+                "tracking_rms_percent": float(100 * np.sqrt(np.nanmean(err**2)) / np.ptp(ref)),
+            }
+            row.setdefault("traces", {})[label] = (ref, u, y)
+        rows.append(row)
+    return rows
+
+
+def _steps(rig: _Rig, model: CompensationModel, fs: float, target_um: float = 15.0) -> list[dict]:
+    pre, dur = 0.005, 0.12
+    n, k0 = int(round(dur * fs)), int(round(pre * fs))
+    ref = np.zeros(n)
+    ref[k0:] = target_um
+    t = (np.arange(n) - k0) / fs
+    rows = []
+    for name in STEP_SHAPERS:
+        sh = make_shaper(name, model.dynamics.omega_n, model.dynamics.zeta)
+        _, y = rig.compensated(ref, model, name)
+        m = step_metrics(t[k0:], y[k0:], final=_tail_mean(y, int(0.02 * fs)))
+        rows.append({
+            "shaper": name,
+            "impulses": int(len(sh.amplitudes)),
+            "overshoot_percent": float(m.overshoot_percent),
+            "settling_time_ms": float(m.settling_time_s * 1e3),
+            "rise_time_ms": float(m.rise_time_s * 1e3),
+            "final_um": float(m.final),
+            "trace": (t, y),
+        })
+    return rows
+
+
+def _harmonic(rig: _Rig, model: CompensationModel, fs: float, freqs: np.ndarray,
+              amplitude_um: float = 2.0) -> dict:
+    out = {"frequency_hz": freqs.tolist()}
+    for name in HARMONIC_SHAPERS:
+        mags, phases = [], []
+        for f in freqs:
+            cycles = max(6.0, np.ceil(0.06 * f))
+            ref = sine_drive(amplitude_um, f, cycles, fs)
+            _, y = rig.compensated(ref, model, name)
+            n_per = fs / f
+            start = int(round(len(ref) - np.floor(cycles / 2) * n_per))
+            seg = slice(start, len(ref))
+            tt = np.arange(len(ref))[seg] / fs
+            basis = np.exp(-2j * np.pi * f * tt)
+            yy = y[seg] - np.nanmean(y[seg])
+            g = np.nansum(yy * basis) / np.sum(ref[seg] * basis)
+            mags.append(float(20 * np.log10(abs(g))))
+            phases.append(float(np.degrees(np.angle(g))))
+        out[name] = {"magnitude_db": mags, "phase_deg": phases}
+    return out
+
+
+def run_experiments(sample_rate_hz: float = 20_000.0, seed: int = 1, out_dir: Path | None = None,
+             harmonic_points: int = 40) -> dict:
+    """Run every experiment and return the figures (and write plots if ``out_dir``).
+
+    Returns
+    -------
+    dict
+        JSON-ready: ``identification``, ``hysteresis`` (``before_percent``,
+        ``after_percent``), ``tracking``, ``steps`` (list of ``shaper``,
+        ``impulses``, ``overshoot_percent``, ``settling_time_ms``), ``harmonic``.
+    """
+    fs = float(sample_rate_hz)
+    rig = _Rig(fs, seed)
+    model, ident = _identify(rig, fs)
+    tracking = _tracking(rig, model, fs)
+    steps = _steps(rig, model, fs)
+    freqs = np.geomspace(20.0, 2000.0, harmonic_points)
+    harmonic = _harmonic(rig, model, fs, freqs)
+    main = next(r for r in tracking if r["amplitude_um"] == 15.0 and r["frequency_hz"] == 1.0)
+    result = {
+        "sample_rate_hz": fs,
+        "identification": {
+            "omega_n_rad_s": float(model.dynamics.omega_n),
+            "zeta": float(model.dynamics.zeta),
+            "amplitude_um_at_40v": ident["amplitude_um_at_40v"],
+            "pi_fit_rms_um": model.provenance["pi_fit_rms_um"],
+            "n_operators": int(model.pi.n_operators),
+        },
+        "hysteresis": {
+            "before_percent": float(ident["hysteresis_before_percent"]),
+            "after_percent": main["compensated"]["hysteresis_percent"],
+        },
+        "tracking": [{k: v for k, v in r.items() if k != "traces"} for r in tracking],
+        "steps": [{k: v for k, v in r.items() if k != "trace"} for r in steps],
+        "harmonic": harmonic,
+    }
+    if out_dir is not None:
+        out_dir = Path(out_dir)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        save_model(model, out_dir / "model.json")
+        from .demo_plots import write_plots
+
+        result["plots"] = [str(p) for p in write_plots(out_dir, ident, tracking, steps, harmonic)]
+    return result
+
+
+def format_table(result: dict) -> str:
+    """The paper's value beside each simulated one, as a text table."""
+    rows = [("quantity", "paper", "simulated", "note")]
+    ident, hyst = result["identification"], result["hysteresis"]
+    rows += [
+        ("deflection amplitude at 40 V (um)", "~15", f"{ident['amplitude_um_at_40v']:.2f}", ""),
+        ("omega_n from step (rad/s)", "3092", f"{ident['omega_n_rad_s']:.0f}", "identified from the simulated sensor"),
+        ("zeta from step", "0.029", f"{ident['zeta']:.4f}", ""),
+        ("hysteresis 1 Hz / 40 V, before (%)", "18.6", f"{hyst['before_percent']:.2f}", ""),
+        ("hysteresis 1 Hz / 15 um, after (%)", "~0 (not visible)", f"{hyst['after_percent']:.2f}",
+         "15-operator PI fitted to a different truth law: residual is honest"),
+    ]
+    for r in result["tracking"]:
+        c, u = r["compensated"], r["uncompensated"]
+        rows.append((f"tracking {r['amplitude_um']:g} um {r['frequency_hz']:g} Hz: rms err (um)", "",
+                     f"{u['tracking_rms_um']:.3f} -> {c['tracking_rms_um']:.3f}",
+                     f"hysteresis {u['hysteresis_percent']:.1f} % -> {c['hysteresis_percent']:.2f} %"))
+    for s in result["steps"]:
+        paper = PAPER["steps"].get(s["shaper"])
+        p_os, p_ts = (f"{paper[0]:g}", paper[1]) if paper else ("", "")
+        note = ""
+        if s["shaper"] == "none":
+            note = "amplifier lag 0.43 ms cuts 91.3 % to ~51 %"
+        elif s["shaper"] == "zv":
+            note = "paper's residual is model error; sim shaper is exact"
+        rows.append((f"step 15 um, {s['shaper']} ({s['impulses']} imp): overshoot %", p_os,
+                     f"{s['overshoot_percent']:.2f}", note))
+        rows.append((f"step 15 um, {s['shaper']} ({s['impulses']} imp): 2 % settling (ms)", p_ts,
+                     f"{s['settling_time_ms']:.2f}", ""))
+    widths = [max(len(r[i]) for r in rows) for i in range(4)]
+    lines = ["  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in rows]
+    lines.insert(1, "  ".join("-" * w for w in widths))
+    return "\n".join(lines)
+
+
+def configure_demo(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``piezo-hil demo``."""
+    parser.add_argument("--out", type=Path, default=Path("demo_out"),
+                        help="folder for the PNG plots and the identified model (default: demo_out)")
+    parser.add_argument("--json", action="store_true", help="print the figures as one JSON object")
+    parser.add_argument("--sample-rate", type=float, default=20_000.0, help="loop sample rate, Hz")
+    parser.add_argument("--seed", type=int, default=1, help="sensor-noise seed")
+    parser.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+
+
+def run_demo(args: argparse.Namespace) -> int:
+    """Run the demo from parsed arguments."""
+    if not 1_000 <= args.sample_rate <= 100_000:
+        print(f"piezo-hil demo: --sample-rate {args.sample_rate} out of range [1000, 100000] Hz", file=sys.stderr)
+        return 2
+    result = run_experiments(args.sample_rate, args.seed, None if args.no_plots else args.out)
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(format_table(result))
+        if "plots" in result:
+            print("\nplots: " + ", ".join(result["plots"]))
+    return 0
