@@ -1,0 +1,606 @@
+"""Prandtl-Ishlinskii (PI) static hysteresis: model, analytic inverse, identification.
+
+The PI model (paper eq. 2) is a weighted sum of backlash (play) operators,
+
+    z_i[k] = max(u[k] - r_i, min(u[k] + r_i, z_i[k-1])),     y[k] = sum_i h_i z_i[k],
+
+with thresholds ``0 = r_0 < r_1 < ... < r_{n-1}`` (so ``z_0 = u`` and ``h_0`` is the linear
+part) and weights ``h_i``. Its inverse is again a PI model (eq. 3-4, with the sign of ``h'_0``
+corrected, see ``paper/NOTES.md``); it exists when ``h_0 > 0`` and every partial sum
+``S_i = h_0 + ... + h_i > 0``. The inverse is exact only from matched states:
+:meth:`PIModel.inverse_state` maps a direct state to the inverse's.
+
+The model acts on the drive ``u`` directly (no centring), so the all-zero state is the
+actuator at rest at 0 V. Identification therefore assumes the recorded sweep starts from
+that rest state (e.g. the daemon's bipolar +-40 V sine from 0 V, or a unipolar sweep from
+0 V); thresholds are spread over the drive's half-range so every operator moves on both
+branches of the loop, whether the drive is bipolar or unipolar.
+
+Units: ``u`` in V and ``y`` in um for the direct model (swapped for its inverse); the
+functions themselves are unit-agnostic.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import lsq_linear
+
+from .errors import ModelError
+
+__all__ = [
+    "PIModel",
+    "PIFit",
+    "play_operators",
+    "identify_pi",
+    "fit_pi",
+    "hysteresis_percent",
+    "DEFAULT_N_OPERATORS",
+]
+
+DEFAULT_N_OPERATORS = 15
+"""Operators in the paper's identified model."""
+
+
+def _as_vector(name: str, value, n: int | None = None) -> np.ndarray:
+    try:
+        a = np.array(value, dtype=np.float64)  # a copy: callers keep their arrays
+    except (TypeError, ValueError):
+        raise ModelError(f"{name}: expected a 1-D array of numbers, got {value!r}") from None
+    if a.ndim != 1:
+        raise ModelError(f"{name}: expected a 1-D array, got shape {a.shape}")
+    if n is not None and a.shape[0] != n:
+        raise ModelError(f"{name}: expected length {n}, got length {a.shape[0]}")
+    bad = np.flatnonzero(~np.isfinite(a))
+    if bad.size:
+        raise ModelError(f"{name}[{bad[0]}]: must be finite, got {a[bad[0]]}")
+    return a
+
+
+def _readonly(a: np.ndarray) -> np.ndarray:
+    a = np.ascontiguousarray(a, dtype=np.float64)
+    a.flags.writeable = False
+    return a
+
+
+def play_operators(u, thresholds, state=None) -> np.ndarray:
+    """Outputs of the play operators over an input sequence (numpy reference).
+
+    Parameters
+    ----------
+    u : array_like, shape (N,)
+        Input sequence (V for the direct model).
+    thresholds : array_like, shape (n,)
+        Operator thresholds ``r_i >= 0`` (same unit as ``u``).
+    state : array_like, shape (n,), optional
+        Operator outputs before ``u[0]``; zeros by default. Not modified.
+
+    Returns
+    -------
+    ndarray, shape (N, n)
+        ``Z[k, i] = z_i[k] = max(u[k] - r_i, min(u[k] + r_i, z_i[k-1]))``.
+    """
+    r = np.asarray(thresholds, dtype=np.float64)
+    u = np.asarray(u, dtype=np.float64)
+    z = np.zeros(r.shape[0]) if state is None else np.array(state, dtype=np.float64)
+    out = np.empty((u.shape[0], r.shape[0]))
+    lo = np.empty_like(z)
+    hi = np.empty_like(z)
+    for k in range(u.shape[0]):
+        np.subtract(u[k], r, out=lo)
+        np.add(u[k], r, out=hi)
+        np.minimum(hi, z, out=z)
+        np.maximum(lo, z, out=z)
+        out[k] = z
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class PIModel:
+    """A Prandtl-Ishlinskii hysteresis model (paper eq. 2).
+
+    Parameters
+    ----------
+    thresholds : array_like, shape (n,)
+        ``r_i``, with ``r_0 == 0``, strictly increasing, finite (unit of the input, V).
+    weights : array_like, shape (n,)
+        ``h_i``, finite (output unit per input unit, um/V). Individual ``h_i`` may be
+        negative; the inverse needs ``h_0 > 0`` and positive partial sums.
+
+    Both are stored as read-only float64 arrays. The state of the model is the vector of
+    operator outputs ``z`` (shape (n,)); the all-zero state is the rest state at ``u = 0``.
+
+    Examples
+    --------
+    >>> m = PIModel([0.0, 10.0], [0.3, 0.1])
+    >>> m.run([20.0, 0.0]).round(6).tolist()
+    [7.0, 1.0]
+    """
+
+    thresholds: np.ndarray
+    weights: np.ndarray
+
+    def __post_init__(self) -> None:
+        r = _as_vector("PIModel.thresholds", self.thresholds)
+        if r.shape[0] < 1:
+            raise ModelError("PIModel.thresholds: need at least 1 operator, got 0")
+        h = _as_vector("PIModel.weights", self.weights, r.shape[0])
+        if r[0] != 0.0:
+            raise ModelError(
+                f"PIModel.thresholds[0]: must be 0 (r_0 = 0 makes h_0 the linear part), got {r[0]}"
+            )
+        steps = np.diff(r)
+        bad = np.flatnonzero(steps <= 0)
+        if bad.size:
+            i = bad[0] + 1
+            raise ModelError(
+                f"PIModel.thresholds[{i}]: must be strictly increasing, got {r[i]} "
+                f"<= thresholds[{i - 1}] = {r[i - 1]}"
+            )
+        object.__setattr__(self, "thresholds", _readonly(r))
+        object.__setattr__(self, "weights", _readonly(h))
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, PIModel):
+            return NotImplemented
+        return bool(
+            np.array_equal(self.thresholds, other.thresholds)
+            and np.array_equal(self.weights, other.weights)
+        )
+
+    def __hash__(self) -> int:
+        return hash((self.thresholds.tobytes(), self.weights.tobytes()))
+
+    # -- properties ------------------------------------------------------------------------
+
+    @property
+    def n_operators(self) -> int:
+        """Number of play operators ``n`` (including the linear one)."""
+        return int(self.thresholds.shape[0])
+
+    @property
+    def partial_sums(self) -> np.ndarray:
+        """``S_i = h_0 + ... + h_i``, shape (n,): the slope of the loop's branch segments."""
+        return _readonly(np.cumsum(self.weights))
+
+    @property
+    def slope(self) -> float:
+        """``sum h_i``: the initial-loading slope beyond the last threshold (um/V)."""
+        return float(np.sum(self.weights))
+
+    @property
+    def invertible(self) -> bool:
+        """True when :meth:`inverse` exists (``h_0 > 0`` and all partial sums > 0)."""
+        return bool(np.all(self.partial_sums > 0))
+
+    # -- evaluation ------------------------------------------------------------------------
+
+    def _state(self, state) -> np.ndarray:
+        if state is None:
+            return np.zeros(self.n_operators)
+        return _as_vector("state", state, self.n_operators)
+
+    def output(self, state) -> float:
+        """Model output ``y = sum_i h_i z_i`` at operator state ``z`` (shape (n,))."""
+        return float(self.weights @ self._state(state))
+
+    def run(self, u, state=None) -> np.ndarray:
+        """Output sequence for input ``u`` from ``state`` (zeros, i.e. rest, by default).
+
+        Parameters
+        ----------
+        u : array_like, shape (N,)
+            Input (V for a direct model).
+        state : array_like, shape (n,), optional
+            Operator outputs before ``u[0]``. Not modified.
+
+        Returns
+        -------
+        ndarray, shape (N,)
+            ``y[k] = sum_i h_i z_i[k]`` (um for a direct model).
+        """
+        u = _as_vector("u", u)
+        return play_operators(u, self.thresholds, self._state(state)) @ self.weights
+
+    def final_state(self, u, state=None) -> np.ndarray:
+        """Operator outputs ``z`` after the last sample of ``u``, starting from ``state``."""
+        u = _as_vector("u", u)
+        z = self._state(state)
+        if u.shape[0] == 0:
+            return z
+        return play_operators(u, self.thresholds, z)[-1].copy()
+
+    # -- inverse ---------------------------------------------------------------------------
+
+    def _check_invertible(self) -> np.ndarray:
+        h = self.weights
+        if h[0] <= 0:
+            raise ModelError(
+                f"PIModel.weights[0]: h_0 = {h[0]} must be > 0 for the inverse to exist"
+            )
+        s = np.cumsum(h)
+        bad = np.flatnonzero(s <= 0)
+        if bad.size:
+            i = bad[0]
+            raise ModelError(
+                f"PIModel.weights: partial sum S_{i} = h_0+...+h_{i} = {s[i]} must be > 0 "
+                f"for the inverse to exist"
+            )
+        return s
+
+    def inverse(self) -> PIModel:
+        """The analytic inverse PI model (eq. 3-4, ``h'_0 = 1/h_0``).
+
+        Thresholds ``r'_i = sum_{j<=i} h_j (r_i - r_j)``, weights ``h'_0 = 1/h_0``,
+        ``h'_i = -h_i / (S_i S_{i-1})``. Its partial sums are ``1/S_i``.
+
+        Raises
+        ------
+        ModelError
+            If ``h_0 <= 0`` or a partial sum ``S_i <= 0`` (naming the index and value).
+        """
+        s = self._check_invertible()
+        r, h = self.thresholds, self.weights
+        hp = np.empty_like(h)
+        hp[0] = 1.0 / h[0]
+        hp[1:] = -h[1:] / (s[1:] * s[:-1])
+        # r'_i - r'_{i-1} = S_{i-1} (r_i - r_{i-1}) > 0: the same sum, accumulated stably
+        rp = np.concatenate(([0.0], np.cumsum(s[:-1] * np.diff(r))))
+        return PIModel(rp, hp)
+
+    def inverse_state(self, state) -> np.ndarray:
+        """The inverse model's state matching direct state ``z``.
+
+        ``z'_i = S_i z_i + sum_{j>i} h_j z_j`` (so ``z'_0`` is the current output ``y``).
+        Then ``inverse().run(y_desired, inverse_state(z))`` fed to this model from ``z``
+        reproduces ``y_desired``.
+
+        Parameters
+        ----------
+        state : array_like, shape (n,)
+            A direct state reachable by the play operators: ``|z_i - z_{i-1}| <=
+            r_i - r_{i-1}`` (every state produced by :meth:`final_state` is). For other
+            states no matched inverse state exists.
+
+        Raises
+        ------
+        ModelError
+            If the model has no inverse or the state is not reachable (naming the index).
+        """
+        s = self._check_invertible()
+        z = self._state(state)
+        r = self.thresholds
+        tol = 1e-9 * max(1.0, float(np.max(np.abs(z))), float(r[-1]))
+        gap = np.abs(np.diff(z)) - np.diff(r)
+        bad = np.flatnonzero(gap > tol)
+        if bad.size:
+            i = bad[0] + 1
+            raise ModelError(
+                f"state[{i}]: |z_{i} - z_{i - 1}| = {abs(z[i] - z[i - 1])} exceeds "
+                f"r_{i} - r_{i - 1} = {r[i] - r[i - 1]}; not a state the play operators can reach"
+            )
+        hz = self.weights * z
+        tail = np.sum(hz) - np.cumsum(hz)
+        return s * z + tail
+
+
+# -- identification ----------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class PIFit:
+    """Result of :func:`fit_pi`.
+
+    Attributes
+    ----------
+    model : PIModel
+        The identified direct model (invertible by construction).
+    offset : float
+        Output offset subtracted before the fit (unit of ``y``, um); 0 unless fitted.
+    residual_rms : float
+        RMS of ``y - offset - model.run(u)`` (unit of ``y``).
+    residual_max : float
+        Largest absolute residual (unit of ``y``).
+    """
+
+    model: PIModel
+    offset: float
+    residual_rms: float
+    residual_max: float
+
+
+def fit_pi(
+    u,
+    y,
+    n_operators: int = DEFAULT_N_OPERATORS,
+    *,
+    thresholds=None,
+    min_partial_sum: float | None = None,
+    fit_offset: bool = False,
+) -> PIFit:
+    """Identify a PI model from a measured sweep by bounded linear least squares.
+
+    The model is parametrised by its partial sums: with ``z_n = 0``,
+    ``y = sum_i h_i z_i = sum_i S_i (z_i - z_{i+1})``, so requiring ``S_i >=
+    min_partial_sum`` (simple bounds for :func:`scipy.optimize.lsq_linear`) guarantees the
+    inverse exists.
+
+    Parameters
+    ----------
+    u : array_like, shape (N,)
+        Drive (V), starting from the actuator's rest state at 0 V (the zero state). The
+        paper's sweep: 40 V amplitude, 1 Hz sine.
+    y : array_like, shape (N,)
+        Measured static deflection (um) at the same samples.
+    n_operators : int
+        Number of operators ``n`` including the linear one (paper: 15).
+    thresholds : array_like, shape (n,), optional
+        Explicit thresholds (``r_0 = 0``, increasing). Default ``r_i = i A / n`` with ``A``
+        the drive's half-range ``(max u - min u) / 2``, so every operator moves on both
+        branches whether the drive is bipolar (``+-A``) or unipolar (``0 .. 2A``).
+    min_partial_sum : float, optional
+        Lower bound on every ``S_i`` (um/V). Default ``1e-3`` times the loop's mean slope
+        ``ptp(y) / ptp(u)``: the inverse's local gain stays below 1000x the mean inverse gain.
+    fit_offset : bool
+        Also fit a constant output offset (for a sensor whose zero is not the rest
+        deflection, i.e. ``y`` does not start at 0); returned in :attr:`PIFit.offset`.
+
+    Returns
+    -------
+    PIFit
+
+    Raises
+    ------
+    ModelError
+        For mismatched, non-finite or too short data, a zero drive range, a deflection
+        that does not increase with the drive, thresholds that never move, or a bad
+        ``n_operators`` / ``min_partial_sum``.
+    """
+    u = _as_vector("u", u)
+    y = _as_vector("y", y)
+    if y.shape[0] != u.shape[0]:
+        raise ModelError(f"y: length {y.shape[0]} must equal the length of u, {u.shape[0]}")
+    if isinstance(n_operators, bool) or not isinstance(n_operators, (int, np.integer)) or n_operators < 1:
+        raise ModelError(f"n_operators: must be an integer >= 1, got {n_operators!r}")
+    n = int(n_operators)
+    n_params = n + int(bool(fit_offset))
+    need = 10 * n_params
+    if u.shape[0] < need:
+        raise ModelError(
+            f"u: {u.shape[0]} samples are too few to fit {n_params} parameters (need >= {need})"
+        )
+    half_range = 0.5 * float(np.ptp(u))
+    if not half_range > 0:
+        raise ModelError(f"u: drive range max - min = {2 * half_range} must be > 0")
+    if thresholds is None:
+        r = np.arange(n) * (half_range / n)
+    else:
+        r = _as_vector("thresholds", thresholds)
+        if r.shape[0] != n:
+            raise ModelError(
+                f"thresholds: length {r.shape[0]} must equal n_operators = {n} "
+                f"(pass n_operators=len(thresholds))"
+            )
+        PIModel(r, np.ones(n))  # validates r_0 == 0 and ordering
+    slope_ls = float(np.polyfit(u, y, 1)[0])
+    if not slope_ls > 0:
+        raise ModelError(
+            f"y: the deflection must increase with the drive (least-squares slope {slope_ls} "
+            f"must be > 0); flip the sign of the measurement"
+        )
+    if min_partial_sum is None:
+        eps = 1e-3 * float(np.ptp(y)) / (2 * half_range)
+    else:
+        eps = float(min_partial_sum)
+        if not (np.isfinite(eps) and eps > 0):
+            raise ModelError(f"min_partial_sum: must be finite and > 0, got {min_partial_sum!r}")
+
+    z = play_operators(u, r)
+    moving = np.ptp(z, axis=0)
+    stuck = np.flatnonzero(moving <= 1e-12 * half_range)
+    if stuck.size:
+        i = stuck[0]
+        raise ModelError(
+            f"thresholds[{i}]: operator with r = {r[i]} never moves over this drive "
+            f"(half-range {half_range}); use thresholds below the half-range"
+        )
+    a = z - np.concatenate((z[:, 1:], np.zeros((z.shape[0], 1))), axis=1)
+    lb = np.full(n, eps)
+    ub = np.full(n, np.inf)
+    if fit_offset:
+        a = np.concatenate((a, np.ones((a.shape[0], 1))), axis=1)
+        lb = np.append(lb, -np.inf)
+        ub = np.append(ub, np.inf)
+    res = lsq_linear(a, y, bounds=(lb, ub), method="bvls", lsmr_tol="auto")
+    s = np.maximum(res.x[:n], eps)  # bvls may land an ulp under its bound
+    offset = float(res.x[n]) if fit_offset else 0.0
+    model = PIModel(r, np.diff(s, prepend=0.0))
+    resid = y - offset - a[:, :n] @ s
+    return PIFit(
+        model=model,
+        offset=offset,
+        residual_rms=float(np.sqrt(np.mean(resid**2))),
+        residual_max=float(np.max(np.abs(resid))),
+    )
+
+
+def identify_pi(
+    u,
+    y,
+    n_operators: int = DEFAULT_N_OPERATORS,
+    *,
+    thresholds=None,
+    min_partial_sum: float | None = None,
+    fit_offset: bool = False,
+) -> PIModel:
+    """Identify an invertible PI model from a sweep; :func:`fit_pi` without the diagnostics.
+
+    See :func:`fit_pi` for the parameters. With ``fit_offset=True`` the fitted offset is
+    not part of the returned model (a PI model has none); use :func:`fit_pi` to get it.
+    """
+    return fit_pi(
+        u,
+        y,
+        n_operators,
+        thresholds=thresholds,
+        min_partial_sum=min_partial_sum,
+        fit_offset=fit_offset,
+    ).model
+
+
+# -- hysteresis metric -------------------------------------------------------------------
+
+
+def _turning_points(u: np.ndarray, tol: float) -> list[int]:
+    """Indices of the drive's extrema, ignoring reversals smaller than ``tol``."""
+    points: list[int] = []
+    direction = 0
+    ext = 0
+    for k in range(1, u.shape[0]):
+        v = u[k]
+        if direction == 0:
+            if abs(v - u[0]) > tol:
+                direction = 1 if v > u[0] else -1
+                ext = k
+        elif direction > 0:
+            if v >= u[ext]:
+                ext = k
+            elif u[ext] - v > tol:
+                points.append(ext)
+                direction, ext = -1, k
+        else:
+            if v <= u[ext]:
+                ext = k
+            elif v - u[ext] > tol:
+                points.append(ext)
+                direction, ext = 1, k
+    return points
+
+
+def _branches(u: np.ndarray, tol: float) -> tuple[np.ndarray, np.ndarray]:
+    """Sample indices of the ascending and descending branches.
+
+    The last complete run of each direction (between two turning points: the last full
+    period); without one, every sample of that direction's (partial) runs.
+    """
+    tp = _turning_points(u, tol)
+    bounds = [0, *tp, u.shape[0] - 1]
+    runs = []  # (complete, start, stop, ascending)
+    for j in range(len(bounds) - 1):
+        a, b = bounds[j], bounds[j + 1]
+        if b > a:
+            runs.append((0 < j < len(bounds) - 2, a, b, bool(u[b] > u[a])))
+    picked = []
+    for ascending in (True, False):
+        same = [x for x in runs if x[3] == ascending]
+        if not same:
+            word = "ascending" if ascending else "descending"
+            raise ModelError(f"u: the drive has no {word} run (need a loop, got a one-way sweep)")
+        full = [x for x in same if x[0]]
+        chosen = full[-1:] or same
+        picked.append(np.unique(np.concatenate([np.arange(x[1], x[2] + 1) for x in chosen])))
+    return picked[0], picked[1]
+
+
+def _binned_curve(u: np.ndarray, y: np.ndarray, edges: np.ndarray, at: np.ndarray) -> np.ndarray:
+    """Per bin, a local straight-line fit of ``y(u)`` evaluated at ``at[b]`` (nan if empty)."""
+    nb = edges.shape[0] - 1
+    idx = np.clip(np.searchsorted(edges, u, side="right") - 1, 0, nb - 1)
+    inside = (u >= edges[0]) & (u <= edges[-1])
+    out = np.full(nb, np.nan)
+    for b in range(nb):
+        m = inside & (idx == b)
+        cnt = int(np.count_nonzero(m))
+        if cnt == 0:
+            continue
+        ub, yb = u[m], y[m]
+        du = ub - ub.mean()
+        var = float(du @ du)
+        if cnt >= 2 and var > 0:
+            slope = float(du @ (yb - yb.mean())) / var
+            out[b] = yb.mean() + slope * (at[b] - ub.mean())
+        else:
+            out[b] = yb.mean()
+    return out
+
+
+def hysteresis_percent(u, y, *, n_bins: int | None = None, turning_tolerance: float = 0.01) -> float:
+    """Hysteresis of a (U, deflection) loop in percent of the deflection range.
+
+    The largest vertical gap between the ascending and descending branches, divided by
+    the deflection's peak-to-peak range, times 100 (the paper's 18.6 % at 1 Hz, 40 V).
+
+    The branches are the last complete ascending and descending runs of ``u`` (between
+    consecutive turning points, i.e. the last full period); when the data hold no
+    complete run of one direction, all samples of that direction are used (an initial
+    loading curve from rest then counts as part of the branch). Both branches are
+    compared on a common grid of ``n_bins`` equal bins over the overlap of their ``u``
+    ranges: in each bin a straight line is fitted to the branch's samples and evaluated
+    at the bin centre, which averages sensor noise without the bias of a plain bin mean.
+    The peak-to-peak range is taken from the same fits (bin centres, and the end bins
+    evaluated at the overlap's ends), so noise does not inflate it. Noise still biases
+    the maximum gap upwards by about ``2 sigma sqrt(2 / samples_per_bin)``.
+
+    Parameters
+    ----------
+    u : array_like, shape (N,)
+        Drive (V); reversals smaller than ``turning_tolerance * ptp(u)`` are noise.
+    y : array_like, shape (N,)
+        Deflection (um).
+    n_bins : int, optional
+        Grid size; default ``clip(min(branch lengths) // 50, 8, 64)`` (about 50 samples
+        a bin, so the noise in the maximum gap shrinks with the record's length).
+    turning_tolerance : float
+        Smallest reversal of ``u`` counted as a turning point, as a fraction of ``ptp(u)``.
+
+    Returns
+    -------
+    float
+        Hysteresis in percent; 0 for a loop without hysteresis (up to noise).
+
+    Raises
+    ------
+    ModelError
+        For mismatched or non-finite data, a constant drive, a drive without both
+        directions, or a branch overlap too short to compare.
+    """
+    u = _as_vector("u", u)
+    y = _as_vector("y", y)
+    if y.shape[0] != u.shape[0]:
+        raise ModelError(f"y: length {y.shape[0]} must equal the length of u, {u.shape[0]}")
+    span = float(np.ptp(u)) if u.shape[0] else 0.0
+    if not span > 0:
+        raise ModelError(f"u: drive range max - min = {span} must be > 0")
+    if not 0 < turning_tolerance < 0.5:
+        raise ModelError(f"turning_tolerance: must be in (0, 0.5), got {turning_tolerance}")
+    asc, desc = _branches(u, turning_tolerance * span)
+    ua, ya, ud, yd = u[asc], y[asc], u[desc], y[desc]
+    lo = max(float(ua.min()), float(ud.min()))
+    hi = min(float(ua.max()), float(ud.max()))
+    if not hi - lo > 0.1 * span:
+        raise ModelError(
+            f"u: the ascending and descending branches overlap over {hi - lo} "
+            f"(< 10 % of the drive range {span}); record a full loop"
+        )
+    if n_bins is None:
+        n_bins = int(np.clip(min(ua.shape[0], ud.shape[0]) // 50, 8, 64))
+    elif not (isinstance(n_bins, (int, np.integer)) and n_bins >= 1):
+        raise ModelError(f"n_bins: must be an integer >= 1, got {n_bins!r}")
+    edges = np.linspace(lo, hi, n_bins + 1)
+    centres = 0.5 * (edges[:-1] + edges[1:])
+    curve_a = _binned_curve(ua, ya, edges, centres)
+    curve_d = _binned_curve(ud, yd, edges, centres)
+    gap = curve_a - curve_d
+    if np.all(np.isnan(gap)):
+        raise ModelError("y: no bin holds samples of both branches; increase the record or n_bins")
+    at_ends = centres.copy()
+    at_ends[0], at_ends[-1] = lo, hi
+    values = np.concatenate(
+        (curve_a, curve_d)
+        + tuple(_binned_curve(uu, yy, edges, at_ends)[[0, -1]] for uu, yy in ((ua, ya), (ud, yd)))
+    )
+    ptp = float(np.nanmax(values) - np.nanmin(values))
+    if not ptp > 0:
+        raise ModelError(f"y: deflection peak-to-peak range {ptp} must be > 0")
+    return float(100.0 * np.nanmax(np.abs(gap)) / ptp)

@@ -1,0 +1,9 @@
+"""Per-sample stages: numba kernels plus stage objects that own their state.
+
+Each stage validates and allocates once, then ``process(x, out)`` runs one kernel call
+per block; the block result equals sample-by-sample processing.
+"""
+
+from .pi import PIStage
+
+__all__ = ["PIStage"]
