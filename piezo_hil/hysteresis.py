@@ -96,6 +96,20 @@ def play_operators(u, thresholds, state=None) -> np.ndarray:
     return out
 
 
+def _run(u: np.ndarray, r: np.ndarray, h: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """Outputs for ``u``; ``z`` is updated in place. O(n) memory, unlike play_operators."""
+    y = np.empty(u.shape[0])
+    lo = np.empty_like(z)
+    hi = np.empty_like(z)
+    for k in range(u.shape[0]):
+        np.subtract(u[k], r, out=lo)
+        np.add(u[k], r, out=hi)
+        np.minimum(hi, z, out=z)
+        np.maximum(lo, z, out=z)
+        y[k] = h @ z
+    return y
+
+
 @dataclass(frozen=True, eq=False)
 class PIModel:
     """A Prandtl-Ishlinskii hysteresis model (paper eq. 2).
@@ -201,15 +215,14 @@ class PIModel:
             ``y[k] = sum_i h_i z_i[k]`` (um for a direct model).
         """
         u = _as_vector("u", u)
-        return play_operators(u, self.thresholds, self._state(state)) @ self.weights
+        return _run(u, self.thresholds, self.weights, self._state(state))
 
     def final_state(self, u, state=None) -> np.ndarray:
         """Operator outputs ``z`` after the last sample of ``u``, starting from ``state``."""
         u = _as_vector("u", u)
         z = self._state(state)
-        if u.shape[0] == 0:
-            return z
-        return play_operators(u, self.thresholds, z)[-1].copy()
+        _run(u, self.thresholds, self.weights, z)
+        return z
 
     # -- inverse ---------------------------------------------------------------------------
 
@@ -361,7 +374,8 @@ def fit_pi(
     y = _as_vector("y", y)
     if y.shape[0] != u.shape[0]:
         raise ModelError(f"y: length {y.shape[0]} must equal the length of u, {u.shape[0]}")
-    if isinstance(n_operators, bool) or not isinstance(n_operators, (int, np.integer)) or n_operators < 1:
+    valid_n = isinstance(n_operators, (int, np.integer)) and not isinstance(n_operators, bool)
+    if not valid_n or n_operators < 1:
         raise ModelError(f"n_operators: must be an integer >= 1, got {n_operators!r}")
     n = int(n_operators)
     n_params = n + int(bool(fit_offset))
@@ -525,7 +539,9 @@ def _binned_curve(u: np.ndarray, y: np.ndarray, edges: np.ndarray, at: np.ndarra
     return out
 
 
-def hysteresis_percent(u, y, *, n_bins: int | None = None, turning_tolerance: float = 0.01) -> float:
+def hysteresis_percent(
+    u, y, *, n_bins: int | None = None, turning_tolerance: float = 0.01
+) -> float:
     """Hysteresis of a (U, deflection) loop in percent of the deflection range.
 
     The largest vertical gap between the ascending and descending branches, divided by

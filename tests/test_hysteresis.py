@@ -77,10 +77,12 @@ def test_run_continues_from_state():
     _, u = sine_sweep(1.3)
     k = 2_345
     z_mid = m.final_state(u[:k])
+    keep = z_mid.copy()
     np.testing.assert_allclose(
         np.concatenate((m.run(u[:k]), m.run(u[k:], z_mid))), m.run(u), rtol=0, atol=1e-12
     )
     np.testing.assert_array_equal(m.final_state(u[k:], z_mid), m.final_state(u))
+    np.testing.assert_array_equal(z_mid, keep)  # the caller's state is not modified
 
 
 def test_arrays_are_readonly_copies():
