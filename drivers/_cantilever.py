@@ -1,0 +1,613 @@
+"""Physics of the simulated unimorph piezocantilever (the truth the compensation never sees).
+
+Signal chain, one sample period ``dt = 1 / sample_rate_hz`` at a time::
+
+    U (V) -> amplifier (gain, rails, slew, first-order lag, enable)  -> v (V)
+          -> Bouc-Wen hysteresis (rate-independent) + mild asymmetric static curve -> s (um)
+          -> optional creep (slow first-order Kelvin-Voigt elements driven by s)  -> p (um)
+          -> second-order dynamics D(s) = wn^2 / (s^2 + 2 zeta wn s + wn^2)       -> y (um)
+          -> laser sensor (Gaussian noise, 10 nm quantisation, range -> NaN)      -> measured (um)
+
+The hysteresis truth is deliberately *not* a Prandtl-Ishlinskii model: identifying
+a 15-operator PI model on it leaves a realistic small residual.
+
+Timing: ``U[k]`` is held over ``[t_k, t_{k+1})`` (ZOH), and sample ``k`` of the
+outputs is the value *at* ``t_k`` (sampled before ``U[k]`` acts), so the plant,
+like ``scipy.signal.lsim``, responds to ``U[k]`` from sample ``k + 1`` on.
+
+Exactness: the amplifier lag is discretised exactly; inside one period its
+output is monotone, so the rate-independent hysteresis evaluated at the period's
+end points is exact (the Bouc-Wen law is integrated in closed form over the
+voltage increment). Between samples the hysteresis output is assumed to follow
+the amplifier's exponential shape ("exponential hold"), and the lag + D(s)
+cascade is discretised exactly with it (``scipy.linalg.expm``, once): with a
+linear hysteresis and no slew limiting the whole chain is the exact sampled
+continuous-time response.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+from numba import njit
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from scipy.linalg import expm
+
+from piezo_hil.errors import ConfigError
+
+__all__ = [
+    "AmplifierParams",
+    "HysteresisParams",
+    "DynamicsParams",
+    "CreepParams",
+    "SensorParams",
+    "CantileverParams",
+    "CantileverPlant",
+    "PlantTrace",
+    "load_cantilever_config",
+    "plant_kernel",
+    "validation_message",
+    "MIN_SAMPLE_RATE_HZ",
+    "MAX_SAMPLE_RATE_HZ",
+]
+
+MIN_SAMPLE_RATE_HZ = 1_000.0
+MAX_SAMPLE_RATE_HZ = 1_000_000.0
+
+_FROZEN = ConfigDict(extra="forbid", frozen=True)
+
+
+class AmplifierParams(BaseModel):
+    """Voltage amplifier between the loop's command ``U`` and the piezo layer."""
+
+    model_config = _FROZEN
+    gain: float = Field(1.0, ge=0.5, le=2.0, description="V/V; 1.0 nominal, otherwise a miscalibration")
+    v_min_v: float = Field(-50.0, ge=-500.0, le=0.0, description="lower output rail (V)")
+    v_max_v: float = Field(50.0, ge=0.0, le=500.0, description="upper output rail (V)")
+    slew_v_per_s: float = Field(5.0e5, gt=0.0, le=1.0e9, description="output slew-rate limit (V/s)")
+    time_constant_s: float = Field(4.3e-4, gt=0.0, le=0.1, description="first-order bandwidth lag (s)")
+    enabled: bool = Field(True, description="disabled: the output is driven to 0 V")
+
+    @model_validator(mode="after")
+    def _rails(self) -> "AmplifierParams":
+        if not self.v_min_v < self.v_max_v:
+            raise ValueError(f"v_min_v={self.v_min_v} must be below v_max_v={self.v_max_v}")
+        return self
+
+
+class HysteresisParams(BaseModel):
+    """Rate-independent Bouc-Wen hysteresis followed by a static polynomial.
+
+    ``q = d v - h`` with ``dh = alpha d dv - beta |dv| h - gamma dv |h|`` (integrated
+    on voltage increments, so rate-independent), then
+    ``s = q + quadratic_per_um q^2 + cubic_per_um2 q^3`` (the asymmetry of a
+    unimorph under large fields of either sign).
+    """
+
+    model_config = _FROZEN
+    d_um_per_v: float = Field(0.5, gt=0.0, le=10.0, description="linear piezo coefficient (um/V)")
+    alpha: float = Field(0.3, ge=0.0, lt=1.0, description="hysteretic fraction of d (0 = no hysteresis)")
+    beta_per_v: float = Field(0.03, gt=0.0, le=10.0, description="Bouc-Wen loop-shape rate (1/V)")
+    gamma_per_v: float = Field(0.0, ge=-10.0, le=10.0, description="Bouc-Wen asymmetry rate (1/V), |gamma| < beta")
+    quadratic_per_um: float = Field(0.0, ge=-0.05, le=0.05, description="quadratic term of the static curve (1/um)")
+    cubic_per_um2: float = Field(0.0, ge=-0.01, le=0.01, description="cubic term of the static curve (1/um^2)")
+
+    @model_validator(mode="after")
+    def _gamma(self) -> "HysteresisParams":
+        if not abs(self.gamma_per_v) < self.beta_per_v:
+            raise ValueError(
+                f"gamma_per_v={self.gamma_per_v} must satisfy |gamma_per_v| < beta_per_v={self.beta_per_v} "
+                "(otherwise the Bouc-Wen state is unbounded)"
+            )
+        return self
+
+
+class DynamicsParams(BaseModel):
+    """Second-order dynamics D(s), unit DC gain (eq. 1 of the paper)."""
+
+    model_config = _FROZEN
+    omega_n_rad_s: float = Field(3092.0, ge=10.0, le=1.0e5, description="natural frequency (rad/s)")
+    zeta: float = Field(0.029, ge=0.0, le=2.0, description="damping ratio")
+
+
+class CreepParams(BaseModel):
+    """Creep: parallel first-order elements ``c_j' = (f_j s - c_j) / tau_j`` added to ``s``."""
+
+    model_config = _FROZEN
+    enabled: bool = True
+    fractions: tuple[float, ...] = Field((0.001, 0.001), max_length=4,
+                                         description="final creep of each element / static deflection")
+    time_constants_s: tuple[float, ...] = Field((1.0, 20.0), max_length=4, description="time constants (s)")
+
+    @model_validator(mode="after")
+    def _elements(self) -> "CreepParams":
+        if len(self.fractions) != len(self.time_constants_s):
+            raise ValueError(
+                f"fractions has {len(self.fractions)} elements but time_constants_s has "
+                f"{len(self.time_constants_s)}; they must match"
+            )
+        for i, f in enumerate(self.fractions):
+            if not 0.0 <= f <= 0.05:
+                raise ValueError(f"fractions[{i}]={f} is outside [0, 0.05]")
+        for i, tau in enumerate(self.time_constants_s):
+            if not 1.0e-3 <= tau <= 1.0e4:
+                raise ValueError(f"time_constants_s[{i}]={tau} is outside [0.001, 10000] s")
+        return self
+
+
+class SensorParams(BaseModel):
+    """Laser displacement sensor."""
+
+    model_config = _FROZEN
+    resolution_um: float = Field(0.01, ge=0.0, le=10.0, description="quantisation step (um); 0 = none")
+    noise_sigma_um: float = Field(0.005, ge=0.0, le=10.0, description="Gaussian noise standard deviation (um)")
+    range_min_um: float = Field(-100.0, ge=-1.0e4, le=1.0e4, description="lowest measurable deflection (um)")
+    range_max_um: float = Field(100.0, ge=-1.0e4, le=1.0e4, description="highest measurable deflection (um)")
+
+    @model_validator(mode="after")
+    def _range(self) -> "SensorParams":
+        if not self.range_min_um < self.range_max_um:
+            raise ValueError(f"range_min_um={self.range_min_um} must be below range_max_um={self.range_max_um}")
+        return self
+
+
+class CantileverParams(BaseModel):
+    """All truth parameters of the simulated cantilever (see ``configs/sim_cantilever.toml``)."""
+
+    model_config = _FROZEN
+    amplifier: AmplifierParams = AmplifierParams()
+    hysteresis: HysteresisParams = HysteresisParams()
+    dynamics: DynamicsParams = DynamicsParams()
+    creep: CreepParams = CreepParams()
+    sensor: SensorParams = SensorParams()
+
+    @model_validator(mode="after")
+    def _monotone_static_curve(self) -> "CantileverParams":
+        # The polynomial must keep the static curve increasing over every q the rails allow
+        # (|q| <= d * max|V| + the Bouc-Wen state's bound alpha d / (beta - |gamma|)).
+        hy, amp = self.hysteresis, self.amplifier
+        q_max = hy.d_um_per_v * (max(-amp.v_min_v, amp.v_max_v)
+                                  + hy.alpha / (hy.beta_per_v - abs(hy.gamma_per_v)))
+        for q in np.linspace(-q_max, q_max, 201):
+            slope = 1.0 + 2.0 * hy.quadratic_per_um * q + 3.0 * hy.cubic_per_um2 * q * q
+            if slope <= 0.0:
+                raise ValueError(
+                    f"hysteresis.quadratic_per_um={hy.quadratic_per_um} and cubic_per_um2={hy.cubic_per_um2} "
+                    f"make the static curve decrease at q={q:.3g} um (slope {slope:.3g}, bound > 0) "
+                    f"inside the reachable range +-{q_max:.3g} um"
+                )
+        return self
+
+    @classmethod
+    def from_mapping(cls, data: Mapping[str, Any], source: str = "cantilever") -> "CantileverParams":
+        """Validate a nested mapping (as read from TOML), raising :class:`ConfigError`.
+
+        Parameters
+        ----------
+        data : mapping
+            Sections ``amplifier``, ``hysteresis``, ``dynamics``, ``creep``, ``sensor``.
+        source : str
+            Prefix of the field names in error messages (e.g. the file name).
+        """
+        try:
+            return cls.model_validate(dict(data))
+        except ValidationError as exc:
+            raise ConfigError(validation_message(exc, source, cls)) from None
+
+
+def _fields_at(model: type[BaseModel] | None, loc: tuple) -> list[str]:
+    """Field names of the (nested) model that holds ``loc[-1]``; empty if unknown."""
+    for part in loc[:-1]:
+        field = model.model_fields.get(str(part)) if model is not None else None
+        ann = field.annotation if field is not None else None
+        model = ann if isinstance(ann, type) and issubclass(ann, BaseModel) else None
+    return sorted(model.model_fields) if model is not None else []
+
+
+def validation_message(exc: ValidationError, source: str, model: type[BaseModel] | None = None) -> str:
+    """One clause per pydantic error: ``source.field.path: message (got value)``.
+
+    With ``model`` given, an unknown field's message lists the valid ones.
+    """
+    lines = []
+    for err in exc.errors():
+        loc = ".".join(str(p) for p in err["loc"])
+        where = f"{source}.{loc}" if loc else source
+        msg = err["msg"].removeprefix("Value error, ")
+        if err["type"] == "extra_forbidden":
+            valid = _fields_at(model, err["loc"])
+            msg = "unknown field" + (f"; valid fields are {', '.join(valid)}" if valid else "")
+        lines.append(f"{where}: {msg} (got {err.get('input')!r})")
+    return "; ".join(lines)
+
+
+def load_cantilever_config(path: str | Path) -> tuple[CantileverParams, int]:
+    """Read a cantilever TOML file: the physics sections and the top-level noise ``seed``.
+
+    Raises
+    ------
+    ConfigError
+        If the file is missing, is not TOML, or a value is out of bounds.
+    """
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read the cantilever config ({exc.strerror})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+    seed = data.pop("seed", 0)
+    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
+        raise ConfigError(f"{path.name}.seed: must be an integer >= 0 (got {seed!r})")
+    return CantileverParams.from_mapping(data, path.name), seed
+
+
+# --------------------------------------------------------------------------- kernel
+
+# state vector layout (all at t_k): amplifier output v (V), Bouc-Wen state h (um),
+# static output s (um), dynamics input p = s + creep (um), deflection x1 (um), velocity x2 (um/s)
+_V, _H, _S, _P, _X1, _X2 = range(6)
+_STATE_SIZE = 6
+
+
+def _plant_kernel_py(u, noise, state, creep_state, amp, hyst, creep_frac, creep_rate,
+                     dyn_a, dyn_g0, dyn_g1, sensor, out, true_out, volt_out):
+    """Advance the plant over ``u`` (one value per sample period), writing three outputs.
+
+    Parameters
+    ----------
+    u : ndarray (n,)
+        Commanded voltage U (V), held over each period.
+    noise : ndarray (>= n,)
+        Standard normal draws for the sensor noise.
+    state : ndarray (6,)
+        ``v, h, s, p, x1, x2`` at the first sample (updated in place).
+    creep_state : ndarray (m,)
+        Creep element outputs (um), updated in place; ``m = 0`` disables creep.
+    amp : ndarray (6,)
+        ``gain, enabled (1/0), v_min, v_max, max |dv| per sample, lag = 1 - exp(-dt/tau)``.
+    hyst : ndarray (6,)
+        ``d, alpha*d, beta, gamma, quadratic, cubic``.
+    creep_frac, creep_rate : ndarray (m,)
+        Final fraction of each element and its per-sample rate ``1 - exp(-dt/tau_j)``.
+    dyn_a : ndarray (2, 2); dyn_g0, dyn_g1 : ndarray (2,)
+        ``x[k+1] = A x[k] + g0 p[k] + g1 p[k+1]`` (exact with the exponential hold).
+    sensor : ndarray (4,)
+        ``resolution (0 = none), sigma, range_min, range_max`` (um).
+    out, true_out, volt_out : ndarray (n,)
+        Measured deflection (um, NaN out of range), noiseless deflection (um) and
+        amplifier output (V), each at the sample instants ``t_k``.
+
+    Returns
+    -------
+    (int, int)
+        Samples whose command was limited (rail or slew), samples out of sensor range.
+    """
+    gain = amp[0]
+    enabled = amp[1] != 0.0
+    v_min = amp[2]
+    v_max = amp[3]
+    dv_max = amp[4]
+    lag = amp[5]
+    d = hyst[0]
+    a = hyst[1]
+    c_neg = hyst[2] - hyst[3]  # Bouc-Wen rate while the state opposes the motion
+    c_pos = hyst[2] + hyst[3]  # and while it agrees with it
+    k2 = hyst[4]
+    k3 = hyst[5]
+    res = sensor[0]
+    inv_res = 1.0 / res if res > 0.0 else 0.0
+    sigma = sensor[1]
+    r_min = sensor[2]
+    r_max = sensor[3]
+    a00 = dyn_a[0, 0]
+    a01 = dyn_a[0, 1]
+    a10 = dyn_a[1, 0]
+    a11 = dyn_a[1, 1]
+    m_creep = creep_state.shape[0]
+
+    v = state[0]
+    h = state[1]
+    s = state[2]
+    p = state[3]
+    x1 = state[4]
+    x2 = state[5]
+    n_limited = 0
+    n_out = 0
+    for k in range(u.shape[0]):
+        # --- sensor, at t_k
+        true_out[k] = x1
+        volt_out[k] = v
+        m = x1 + sigma * noise[k]
+        if res > 0.0:
+            m = res * math.floor(m * inv_res + 0.5)
+        if m >= r_min and m <= r_max:
+            out[k] = m
+        else:
+            out[k] = math.nan
+            n_out += 1
+
+        # --- amplifier: rails on the target, slew on the increment, exact first-order lag
+        target = gain * u[k] if enabled else 0.0
+        limited = False
+        if target > v_max:
+            target = v_max
+            limited = True
+        elif target < v_min:
+            target = v_min
+            limited = True
+        dv = lag * (target - v)
+        if dv > dv_max:
+            dv = dv_max
+            limited = True
+        elif dv < -dv_max:
+            dv = -dv_max
+            limited = True
+        if limited:
+            n_limited += 1
+        v_new = v + dv
+
+        # --- Bouc-Wen, closed form over the monotone increment dv. With w = sign(dv) h and
+        # xi = |dv|: dw/dxi = a - c w, c = c_neg while w < 0, c_pos once w >= 0.
+        if dv != 0.0:
+            sgn = 1.0 if dv > 0.0 else -1.0
+            xi = abs(dv)
+            w = sgn * h
+            if w < 0.0:
+                if a > 0.0:
+                    xi0 = math.log1p(-c_neg * w / a) / c_neg  # distance to w = 0
+                else:
+                    xi0 = math.inf
+                if xi <= xi0:
+                    w = w + (a / c_neg - w) * (-math.expm1(-c_neg * xi))
+                    xi = 0.0
+                else:
+                    xi -= xi0
+                    w = 0.0
+            if xi > 0.0:
+                w = w + (a / c_pos - w) * (-math.expm1(-c_pos * xi))
+            h = sgn * w
+        q = d * v_new - h
+        s_new = q * (1.0 + q * (k2 + q * k3))
+
+        # --- creep (ZOH on s), then the dynamics' input at t_{k+1}
+        p_new = s_new
+        for j in range(m_creep):
+            c = creep_state[j]
+            c += creep_rate[j] * (creep_frac[j] * s - c)
+            creep_state[j] = c
+            p_new += c
+
+        # --- dynamics: lag + D(s) cascade, exact for an exponential p between samples
+        nx1 = a00 * x1 + a01 * x2 + dyn_g0[0] * p + dyn_g1[0] * p_new
+        nx2 = a10 * x1 + a11 * x2 + dyn_g0[1] * p + dyn_g1[1] * p_new
+        x1 = nx1
+        x2 = nx2
+        v = v_new
+        s = s_new
+        p = p_new
+
+    state[0] = v
+    state[1] = h
+    state[2] = s
+    state[3] = p
+    state[4] = x1
+    state[5] = x2
+    return n_limited, n_out
+
+
+plant_kernel = njit(cache=True)(_plant_kernel_py)
+
+
+# --------------------------------------------------------------------------- stage object
+
+
+@dataclass(frozen=True)
+class PlantTrace:
+    """Every signal of one :meth:`CantileverPlant.trace` run, at the sample instants.
+
+    Attributes
+    ----------
+    measured_um : ndarray
+        What the laser sensor reports (noise, quantisation, NaN out of range).
+    true_um : ndarray
+        The noiseless deflection.
+    voltage_v : ndarray
+        The amplifier's output voltage.
+    """
+
+    measured_um: np.ndarray
+    true_um: np.ndarray
+    voltage_v: np.ndarray
+
+
+def _discretize(params: CantileverParams, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """Exact discretisation of the lag + D(s) cascade with the exponential hold.
+
+    With ``z = [p_lag, y, y']`` and ``p_lag' = (p_t - p_lag) / tau`` under a held target
+    ``p_t``, ZOH gives ``z[k+1] = Phi z[k] + Gamma p_t``. The target that makes the
+    lag land on the computed ``p[k+1]`` is ``p[k] + (p[k+1] - p[k]) / lag``, so
+    ``x[k+1] = A x[k] + g0 p[k] + g1 p[k+1]``.
+    """
+    tau = params.amplifier.time_constant_s
+    wn = params.dynamics.omega_n_rad_s
+    zeta = params.dynamics.zeta
+    m = np.zeros((4, 4))
+    m[0, 0] = -1.0 / tau
+    m[0, 3] = 1.0 / tau
+    m[1, 2] = 1.0
+    m[2, 0] = wn * wn
+    m[2, 1] = -wn * wn
+    m[2, 2] = -2.0 * zeta * wn
+    e = expm(m * dt)
+    phi, gamma = e[:3, :3], e[:3, 3]
+    lag = -math.expm1(-dt / tau)
+    a = np.ascontiguousarray(phi[1:, 1:])
+    g1 = gamma[1:] / lag
+    g0 = phi[1:, 0] + gamma[1:] - g1
+    return a, np.ascontiguousarray(g0), np.ascontiguousarray(g1), lag
+
+
+class CantileverPlant:
+    """The simulated cantilever as a stage: state arrays plus one kernel call per block.
+
+    Parameters
+    ----------
+    params : CantileverParams
+        Truth parameters.
+    sample_rate_hz : float
+        Sample rate (Hz), in ``[1 kHz, 1 MHz]``.
+    seed : int, optional
+        Seed of the sensor-noise generator (``numpy.random.default_rng``).
+    capacity : int, optional
+        Preallocated block length (samples); longer blocks grow the buffers once.
+
+    Examples
+    --------
+    >>> plant = CantileverPlant(CantileverParams(), 20_000.0, seed=1)
+    >>> y = plant.simulate(np.full(2000, 10.0), noiseless=True)   # 0.1 s of a 10 V step
+    >>> bool(abs(y[-1] - y[-200]) < 0.05)
+    True
+    """
+
+    def __init__(self, params: CantileverParams, sample_rate_hz: float, seed: int = 0,
+                 capacity: int = 4096) -> None:
+        if not isinstance(params, CantileverParams):
+            raise ConfigError(f"params: expected CantileverParams, got {type(params).__name__}")
+        fs = float(sample_rate_hz)
+        if not MIN_SAMPLE_RATE_HZ <= fs <= MAX_SAMPLE_RATE_HZ:
+            raise ConfigError(
+                f"sample_rate_hz: {sample_rate_hz!r} is outside [{MIN_SAMPLE_RATE_HZ:g}, {MAX_SAMPLE_RATE_HZ:g}] Hz"
+            )
+        if int(capacity) < 1:
+            raise ConfigError(f"capacity: {capacity!r} must be >= 1 sample")
+        self._params = params
+        self._fs = fs
+        self._seed = int(seed)
+        dt = 1.0 / fs
+        amp, hy, cr, se = params.amplifier, params.hysteresis, params.creep, params.sensor
+        self._a, self._g0, self._g1, lag = _discretize(params, dt)
+        self._amp = np.array([amp.gain, 1.0 if amp.enabled else 0.0, amp.v_min_v, amp.v_max_v,
+                              amp.slew_v_per_s * dt, lag])
+        self._hyst = np.array([hy.d_um_per_v, hy.alpha * hy.d_um_per_v, hy.beta_per_v, hy.gamma_per_v,
+                               hy.quadratic_per_um, hy.cubic_per_um2])
+        m = len(cr.fractions) if cr.enabled else 0
+        self._creep_frac = np.array(cr.fractions[:m], dtype=float)
+        self._creep_rate = -np.expm1(-dt / np.array(cr.time_constants_s[:m], dtype=float))
+        self._sensor = np.array([se.resolution_um, se.noise_sigma_um, se.range_min_um, se.range_max_um])
+        self._state = np.zeros(_STATE_SIZE)
+        self._creep_state = np.zeros(m)
+        self._alloc(int(capacity))
+        self.reset()
+
+    def _alloc(self, n: int) -> None:
+        self._noise = np.zeros(n)
+        self._true_buf = np.empty(n)
+        self._volt_buf = np.empty(n)
+
+    @property
+    def params(self) -> CantileverParams:
+        """Truth parameters."""
+        return self._params
+
+    @property
+    def sample_rate_hz(self) -> float:
+        """Sample rate (Hz)."""
+        return self._fs
+
+    @property
+    def state(self) -> dict[str, float]:
+        """A copy of the state at the next sample: ``voltage_v, bouc_wen_um, static_um, input_um,
+        deflection_um, velocity_um_s, creep_um``."""
+        st = self._state
+        return {"voltage_v": st[_V], "bouc_wen_um": st[_H], "static_um": st[_S], "input_um": st[_P],
+                "deflection_um": st[_X1], "velocity_um_s": st[_X2],
+                "creep_um": float(self._creep_state.sum())}
+
+    @property
+    def limited_samples(self) -> int:
+        """Samples since reset whose command the amplifier limited (rails or slew)."""
+        return self._n_limited
+
+    @property
+    def out_of_range_samples(self) -> int:
+        """Samples since reset the sensor reported as out of range (NaN)."""
+        return self._n_out
+
+    def reset(self, seed: int | None = None) -> None:
+        """Back to rest (0 V, virgin hysteresis, no creep) and re-seed the noise generator.
+
+        Parameters
+        ----------
+        seed : int, optional
+            New noise seed; default the one given at construction.
+        """
+        if seed is not None:
+            self._seed = int(seed)
+        self._state[:] = 0.0
+        self._creep_state[:] = 0.0
+        self._rng = np.random.default_rng(self._seed)
+        self._n_limited = 0
+        self._n_out = 0
+
+    def step_block(self, u: np.ndarray, out: np.ndarray, true_out: np.ndarray | None = None,
+                   voltage_out: np.ndarray | None = None) -> None:
+        """Advance over one block of commanded voltages.
+
+        Parameters
+        ----------
+        u : ndarray (n,)
+            Commanded voltage U (V), float64 and finite (a NaN poisons the state until
+            :meth:`reset`).
+        out : ndarray (n,)
+            Receives the measured deflection (um) at the block's sample instants.
+        true_out, voltage_out : ndarray (n,), optional
+            Receive the noiseless deflection (um) and the amplifier output (V).
+        """
+        n = u.shape[0]
+        if out.shape[0] != n:
+            raise ValueError(f"out: length {out.shape[0]} must equal len(u) = {n}")
+        if n > self._noise.shape[0]:
+            self._alloc(n)
+        noise = self._noise[:n]
+        if self._sensor[1] > 0.0:
+            self._rng.standard_normal(out=noise)
+        t_out = self._true_buf[:n] if true_out is None else true_out
+        v_out = self._volt_buf[:n] if voltage_out is None else voltage_out
+        if t_out.shape[0] != n or v_out.shape[0] != n:
+            raise ValueError(f"true_out/voltage_out: lengths must equal len(u) = {n}")
+        n_lim, n_out = plant_kernel(u, noise, self._state, self._creep_state, self._amp, self._hyst,
+                                    self._creep_frac, self._creep_rate, self._a, self._g0, self._g1,
+                                    self._sensor, out, t_out, v_out)
+        self._n_limited += n_lim
+        self._n_out += n_out
+
+    def trace(self, u: np.ndarray) -> PlantTrace:
+        """Run a whole command array from the current state, returning every signal."""
+        u = np.ascontiguousarray(u, dtype=np.float64)
+        if u.ndim != 1:
+            raise ValueError(f"u: expected a 1-D array, got shape {u.shape}")
+        tr = PlantTrace(np.empty_like(u), np.empty_like(u), np.empty_like(u))
+        step = self._noise.shape[0]
+        for i in range(0, u.shape[0], step):
+            j = min(i + step, u.shape[0])
+            self.step_block(u[i:j], tr.measured_um[i:j], tr.true_um[i:j], tr.voltage_v[i:j])
+        return tr
+
+    def simulate(self, u: np.ndarray, *, noiseless: bool = False) -> np.ndarray:
+        """Deflection (um) for a whole command array ``u`` (V), continuing from the current state.
+
+        Parameters
+        ----------
+        u : array_like (n,)
+            Commanded voltage per sample (V).
+        noiseless : bool
+            Return the true deflection instead of the sensor's measurement.
+        """
+        tr = self.trace(u)
+        return tr.true_um if noiseless else tr.measured_um
