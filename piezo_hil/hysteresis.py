@@ -16,6 +16,10 @@ that rest state (e.g. the daemon's bipolar +-40 V sine from 0 V, or a unipolar s
 0 V); thresholds are spread over the drive's half-range so every operator moves on both
 branches of the loop, whether the drive is bipolar or unipolar.
 
+Identification (:func:`identify_pi`, or :func:`fit_pi` for the residuals and an optional
+output offset) is a bounded linear least-squares fit that keeps the inverse in existence.
+:func:`hysteresis_percent` measures a loop the way the paper reports it (18.6 % at 1 Hz).
+
 Units: ``u`` in V and ``y`` in um for the direct model (swapped for its inverse); the
 functions themselves are unit-agnostic.
 """
@@ -426,7 +430,7 @@ def fit_pi(
         a = np.concatenate((a, np.ones((a.shape[0], 1))), axis=1)
         lb = np.append(lb, -np.inf)
         ub = np.append(ub, np.inf)
-    res = lsq_linear(a, y, bounds=(lb, ub), method="bvls", lsmr_tol="auto")
+    res = lsq_linear(a, y, bounds=(lb, ub), method="bvls")
     s = np.maximum(res.x[:n], eps)  # bvls may land an ulp under its bound
     offset = float(res.x[n]) if fit_offset else 0.0
     model = PIModel(r, np.diff(s, prepend=0.0))
@@ -555,8 +559,10 @@ def hysteresis_percent(
     ranges: in each bin a straight line is fitted to the branch's samples and evaluated
     at the bin centre, which averages sensor noise without the bias of a plain bin mean.
     The peak-to-peak range is taken from the same fits (bin centres, and the end bins
-    evaluated at the overlap's ends), so noise does not inflate it. Noise still biases
-    the maximum gap upwards by about ``2 sigma sqrt(2 / samples_per_bin)``.
+    evaluated at the overlap's ends), so noise does not inflate it. Noise of standard
+    deviation ``sigma`` still biases the maximum gap upwards, by about
+    ``2 sigma sqrt(2 / samples_per_bin)`` (0.3 points of percent for 1 % p-p noise and
+    100 samples a bin).
 
     Parameters
     ----------
@@ -565,8 +571,9 @@ def hysteresis_percent(
     y : array_like, shape (N,)
         Deflection (um).
     n_bins : int, optional
-        Grid size; default ``clip(min(branch lengths) // 50, 8, 64)`` (about 50 samples
-        a bin, so the noise in the maximum gap shrinks with the record's length).
+        Grid size; default ``clip(min(branch lengths) // 100, 8, 64)`` (at least about
+        100 samples a bin, so the noise in the maximum gap shrinks with the record's
+        length). Fewer bins average more noise but round off sharp peaks of the gap.
     turning_tolerance : float
         Smallest reversal of ``u`` counted as a turning point, as a fraction of ``ptp(u)``.
 
@@ -600,7 +607,7 @@ def hysteresis_percent(
             f"(< 10 % of the drive range {span}); record a full loop"
         )
     if n_bins is None:
-        n_bins = int(np.clip(min(ua.shape[0], ud.shape[0]) // 50, 8, 64))
+        n_bins = int(np.clip(min(ua.shape[0], ud.shape[0]) // 100, 8, 64))
     elif not (isinstance(n_bins, (int, np.integer)) and n_bins >= 1):
         raise ModelError(f"n_bins: must be an integer >= 1, got {n_bins!r}")
     edges = np.linspace(lo, hi, n_bins + 1)

@@ -382,8 +382,11 @@ def test_hysteresis_percent_noisy():
     noisy_u = u + rng.normal(0.0, 1e-3 * A_V, u.shape)  # measured drive, turning points jitter
     want = single_operator_percent(0.3, 0.1, 10.0, A_V)
     got = hysteresis_percent(noisy_u, noisy_y)
+    # 3 periods at 5 kHz: 2500 samples a branch, 25 bins of 100; the maximum of the binned
+    # gap is biased up by about 2 sigma sqrt(2/100) = 0.28 points, its spread about 0.1
     assert got == pytest.approx(want, abs=0.6), f"{got:.3f} % vs {want:.3f} %"
-    # the raw p-p would include the noise peaks; the metric does not
+    assert got > want  # the known direction of the noise bias
+    # the raw p-p would include the noise peaks (+-3 sigma = 6 % of p-p); the metric does not
     assert abs(hysteresis_percent(u, noisy_y) - want) < 0.6
 
 
