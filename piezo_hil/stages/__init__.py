@@ -7,3 +7,6 @@ per block; the block result equals sample-by-sample processing.
 from .pi import PIStage
 
 __all__ = ["PIStage"]
+from .limiter import LimiterStage  # noqa: E402
+
+__all__ += ["LimiterStage"]

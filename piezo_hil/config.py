@@ -1,0 +1,396 @@
+"""The daemon's configuration: one pydantic model, read from TOML, checked before the loop runs.
+
+Every section rejects unknown keys and non-finite numbers, and every error names the
+field, the value and the bound. Cross-field checks that keep the actuator safe live
+here too (0 V inside the voltage range, a fault ramp the slew limit can follow, a
+buffer at least one block deep), so a config that loads is one the loop can run.
+
+Paths: ``model`` is resolved relative to the config file's folder; ``runs_dir`` is
+relative to the working directory (like ``--runs``).
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from .errors import ConfigError
+from .paths import config_path
+
+__all__ = [
+    "DaemonConfig",
+    "DriverConfig",
+    "LimitsConfig",
+    "SafetyConfig",
+    "SensorConfig",
+    "OverrunConfig",
+    "PacingConfig",
+    "WatchdogConfig",
+    "CompensationConfig",
+    "CommandsConfig",
+    "StatusConfig",
+    "ZenohConfig",
+    "DEFAULT_CONFIG",
+    "load_config",
+    "config_from_dict",
+    "format_validation_error",
+]
+
+DEFAULT_CONFIG = config_path("daemon_sim.toml")
+"""The shipped default: the simulated cantilever."""
+
+_RIG_PATTERN = r"^[A-Za-z0-9_.-]{1,64}$"
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True, validate_default=True)
+
+
+class DriverConfig(_Section):
+    """Which driver moves the samples (entry-point name) and its own options."""
+
+    name: str = Field("sim", min_length=1)
+    options: dict[str, Any] = Field(default_factory=dict)
+
+
+class LimitsConfig(_Section):
+    """The amplifier's safe output: every voltage sample is clamped to these, whatever the commands.
+
+    Attributes
+    ----------
+    v_min, v_max : float
+        Output voltage range (V); must contain 0 V (disarmed means 0 V).
+    slew_v_per_s : float
+        Largest voltage change per second (V/s); per sample ``slew_v_per_s / sample_rate_hz``.
+    """
+
+    v_min: float = -40.0
+    v_max: float = 40.0
+    slew_v_per_s: float = Field(400_000.0, gt=0)
+
+    @model_validator(mode="after")
+    def _range(self) -> LimitsConfig:
+        if not self.v_min < self.v_max:
+            raise ValueError(f"v_min = {self.v_min} V must be below v_max = {self.v_max} V")
+        if not self.v_min <= 0.0 <= self.v_max:
+            raise ValueError(
+                f"the range [{self.v_min}, {self.v_max}] V must contain 0 V (the disarmed output)"
+            )
+        return self
+
+
+class SafetyConfig(_Section):
+    """Fault behaviour: on a fault or a disarm the output ramps linearly to 0 V in ``ramp_ms``."""
+
+    ramp_ms: float = Field(20.0, gt=0, le=10_000)
+
+
+class SensorConfig(_Section):
+    """Validity of the deflection sensor.
+
+    Attributes
+    ----------
+    range_um : (float, float)
+        Plausible deflection (um); samples outside it, or nan, are invalid.
+    max_invalid_samples : int
+        Consecutive invalid samples tolerated while armed; one more faults the loop.
+    stuck_samples : int
+        Consecutive bit-identical samples that mean a stuck sensor while armed (0: off;
+        only meaningful with a noisy sensor).
+    """
+
+    range_um: tuple[float, float] = (-200.0, 200.0)
+    max_invalid_samples: int = Field(20, ge=0)
+    stuck_samples: int = Field(0, ge=0)
+
+    @field_validator("range_um")
+    @classmethod
+    def _lo_hi(cls, v: tuple[float, float]) -> tuple[float, float]:
+        if not v[0] < v[1]:
+            raise ValueError(f"must be (low, high) with low < high, got {list(v)}")
+        return v
+
+
+class OverrunConfig(_Section):
+    """What a stall of the loop costs (software clock, or a driver clock the loop fell behind).
+
+    Within ``buffer_ms`` of lateness the loop catches up by running blocks back to back and
+    loses nothing (a DAQ's buffer). Beyond it the samples are counted as lost, the clock is
+    resynchronised, and ``action`` decides: ``"fault"`` (ramp to 0 V, wait for re-arm) or
+    ``"resync"`` (carry on).
+    """
+
+    buffer_ms: float = Field(20.0, gt=0, le=10_000)
+    action: Literal["fault", "resync"] = "fault"
+
+
+class PacingConfig(_Section):
+    """Software clock for drivers without one.
+
+    Attributes
+    ----------
+    enabled : bool
+        False runs as fast as possible (``--no-pace``).
+    spin_us : float
+        The clock sleeps until this long before a block's release time, then spins (us);
+        0 sleeps only.
+    """
+
+    enabled: bool = True
+    spin_us: float = Field(50.0, ge=0, le=10_000)
+
+
+class WatchdogConfig(_Section):
+    """Driver supervision.
+
+    Attributes
+    ----------
+    io_timeout_ms : float
+        A block whose driver write + read takes longer than this faults the loop.
+    health_interval_ms : float
+        How often ``driver.health()`` is polled (ms of wall time).
+    """
+
+    io_timeout_ms: float = Field(100.0, gt=0)
+    health_interval_ms: float = Field(200.0, gt=0)
+
+
+class CompensationConfig(_Section):
+    """The chain at start-up; commands change it at run time.
+
+    ``omega_n_rad_s`` / ``zeta`` override the model's dynamics for the shaper design.
+    """
+
+    shaper: str = Field("zvd", min_length=1)
+    omega_n_rad_s: float | None = Field(None, gt=0)
+    zeta: float | None = Field(None, ge=0, lt=1)
+    hysteresis_compensation: bool = True
+
+
+class CommandsConfig(_Section):
+    """Limits of the ``cmd`` queryable.
+
+    Attributes
+    ----------
+    queue_size : int
+        Commands waiting for a block boundary; more are shed with a counted reason.
+    max_per_block : int
+        Commands applied at one block boundary (a flood cannot stall the loop).
+    max_payload_bytes : int
+        Larger payloads are refused before parsing.
+    max_trajectory_samples : int
+        Longest trajectory after resampling to the loop rate (samples).
+    reply_timeout_s : float
+        How long a query waits for the loop before replying with an error.
+    """
+
+    queue_size: int = Field(64, ge=1, le=100_000)
+    max_per_block: int = Field(8, ge=1, le=1000)
+    max_payload_bytes: int = Field(1 << 20, ge=64)
+    max_trajectory_samples: int = Field(1_200_000, ge=2)
+    reply_timeout_s: float = Field(2.0, gt=0, le=600)
+
+
+class StatusConfig(_Section):
+    """Publication rates: ``status`` at ``rate_hz``, loop statistics into the run every ``stats_interval_s``."""
+
+    rate_hz: float = Field(5.0, gt=0, le=100)
+    stats_interval_s: float = Field(1.0, gt=0)
+
+
+class ZenohConfig(_Section):
+    """Session: peer on explicit endpoints (multicast scouting is always off).
+
+    ``options`` are extra ``path -> value`` settings (e.g. authentication), passed to
+    :func:`piezo_hil.zenoh_session.open_session`.
+    """
+
+    mode: Literal["peer", "client"] = "peer"
+    listen: list[str] = Field(default_factory=list)
+    connect: list[str] = Field(default_factory=list)
+    options: dict[str, Any] = Field(default_factory=dict)
+
+
+class DaemonConfig(_Section):
+    """Everything ``piezo-hil serve`` needs, validated at load.
+
+    Attributes
+    ----------
+    rig : str
+        Zenoh key prefix ``piezo/<rig>``; letters, digits, ``_ . -``.
+    sample_rate_hz : float
+        Loop sample rate, 1 to 100 kHz.
+    block_size : int
+        Samples per block (default 20: 1 ms at 20 kHz).
+    model : Path or None
+        Compensation model file (:mod:`piezo_hil.modelfile`), relative to the config file.
+    runs_dir : Path
+        Folder for run files (MCAP).
+    """
+
+    rig: str = Field("sim", pattern=_RIG_PATTERN)
+    sample_rate_hz: float = Field(20_000.0, ge=1_000.0, le=100_000.0)
+    block_size: int = Field(20, ge=1, le=65_536)
+    model: Path | None = None
+    runs_dir: Path = Path("runs")
+    driver: DriverConfig = DriverConfig()
+    limits: LimitsConfig = LimitsConfig()
+    safety: SafetyConfig = SafetyConfig()
+    sensor: SensorConfig = SensorConfig()
+    overrun: OverrunConfig = OverrunConfig()
+    pacing: PacingConfig = PacingConfig()
+    watchdog: WatchdogConfig = WatchdogConfig()
+    compensation: CompensationConfig = CompensationConfig()
+    commands: CommandsConfig = CommandsConfig()
+    status: StatusConfig = StatusConfig()
+    zenoh: ZenohConfig = ZenohConfig()
+
+    @model_validator(mode="after")
+    def _consistent(self) -> DaemonConfig:
+        block_ms = 1000.0 * self.block_size / self.sample_rate_hz
+        if block_ms > 100.0:
+            raise ValueError(
+                f"block_size: {self.block_size} samples at {self.sample_rate_hz} Hz is {block_ms:.3g} ms; "
+                "a block must be at most 100 ms"
+            )
+        if self.overrun.buffer_ms < block_ms:
+            raise ValueError(
+                f"overrun.buffer_ms: {self.overrun.buffer_ms} ms is shorter than one block "
+                f"({block_ms:.3g} ms = block_size {self.block_size} / sample_rate_hz {self.sample_rate_hz}); "
+                "must be at least one block"
+            )
+        worst_v = max(abs(self.limits.v_min), abs(self.limits.v_max))
+        reach_v = self.limits.slew_v_per_s * self.safety.ramp_ms / 1000.0
+        if reach_v < worst_v:
+            raise ValueError(
+                f"safety.ramp_ms: {self.safety.ramp_ms} ms at limits.slew_v_per_s {self.limits.slew_v_per_s} V/s "
+                f"moves only {reach_v:.3g} V, less than the {worst_v} V the output may have to ramp down; "
+                f"ramp_ms must be >= {1000.0 * worst_v / self.limits.slew_v_per_s:.3g} ms"
+            )
+        ramp_samples = self.safety.ramp_ms * self.sample_rate_hz / 1000.0
+        if ramp_samples < 1.0:
+            raise ValueError(
+                f"safety.ramp_ms: {self.safety.ramp_ms} ms is shorter than one sample at {self.sample_rate_hz} Hz"
+            )
+        return self
+
+    @property
+    def block_period_s(self) -> float:
+        """Duration of one block (s)."""
+        return self.block_size / self.sample_rate_hz
+
+    @property
+    def ramp_samples(self) -> int:
+        """Samples of the ramp to 0 V (at least 1)."""
+        return max(1, int(round(self.safety.ramp_ms * self.sample_rate_hz / 1000.0)))
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict of the full config (recorded in every run)."""
+        return self.model_dump(mode="json")
+
+
+def format_validation_error(err: ValidationError, source: str) -> str:
+    """One line per failing field: ``source: field.path: message (got value)``."""
+    parts = []
+    for e in err.errors():
+        loc = ".".join(str(x) for x in e["loc"]) or "(root)"
+        msg = e["msg"].removeprefix("Value error, ")
+        got = e.get("input")
+        if isinstance(got, dict):
+            parts.append(f"{loc}: {msg}")
+        else:
+            parts.append(f"{loc}: {msg} (got {got!r})")
+    return f"{source}: " + "; ".join(parts)
+
+
+def _set_dotted(data: dict[str, Any], dotted: str, value: Any) -> None:
+    node = data
+    *parents, leaf = dotted.split(".")
+    for name in parents:
+        child = node.get(name)
+        if not isinstance(child, dict):
+            child = {}
+            node[name] = child
+        node = child
+    node[leaf] = value
+
+
+def config_from_dict(
+    data: dict[str, Any],
+    *,
+    base_dir: Path | None = None,
+    overrides: dict[str, Any] | None = None,
+    source: str = "config",
+) -> DaemonConfig:
+    """Validate a config dict (e.g. parsed TOML).
+
+    Parameters
+    ----------
+    data : dict
+        Sections and keys as in ``configs/daemon_sim.toml``. Not modified.
+    base_dir : Path, optional
+        Folder a relative ``model`` path is resolved against.
+    overrides : dict, optional
+        ``"dotted.key" -> value`` applied before validation (``None`` values are skipped),
+        e.g. ``{"rig": "bench", "pacing.enabled": False, "zenoh.listen": ["tcp/127.0.0.1:7447"]}``.
+    source : str
+        Named in error messages.
+
+    Raises
+    ------
+    ConfigError
+        Naming every failing field, its value and the bound.
+    """
+    merged: dict[str, Any] = _deep_copy(data)
+    for dotted, value in (overrides or {}).items():
+        if value is not None:
+            _set_dotted(merged, dotted, value)
+    model = merged.get("model")
+    if isinstance(model, str) and model and base_dir is not None and not Path(model).is_absolute():
+        merged["model"] = str((base_dir / model).resolve())
+    try:
+        return DaemonConfig.model_validate(merged)
+    except ValidationError as err:
+        raise ConfigError(format_validation_error(err, source)) from None
+
+
+def _deep_copy(data: Any) -> Any:
+    if isinstance(data, dict):
+        return {k: _deep_copy(v) for k, v in data.items()}
+    if isinstance(data, list):
+        return [_deep_copy(v) for v in data]
+    return data
+
+
+def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> DaemonConfig:
+    """Read a TOML config file (default :data:`DEFAULT_CONFIG`) and validate it.
+
+    Parameters
+    ----------
+    path : str or Path, optional
+        The config file.
+    overrides : dict, optional
+        ``"dotted.key" -> value`` from the command line (see :func:`config_from_dict`).
+
+    Raises
+    ------
+    ConfigError
+        If the file cannot be read, is not TOML, or fails validation.
+
+    Examples
+    --------
+    >>> cfg = load_config(overrides={"rig": "bench", "pacing.enabled": False})
+    >>> cfg.rig, cfg.pacing.enabled
+    ('bench', False)
+    """
+    path = Path(DEFAULT_CONFIG if path is None else path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except OSError as err:
+        raise ConfigError(f"config file {path}: cannot read ({err.strerror or err})") from None
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"config file {path}: not valid TOML ({err})") from None
+    return config_from_dict(data, base_dir=path.resolve().parent, overrides=overrides, source=f"config file {path}")
