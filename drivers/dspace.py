@@ -427,7 +427,7 @@ class DSpaceDriver:
             raise DriverError(f"dspace.write_block: voltage_v must be 1-D and non-empty, got shape {voltage_v.shape}")
         if not np.isfinite(voltage_v).all():
             bad = int(np.flatnonzero(~np.isfinite(voltage_v))[0])
-            raise DriverError(f"dspace.write_block: voltage_v[{bad}]={voltage_v[bad]!r} at sample "
+            raise DriverError(f"dspace.write_block: voltage_v[{bad}]={float(voltage_v[bad])!r} at sample "
                               f"{first_sample + bad} is not finite; block not written")
         if self._next_sample is not None and first_sample != self._next_sample:
             self._counts["sample_discontinuities"] += 1
@@ -620,7 +620,13 @@ def _load_board(config: DSpaceConfig) -> Board:
         factory = getattr(importlib.import_module(module_name), attr)
     except (ImportError, AttributeError) as exc:
         raise ConfigError(f"dspace.board: cannot import {config.board!r} ({exc})") from None
-    board = factory(dict(config.board_options))
+    try:
+        board = factory(dict(config.board_options))
+    except (ConfigError, DriverError):
+        raise
+    except Exception as exc:  # a lab's factory: report whatever it raised as a config error
+        raise ConfigError(f"dspace.board: {config.board!r} failed with board_options="
+                          f"{config.board_options!r}: {type(exc).__name__}: {exc}") from exc
     if not isinstance(board, Board):
         raise ConfigError(
             f"dspace.board: {config.board!r} returned a {type(board).__name__}, which does not implement "
