@@ -31,7 +31,7 @@ import math
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, get_args
 
 import numpy as np
 from numba import njit
@@ -203,9 +203,12 @@ class CantileverParams(BaseModel):
 def _fields_at(model: type[BaseModel] | None, loc: tuple) -> list[str]:
     """Field names of the (nested) model that holds ``loc[-1]``; empty if unknown."""
     for part in loc[:-1]:
+        if isinstance(part, int):  # an item of a list field: same model
+            continue
         field = model.model_fields.get(str(part)) if model is not None else None
         ann = field.annotation if field is not None else None
-        model = ann if isinstance(ann, type) and issubclass(ann, BaseModel) else None
+        candidates = (ann, *get_args(ann)) if ann is not None else ()
+        model = next((c for c in candidates if isinstance(c, type) and issubclass(c, BaseModel)), None)
     return sorted(model.model_fields) if model is not None else []
 
 
@@ -222,7 +225,9 @@ def validation_message(exc: ValidationError, source: str, model: type[BaseModel]
         if err["type"] == "extra_forbidden":
             valid = _fields_at(model, err["loc"])
             msg = "unknown field" + (f"; valid fields are {', '.join(valid)}" if valid else "")
-        lines.append(f"{where}: {msg} (got {err.get('input')!r})")
+        got = err.get("input")
+        # a model-level check names its own values; a whole section dumped after it is noise
+        lines.append(f"{where}: {msg}" if isinstance(got, dict) else f"{where}: {msg} (got {got!r})")
     return "; ".join(lines)
 
 

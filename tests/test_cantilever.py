@@ -1,0 +1,344 @@
+"""Tests of the simulated cantilever's physics (drivers/_cantilever.py).
+
+Reference values come from independent computations: scipy.signal.lsim of the
+amplifier lag cascaded with D(s), scipy.integrate.solve_ivp of the Bouc-Wen ODE,
+the damped period 2 pi / omega_d, and the paper's characterisation numbers.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy import signal
+from scipy.integrate import solve_ivp
+
+from drivers._cantilever import (
+    CantileverParams,
+    CantileverPlant,
+    _plant_kernel_py,
+    load_cantilever_config,
+    plant_kernel,
+)
+from piezo_hil.errors import ConfigError
+from piezo_hil.paths import config_path
+
+FS = 20_000.0
+DT = 1.0 / FS
+
+
+def _params(**sections) -> CantileverParams:
+    """Shipped truth parameters with some fields of some sections replaced."""
+    base, _ = load_cantilever_config(config_path("sim_cantilever.toml"))
+    data = base.model_dump()
+    for name, fields in sections.items():
+        data[name].update(fields)
+    return CantileverParams.model_validate(data)
+
+
+def _exact_sensor() -> dict:
+    return {"noise_sigma_um": 0.0, "resolution_um": 0.0}
+
+
+def _linear(**amp) -> CantileverParams:
+    """No hysteresis, no polynomial, no creep, ideal sensor: the chain is linear."""
+    return _params(hysteresis={"alpha": 0.0, "quadratic_per_um": 0.0, "cubic_per_um2": 0.0},
+                   creep={"enabled": False}, sensor=_exact_sensor(), amplifier=amp)
+
+
+def _rich_drive(n: int, seed: int = 0) -> np.ndarray:
+    """Steps, ramps and noise up to the rails, so every branch of the kernel runs."""
+    rng = np.random.default_rng(seed)
+    u = np.repeat(rng.uniform(-60, 60, n // 40 + 1), 40)[:n]
+    u += 3.0 * rng.standard_normal(n)
+    u[n // 3: n // 3 + 200] = np.linspace(-45, 45, 200)
+    return u
+
+
+# ----------------------------------------------------------------------------- kernel and blocks
+
+
+def test_blocks_equal_sample_by_sample():
+    p = _params(creep={"fractions": [0.01, 0.02], "time_constants_s": [0.001, 0.004]})
+    u = _rich_drive(3000)
+    whole = CantileverPlant(p, FS, seed=7).trace(u)
+
+    plant = CantileverPlant(p, FS, seed=7)
+    meas, true, volt = (np.empty(3000) for _ in range(3))
+    edges = np.cumsum(np.random.default_rng(1).integers(1, 50, 200))
+    edges = np.unique(np.concatenate(([0], edges[edges < 3000], [3000])))
+    for i, j in zip(edges[:-1], edges[1:]):
+        plant.step_block(u[i:j], meas[i:j], true[i:j], volt[i:j])
+    one = CantileverPlant(p, FS, seed=7)
+    m1, t1, v1 = (np.empty(3000) for _ in range(3))
+    for k in range(3000):
+        one.step_block(u[k:k + 1], m1[k:k + 1], t1[k:k + 1], v1[k:k + 1])
+
+    for got in ((meas, true, volt), (m1, t1, v1)):
+        np.testing.assert_array_equal(got[0], whole.measured_um)
+        np.testing.assert_array_equal(got[1], whole.true_um)
+        np.testing.assert_array_equal(got[2], whole.voltage_v)
+    assert plant.state == one.state
+
+
+def test_numba_kernel_equals_python_kernel():
+    plant = CantileverPlant(_params(creep={"enabled": True}), FS, seed=3)
+    u = _rich_drive(2000, seed=5)
+    args = (plant._amp, plant._hyst, plant._creep_frac, plant._creep_rate, plant._a, plant._g0,
+            plant._g1, plant._sensor)
+    noise = np.random.default_rng(0).standard_normal(2000)
+    outs = []
+    for kernel in (plant_kernel, _plant_kernel_py):
+        state, creep = np.zeros(6), np.zeros(len(plant._creep_frac))
+        o = [np.empty(2000) for _ in range(3)]
+        counts = kernel(u, noise, state, creep, *args, *o)
+        outs.append((o, state, counts))
+    (o_nb, s_nb, c_nb), (o_py, s_py, c_py) = outs
+    for a, b in zip(o_nb, o_py):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-9)
+    np.testing.assert_allclose(s_nb, s_py, rtol=1e-12, atol=1e-9)
+    assert c_nb == c_py and c_nb[0] > 0  # the drive reaches the rails
+
+
+def test_reset_reproduces_the_run():
+    plant = CantileverPlant(_params(), FS, seed=11)
+    u = _rich_drive(1500)
+    first = plant.simulate(u)
+    plant.reset()
+    np.testing.assert_array_equal(plant.simulate(u), first)
+    plant.reset(seed=12)
+    assert not np.array_equal(plant.simulate(u), first)
+
+
+# ----------------------------------------------------------------------------- linear chain vs lsim
+
+
+@pytest.mark.parametrize("fs", [10_000.0, 20_000.0])
+def test_linear_step_matches_lsim_of_lag_and_second_order(fs):
+    p = _linear()
+    d = p.hysteresis.d_um_per_v
+    tau, wn, z = p.amplifier.time_constant_s, p.dynamics.omega_n_rad_s, p.dynamics.zeta
+    n = int(0.06 * fs)
+    u = np.zeros(n)
+    u[int(0.002 * fs):] = 30.0
+    y = CantileverPlant(p, fs).simulate(u, noiseless=True)
+
+    sys_ = signal.lti([d * wn**2], np.polymul([tau, 1.0], [1.0, 2 * z * wn, wn**2]))
+    t = np.arange(n) / fs
+    _, y_ref, _ = signal.lsim(sys_, u, t, interp=False)  # ZOH input, outputs at t_k
+    scale = 30.0 * d
+    assert np.max(np.abs(y - y_ref)) < 1e-9 * scale, "the linear chain is the exact sampled cascade"
+
+
+def test_hysteretic_step_oscillates_at_the_damped_period():
+    p = _params(sensor=_exact_sensor(), creep={"enabled": False})
+    wn, z = p.dynamics.omega_n_rad_s, p.dynamics.zeta
+    n = int(0.1 * FS)
+    y = CantileverPlant(p, FS).simulate(np.full(n, 38.0), noiseless=True)
+    settle = int(12 * p.amplifier.time_constant_s * FS)  # lag gone: the hysteresis output is constant
+    final = y[-200:].mean()  # 0.1 s: decayed to exp(-zeta wn 0.1) = 1.3e-4 of the peak
+    e = y[settle:] - final
+    # zero crossings, linearly interpolated: their spacing is half the damped period
+    idx = np.flatnonzero(np.sign(e[:-1]) != np.sign(e[1:]))
+    tc = (idx + e[idx] / (e[idx] - e[idx + 1])) * DT
+    half = np.diff(tc[:30])
+    period = 2 * math.pi / (wn * math.sqrt(1 - z * z))
+    assert abs(2 * half.mean() - period) < 0.01 * DT, (2 * half.mean(), period)
+    # decay envelope: successive peaks of |e| shrink by exp(-zeta wn T/2)
+    peaks = np.array([np.abs(e[a:b]).max() for a, b in zip(idx[:20], idx[1:21])])
+    ratio = np.exp(np.mean(np.diff(np.log(peaks))))
+    assert ratio == pytest.approx(math.exp(-z * wn * period / 2), rel=2e-3)
+
+
+# ----------------------------------------------------------------------------- amplifier
+
+
+def test_amplifier_rails_and_slew_sample_by_sample():
+    slew = 2.0e4  # V/s: slow enough to act on every step of the drive
+    p = _params(amplifier={"slew_v_per_s": slew, "v_min_v": -30.0, "v_max_v": 35.0})
+    plant = CantileverPlant(p, FS)
+    tr = plant.trace(_rich_drive(4000))
+    v = tr.voltage_v
+    assert v.max() <= 35.0 + 1e-12 and v.min() >= -30.0 - 1e-12
+    assert v.max() > 34.0 and v.min() < -29.0  # the rails are reached
+    assert np.max(np.abs(np.diff(v))) <= slew * DT * (1 + 1e-12)
+    assert np.max(np.abs(np.diff(v))) == pytest.approx(slew * DT)  # and the slew limit is hit
+    assert plant.limited_samples > 0
+
+
+def test_amplifier_gain_lag_and_enable():
+    for gain in (1.0, 1.08):
+        p = _linear(gain=gain)
+        tau = p.amplifier.time_constant_s
+        v = CantileverPlant(p, FS).trace(np.full(400, 20.0)).voltage_v
+        assert v[0] == 0.0  # sample k is taken before U[k] acts
+        np.testing.assert_allclose(v[1:6], gain * 20.0 * (1 - np.exp(-np.arange(1, 6) * DT / tau)), rtol=1e-12)
+        assert v[-1] == pytest.approx(gain * 20.0, rel=1e-9)
+    off = CantileverPlant(_linear(enabled=False), FS).trace(np.full(400, 20.0))
+    assert np.all(off.voltage_v == 0.0) and np.all(off.true_um == 0.0)
+
+
+# ----------------------------------------------------------------------------- hysteresis
+
+
+def _bouc_wen_ivp(v: np.ndarray, hy) -> np.ndarray:
+    """Integrate dh/dv piecewise over a voltage path (monotone between samples) with solve_ivp."""
+    a, b, g = hy.alpha * hy.d_um_per_v, hy.beta_per_v, hy.gamma_per_v
+    h, out = 0.0, [0.0]
+    for v0, v1 in zip(v[:-1], v[1:]):
+        s = np.sign(v1 - v0)
+        sol = solve_ivp(lambda _, hh: [a - b * s * hh[0] - g * abs(hh[0])], (v0, v1), [h],
+                        rtol=1e-11, atol=1e-12)
+        h = sol.y[0, -1]
+        out.append(h)
+    return np.array(out)
+
+
+def test_bouc_wen_closed_form_matches_ode_integration():
+    hy = _params().hysteresis
+    # a few large monotone increments (tens of volts per sample, through h = 0) and reversals
+    u = np.array([0.0, 10.0, 40.0, 25.0, -3.0, -40.0, 15.0, 12.0, 40.0, -40.0, 0.0])
+    p = _params(amplifier={"time_constant_s": 1e-7, "slew_v_per_s": 1e9}, creep={"enabled": False}, sensor=_exact_sensor())
+    plant = CantileverPlant(p, FS)
+    h_sim = []
+    for ui in u[1:]:
+        plant.step_block(np.array([ui]), np.empty(1))
+        h_sim.append(plant.state["bouc_wen_um"])
+    v = np.concatenate(([0.0], u[1:]))  # with tau << dt the amplifier reaches U within a sample
+    h_ref = _bouc_wen_ivp(v, hy)[1:]
+    np.testing.assert_allclose(h_sim, h_ref, rtol=1e-8, atol=1e-9)
+
+
+def test_hysteresis_is_rate_independent():
+    p = _params(creep={"enabled": False}, sensor=_exact_sensor())
+    # the same voltage path, once in 10 samples a segment and once in 1000: identical static output
+    path = [0.0, 30.0, -20.0, 40.0, 5.0]
+    finals = []
+    for per_segment in (10, 1000):
+        plant = CantileverPlant(p, FS)
+        statics = []
+        for v_end in path[1:]:
+            plant.simulate(np.full(per_segment, v_end))  # the lag converges monotonically to v_end
+            plant.simulate(np.full(int(0.01 * FS), v_end))
+            statics.append(plant.state["static_um"])
+        finals.append(statics)
+    np.testing.assert_allclose(finals[0], finals[1], rtol=0, atol=1e-9)
+
+
+def test_creep_settles_at_its_fraction():
+    p = _params(creep={"fractions": [0.001, 0.0015], "time_constants_s": [0.01, 0.05]}, sensor=_exact_sensor())
+    plant = CantileverPlant(p, FS)
+    plant.simulate(np.full(int(0.6 * FS), 30.0))  # 12 of the slow time constants
+    st = plant.state
+    assert st["creep_um"] == pytest.approx(0.0025 * st["static_um"], rel=1e-4)
+    assert st["deflection_um"] == pytest.approx(st["static_um"] + st["creep_um"], rel=1e-6)
+
+
+# ----------------------------------------------------------------------------- sensor
+
+
+def test_sensor_quantises_to_10_nm_with_gaussian_noise():
+    p = _params()
+    assert p.sensor.resolution_um == 0.01
+    tr = CantileverPlant(p, FS, seed=2).trace(40.0 * np.sin(2 * np.pi * 5 * np.arange(20_000) / FS))
+    steps = tr.measured_um / 0.01
+    assert np.max(np.abs(steps - np.round(steps))) < 1e-6
+    err = tr.measured_um - tr.true_um
+    # noise sigma 5 nm plus uniform quantisation (step^2 / 12): sqrt(25 + 8.33) nm = 5.77 nm
+    assert err.std() == pytest.approx(math.sqrt(0.005**2 + 0.01**2 / 12), rel=0.05)
+    assert abs(err.mean()) < 5 * 0.006 / math.sqrt(len(err))
+
+    pure = CantileverPlant(_params(sensor={"resolution_um": 0.0, "noise_sigma_um": 0.005}), FS, seed=2)
+    tr = pure.trace(np.full(20_000, 10.0))
+    assert (tr.measured_um - tr.true_um).std() == pytest.approx(0.005, rel=0.03)
+
+
+def test_sensor_out_of_range_is_nan():
+    p = _params(sensor={"range_min_um": -4.0, "range_max_um": 6.0, **_exact_sensor()})
+    plant = CantileverPlant(p, FS)
+    tr = plant.trace(30.0 * np.sin(2 * np.pi * 20 * np.arange(4000) / FS))
+    outside = (tr.true_um < -4.0) | (tr.true_um > 6.0)
+    assert outside.any() and (~outside).any()
+    np.testing.assert_array_equal(np.isnan(tr.measured_um), outside)
+    np.testing.assert_array_equal(tr.measured_um[~outside], tr.true_um[~outside])
+    assert plant.out_of_range_samples == int(outside.sum())
+
+
+# ----------------------------------------------------------------------------- the paper's numbers
+
+
+def _overshoot_and_settling(y: np.ndarray, fs: float) -> tuple[float, float]:
+    final = np.mean(y[-int(0.02 * fs):])
+    outside = np.flatnonzero(np.abs(y - final) > 0.02 * final)
+    return 100 * (np.max(y) - final) / final, (outside[-1] + 1) / fs
+
+
+def test_characterisation_matches_the_paper():
+    """Measured through the noisy sensor, as the identification will see it."""
+    from piezo_hil.hysteresis import hysteresis_percent
+
+    p = _params()
+    n = int(2 * FS)
+    u = 40.0 * np.sin(2 * np.pi * np.arange(n) / FS)
+    y = CantileverPlant(p, FS, seed=5).simulate(u)
+    loop = slice(n // 2, n)
+    amplitude = np.ptp(y[loop]) / 2
+    assert amplitude == pytest.approx(15.0, abs=0.3), "paper: +-40 V gives about +-15 um"
+    hyst = hysteresis_percent(u[loop], y[loop])
+    assert hyst == pytest.approx(18.6, abs=0.6), "paper: 18.6 % at 1 Hz, 40 V"
+
+    # the step that settles at 15 um: about 40 V (paper), 50.8 % overshoot, settling near 38 ms
+    step_v = 38.25
+    y = CantileverPlant(p, FS, seed=6).simulate(np.full(int(0.15 * FS), step_v))
+    final = np.mean(y[-int(0.02 * FS):])
+    assert final == pytest.approx(15.0, abs=0.1)
+    overshoot, settling = _overshoot_and_settling(y, FS)
+    assert overshoot == pytest.approx(50.8, abs=1.0), "paper, Table I: 50.8 %"
+    assert settling == pytest.approx(0.038, abs=0.003), "NOTES.md: about 38 ms (Table I: > 28.5 ms)"
+
+
+# ----------------------------------------------------------------------------- validation
+
+
+@pytest.mark.parametrize(("section", "field", "value", "match"), [
+    ("amplifier", "gain", 3.0, r"amplifier\.gain: .*less than or equal to 2.*got 3\.0"),
+    ("amplifier", "time_constant_s", 0.0, r"amplifier\.time_constant_s: .*greater than 0.*got 0\.0"),
+    ("amplifier", "v_min_v", 10.0, r"amplifier\.v_min_v: .*less than or equal to 0"),
+    ("hysteresis", "alpha", 1.0, r"hysteresis\.alpha: .*less than 1"),
+    ("hysteresis", "gamma_per_v", 0.05, r"gamma_per_v=0\.05 must satisfy \|gamma_per_v\| < beta_per_v=0\.03"),
+    ("dynamics", "zeta", -0.1, r"dynamics\.zeta: .*greater than or equal to 0"),
+    ("sensor", "range_max_um", -200.0, r"range_min_um=-100\.0 must be below range_max_um=-200\.0"),
+    ("creep", "fractions", [0.001], r"fractions has 1 elements but time_constants_s has 2"),
+    ("hysteresis", "d_um_per_s", 1.0, r"hysteresis\.d_um_per_s: unknown field; valid fields are alpha"),
+])
+def test_bad_parameters_name_field_value_and_bound(section, field, value, match):
+    data = _params().model_dump()
+    data[section][field] = value
+    with pytest.raises(ConfigError, match=match):
+        CantileverParams.from_mapping(data, "test")
+
+
+def test_non_monotonic_static_curve_is_rejected():
+    data = _params().model_dump()
+    data["hysteresis"]["quadratic_per_um"] = 0.04
+    with pytest.raises(ConfigError, match=r"quadratic_per_um=0\.04 .*decrease at q=.*bound > 0"):
+        CantileverParams.from_mapping(data)
+
+
+def test_sample_rate_bounds():
+    with pytest.raises(ConfigError, match=r"sample_rate_hz: 500\.0 is outside \[1000, 1e\+06\] Hz"):
+        CantileverPlant(_params(), 500.0)
+
+
+def test_config_file_errors(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("seed = 1\n[amplifier\n")
+    with pytest.raises(ConfigError, match=r"bad\.toml: not valid TOML"):
+        load_cantilever_config(bad)
+    bad.write_text("seed = -3\n")
+    with pytest.raises(ConfigError, match=r"bad\.toml\.seed: must be an integer >= 0 \(got -3\)"):
+        load_cantilever_config(bad)
+    bad.write_text("[dynamics]\nomega_n_rad_s = 1e9\n")
+    with pytest.raises(ConfigError, match=r"bad\.toml\.dynamics\.omega_n_rad_s: .*less than or equal to 100000"):
+        load_cantilever_config(bad)
