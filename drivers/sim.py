@@ -218,17 +218,17 @@ class SimDriver:
             raise DriverError(f"sim.write_block: {n} samples, must be in [1, block_size={self._block_size}]")
         if not np.isfinite(voltage_v.sum()):
             bad = int(np.flatnonzero(~np.isfinite(voltage_v))[0])
-            raise DriverError(f"sim.write_block: voltage_v[{bad}] = {voltage_v[bad]!r} at sample {k + bad} "
+            raise DriverError(f"sim.write_block: voltage_v[{bad}] = {float(voltage_v[bad])!r} at sample {k + bad} "
                               "is not finite")
         if self._faults:
+            # windows that ended before this block are done (a read of the previous block came first)
+            self._faults = [f for f in self._faults
+                            if f.duration_samples is None or (f.start_sample or 0) + f.duration_samples > k]
             self._raise_if_fault("write_error", k, n)
         plant.step_block(voltage_v, self._meas[:n], self._true[:n], self._volt[:n])
         if self._faults:
             self._apply_sensor_faults(k, n)
         self._last_value = self._meas[n - 1]
-        if self._faults:
-            self._faults = [f for f in self._faults
-                            if f.duration_samples is None or (f.start_sample or 0) + f.duration_samples > k + n]
         self._last_first, self._last_n = k, n
         self._next = k + n
         self._blocks += 1

@@ -1,0 +1,249 @@
+"""Tests of the simulated-cantilever driver (drivers/sim.py): Protocol, options, continuity, faults."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from drivers._cantilever import CantileverPlant, load_cantilever_config
+from drivers.sim import SimDriver, create
+from piezo_hil.driver import Driver, DriverHealth, load_driver
+from piezo_hil.errors import ConfigError, DriverError
+from piezo_hil.paths import config_path
+
+FS = 20_000.0
+BLOCK = 20
+
+
+def _open(options: dict | None = None, block: int = BLOCK) -> SimDriver:
+    drv = create(options or {})
+    drv.open(FS, block)
+    return drv
+
+
+def _run(drv: SimDriver, u: np.ndarray, first: int = 0, block: int = BLOCK) -> np.ndarray:
+    y = np.empty_like(u)
+    for i in range(0, len(u), block):
+        drv.write_block(first + i, u[i:i + block])
+        drv.read_block(first + i, y[i:i + block])
+    return y
+
+
+def _drive(n: int) -> np.ndarray:
+    return 30.0 * np.sin(2 * np.pi * 50 * np.arange(n) / FS)
+
+
+# ----------------------------------------------------------------------------- protocol and options
+
+
+def test_honours_the_driver_protocol_and_entry_point():
+    drv = load_driver("sim", {"seed": 4})
+    assert isinstance(drv, SimDriver) and isinstance(drv, Driver)
+    assert drv.name == "sim" and drv.self_clocked is False
+    assert isinstance(drv.health(), DriverHealth) and not drv.health().ok  # not open yet
+    drv.open(FS, BLOCK)
+    assert drv.health().ok
+    drv.close()
+    assert not drv.health().ok
+
+
+def test_blocks_measure_what_the_plant_measures():
+    params, seed = load_cantilever_config(config_path("sim_cantilever.toml"))
+    u = _drive(1000)
+    expected = CantileverPlant(params, FS, seed=seed).trace(u)
+    drv = _open()
+    y = np.empty_like(u)
+    true = np.empty_like(u)
+    for i in range(0, 1000, BLOCK):
+        drv.write_block(i, u[i:i + BLOCK])
+        drv.read_block(i, y[i:i + BLOCK])
+        true[i:i + BLOCK] = drv.last_true_deflection_um
+    np.testing.assert_array_equal(y, expected.measured_um)
+    np.testing.assert_array_equal(true, expected.true_um)
+    h = drv.health()
+    assert h.details["samples"] == 1000 and h.details["blocks"] == 50
+
+
+def test_seed_option_and_reopen_from_rest():
+    u = _drive(400)
+    a = _run(_open({"seed": 5}), u)
+    b = _run(_open({"seed": 5}), u)
+    c = _run(_open({"seed": 6}), u)
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, c)
+    drv = _open({"seed": 5})
+    _run(drv, u)
+    drv.close()
+    drv.open(FS, BLOCK)  # back to rest, same noise stream
+    np.testing.assert_array_equal(_run(drv, u), a)
+
+
+def test_parameter_overrides_sections_and_dotted_keys():
+    drv = create({"amplifier": {"gain": 1.1}, "sensor.noise_sigma_um": 0.0, "dynamics.zeta": 0.05})
+    assert drv.params.amplifier.gain == 1.1
+    assert drv.params.sensor.noise_sigma_um == 0.0
+    assert drv.params.dynamics.zeta == 0.05
+    assert drv.params.dynamics.omega_n_rad_s == 3092.0  # the rest still from the config file
+
+
+def test_config_option_reads_another_file(tmp_path):
+    cfg = tmp_path / "mine.toml"
+    cfg.write_text("seed = 9\n[amplifier]\nv_max_v = 20.0\n[sensor]\nnoise_sigma_um = 0.0\n")
+    drv = _open({"config": str(cfg)})
+    assert drv.params.amplifier.v_max_v == 20.0
+    assert drv.params.hysteresis.alpha == 0.3  # a field the file leaves out takes the model default
+    _run(drv, np.full(2000, 40.0))
+    assert drv.last_voltage_v.max() == pytest.approx(20.0)
+    assert drv.health().details["amplifier_limited_samples"] == 2000
+
+
+@pytest.mark.parametrize(("options", "match"), [
+    ({"amplifier": {"gain": 5}}, r"amplifier\.gain: Input should be less than or equal to 2 \(got 5\)"),
+    ({"amplifier.slew_v_per_s": -1.0}, r"amplifier\.slew_v_per_s: .*greater than 0 \(got -1\.0\)"),
+    ({"sensor.noise_sigma": 1.0}, r"sensor\.noise_sigma: unknown field; valid fields are noise_sigma_um"),
+    ({"amplifier.gain.x": 1.0}, r"sim\.amplifier\.gain\.x: parameters are 'section\.field'"),
+    ({"hysteresis": 3}, r"sim\.hysteresis: expected a table of parameters \(got 3\)"),
+    ({"sample_rate": 1}, r"sim\.sample_rate: unknown field; valid fields are amplifier, config, creep"),
+    ({"seed": -2}, r"sim\.seed: Input should be greater than or equal to 0 \(got -2\)"),
+    ({"faults": [{"kind": "laser_fire"}]}, r"sim\.faults\.0\.kind: Input should be 'sensor_dropout'"),
+    ({"faults": [{"kind": "sensor_stuck", "probability": 2}]},
+     r"sim\.faults\.0\.probability: .*less than or equal to 1 \(got 2\)"),
+    ({"config": "/nonexistent/sim.toml"}, r"/nonexistent/sim\.toml: cannot read the cantilever config"),
+])
+def test_bad_options_raise_config_error(options, match):
+    with pytest.raises(ConfigError, match=match):
+        create(options)
+
+
+@pytest.mark.parametrize(("rate", "block", "match"), [
+    (100.0, BLOCK, r"sample_rate_hz=100\.0 is outside \[1000, 1e\+06\] Hz"),
+    (FS, 0, r"block_size=0 must be an integer in \[1, 1048576\]"),
+    (FS, 2.5, r"block_size=2\.5 must be an integer"),
+])
+def test_open_rejects_bad_rate_and_block(rate, block, match):
+    with pytest.raises(DriverError, match=match):
+        create({}).open(rate, block)
+
+
+# ----------------------------------------------------------------------------- sample continuity
+
+
+def test_sample_continuity_and_block_checks():
+    drv = create({})
+    with pytest.raises(DriverError, match=r"not open"):
+        drv.write_block(0, np.zeros(BLOCK))
+    drv.open(FS, BLOCK)
+    out = np.empty(BLOCK)
+    with pytest.raises(DriverError, match=r"first_sample=0 is not the last written block.*write_block comes first"):
+        drv.read_block(0, out)
+    drv.write_block(100, np.zeros(BLOCK))  # the first block may start anywhere
+    drv.read_block(100, out)
+    drv.read_block(100, out)  # reading twice is harmless
+    with pytest.raises(DriverError, match=r"first_sample=140 does not follow the previous block \(expected 120\)"):
+        drv.write_block(140, np.zeros(BLOCK))
+    with pytest.raises(DriverError, match=r"first_sample=100 does not follow"):
+        drv.write_block(100, np.zeros(BLOCK))
+    with pytest.raises(DriverError, match=r"21 samples, must be in \[1, block_size=20\]"):
+        drv.write_block(120, np.zeros(BLOCK + 1))
+    with pytest.raises(DriverError, match=r"1-D float64 ndarray"):
+        drv.write_block(120, np.zeros(BLOCK, dtype=np.float32))
+    bad = np.zeros(BLOCK)
+    bad[7] = np.nan
+    with pytest.raises(DriverError, match=r"voltage_v\[7\] = nan at sample 127 is not finite"):
+        drv.write_block(120, bad)
+    drv.write_block(120, np.zeros(5))  # a short last block is fine
+    with pytest.raises(DriverError, match=r"out has shape \(20,\), expected \(5,\)"):
+        drv.read_block(120, out)
+    with pytest.raises(DriverError, match=r"first_sample=100 is not the last written block \(expected 120"):
+        drv.read_block(100, out[:5])
+    drv.close()
+    with pytest.raises(DriverError, match=r"not open"):
+        drv.read_block(120, out[:5])
+
+
+# ----------------------------------------------------------------------------- faults
+
+
+def _quiet() -> dict:
+    return {"sensor": {"noise_sigma_um": 0.0}}
+
+
+def test_sensor_dropout_window():
+    u = np.full(200, 10.0)
+    clean = _run(_open(_quiet()), u)
+    drv = _open(_quiet())
+    drv.inject("sensor_dropout", start_sample=35, duration_samples=50)
+    y = _run(drv, u)
+    hit = np.zeros(200, bool)
+    hit[35:85] = True
+    np.testing.assert_array_equal(np.isnan(y), hit)
+    np.testing.assert_array_equal(y[~hit], clean[~hit])
+    assert drv.health().details["nan_samples"] == 50
+    assert drv.health().details["faults"] == []  # expired windows are dropped
+
+
+def test_sensor_dropout_probability():
+    drv = _open({**_quiet(), "faults": [{"kind": "sensor_dropout", "probability": 0.25}]})
+    y = _run(drv, np.full(4000, 10.0))
+    frac = np.isnan(y).mean()
+    assert 0.2 < frac < 0.3  # binomial(4000, 0.25): sigma 0.7 %
+    assert drv.health().details["faults"] == ["sensor_dropout"]
+
+
+def test_sensor_out_of_range_fault():
+    drv = _open(_quiet())
+    _run(drv, np.full(40, 10.0))
+    drv.inject("sensor_out_of_range", duration_samples=30)  # from the next sample, 40
+    y = _run(drv, np.full(100, 10.0), first=40)
+    assert np.isnan(y[:30]).all() and not np.isnan(y[30:]).any()
+    d = drv.health().details
+    assert d["out_of_range_samples"] == 30 and d["nan_samples"] == 30
+
+
+def test_sensor_stuck_repeats_the_last_value():
+    drv = _open(_quiet())
+    ramp = np.linspace(0.0, 20.0, 200)
+    y0 = _run(drv, ramp[:60])
+    drv.inject("sensor_stuck", start_sample=70, duration_samples=45)
+    y = _run(drv, ramp[60:], first=60)
+    full = np.concatenate((y0, y))
+    assert np.all(full[70:115] == full[69])
+    assert np.all(np.diff(full[115:]) > 0)  # live again after the window
+
+
+def test_read_and_write_errors():
+    drv = _open({"faults": [{"kind": "read_error", "start_sample": 40, "duration_samples": 20}]})
+    out = np.empty(BLOCK)
+    _run(drv, np.zeros(40))
+    drv.write_block(40, np.zeros(BLOCK))
+    with pytest.raises(DriverError, match=r"injected read_error on samples 40\.\.59"):
+        drv.read_block(40, out)
+    _run(drv, np.zeros(40), first=60)  # the window has passed
+
+    drv.inject("write_error")
+    state = drv.plant.state
+    with pytest.raises(DriverError, match=r"injected write_error on samples 100\.\.119"):
+        drv.write_block(100, np.full(BLOCK, 30.0))
+    assert drv.plant.state == state  # the failed block was not output
+    drv.clear_faults("write_error")
+    drv.write_block(100, np.full(BLOCK, 30.0))  # the same block again: continuity kept
+    drv.read_block(100, out)
+
+
+def test_inject_validates_and_clear_faults():
+    drv = _open()
+    with pytest.raises(ConfigError, match=r"sim\.inject\('meltdown'\)\.kind: Input should be 'sensor_dropout'"):
+        drv.inject("meltdown")
+    with pytest.raises(ConfigError, match=r"sim\.inject\('sensor_stuck'\)\.duration_samples: .*greater than or "
+                                          r"equal to 1 \(got 0\)"):
+        drv.inject("sensor_stuck", duration_samples=0)
+    with pytest.raises(ConfigError, match=r"sim\.inject\('sensor_stuck'\)\.colour: unknown field"):
+        drv.inject("sensor_stuck", colour="red")
+    drv.inject("sensor_dropout")
+    drv.inject("read_error")
+    assert drv.health().details["faults"] == ["sensor_dropout", "read_error"]
+    assert "injected faults: sensor_dropout, read_error" in drv.health().message
+    drv.clear_faults()
+    assert drv.health().details["faults"] == []
+    y = _run(drv, np.full(40, 5.0))
+    assert not np.isnan(y).any()
