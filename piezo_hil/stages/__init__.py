@@ -10,3 +10,6 @@ __all__ = ["PIStage"]
 from .limiter import LimiterStage  # noqa: E402
 
 __all__ += ["LimiterStage"]
+from .shaper import ShaperStage  # noqa: E402
+
+__all__ += ["ShaperStage"]

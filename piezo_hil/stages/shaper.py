@@ -1,0 +1,213 @@
+"""Input shaper stage: a sparse FIR filter over a ring buffer of past inputs.
+
+The shaper's impulse times become integer sample delays and weights
+(:func:`piezo_hil.shaping.discretize_shaper`, exact on the design mode by default). Each
+output sample is ``sum_k weights[k] * x[n - delays[k]]``. The ring buffer holds the last
+``history`` inputs, so a new shaper can take over the same history (:meth:`with_shaper`):
+after a constant input the switch is bumpless, since every shaper's weights sum to 1.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from ..errors import ModelError
+from ..shaping import DISCRETIZE_METHODS, Shaper, discretize_shaper
+
+__all__ = ["ShaperStage", "shaper_kernel"]
+
+
+def _shaper_kernel_py(x, delays, weights, ring, pos_arr, out):
+    """Shape one block.
+
+    Parameters
+    ----------
+    x : ndarray, float64, shape (N,)
+        Input samples (any unit, e.g. um).
+    delays : ndarray, int64, shape (M,)
+        Tap delays in samples, each ``< ring.shape[0]``.
+    weights : ndarray, float64, shape (M,)
+        Tap weights.
+    ring : ndarray, float64, shape (L,)
+        Past inputs; ``ring[pos_arr[0]]`` is the newest. Updated in place.
+    pos_arr : ndarray, int64, shape (1,)
+        Index of the newest input in ``ring``. Updated in place.
+    out : ndarray, float64, shape (N,)
+        Shaped output. Each input is stored before its output is written, so ``out`` may
+        alias ``x``. Only ``min(len(x), len(out))`` samples are processed.
+    """
+    n = min(x.shape[0], out.shape[0])
+    size = ring.shape[0]
+    taps = delays.shape[0]
+    pos = pos_arr[0]
+    for i in range(n):
+        pos += 1
+        if pos == size:
+            pos = 0
+        ring[pos] = x[i]
+        acc = 0.0
+        for k in range(taps):
+            j = pos - delays[k]
+            if j < 0:
+                j += size
+            acc += weights[k] * ring[j]
+        out[i] = acc
+    pos_arr[0] = pos
+
+
+shaper_kernel = njit(cache=True)(_shaper_kernel_py)
+
+
+class ShaperStage:
+    """Per-sample input shaper.
+
+    Parameters
+    ----------
+    shaper : Shaper
+        The impulse sequence (see :func:`piezo_hil.shaping.shaper`).
+    sample_rate_hz : float
+        Loop sample rate in Hz.
+    history : int
+        Ring-buffer length in samples; must exceed the largest tap delay
+        (4096 samples is 205 ms at 20 kHz).
+    method : {"vector", "linear", "nearest"}
+        Discretisation of impulse times (:func:`piezo_hil.shaping.discretize_shaper`).
+
+    Notes
+    -----
+    ``process`` is the hot path: one kernel call, no checks. ``x`` and ``out`` must be
+    float64, C-contiguous and of equal length (the kernel never writes past either).
+
+    Examples
+    --------
+    >>> from piezo_hil.shaping import shaper
+    >>> stage = ShaperStage(shaper("zv", 3092.0, 0.029), 20_000.0)
+    >>> x = np.ones(40); out = np.empty(40)
+    >>> stage.process(x, out)
+    >>> round(float(out[0]), 4), round(float(out[-1]), 12)
+    (0.5221, 1.0)
+    """
+
+    def __init__(
+        self,
+        shaper: Shaper,
+        sample_rate_hz: float,
+        history: int = 4096,
+        method: str = "vector",
+    ) -> None:
+        if not isinstance(shaper, Shaper):
+            raise ModelError(f"shaper must be a Shaper, got {type(shaper).__name__}")
+        if method not in DISCRETIZE_METHODS:
+            raise ModelError(f"method = {method!r}; valid methods: {', '.join(DISCRETIZE_METHODS)}")
+        delays, weights = discretize_shaper(shaper, sample_rate_hz, method)
+        if isinstance(history, bool) or not isinstance(history, (int, np.integer)):
+            raise ModelError(f"history = {history!r} must be an integer number of samples")
+        if history <= delays[-1]:
+            raise ModelError(
+                f"history = {history} samples must exceed the largest delay "
+                f"{int(delays[-1])} samples of shaper {shaper.name!r}"
+            )
+        self._shaper = shaper
+        self._fs = float(sample_rate_hz)
+        self._method = method
+        self._delays = np.ascontiguousarray(delays, dtype=np.int64)
+        self._weights = np.ascontiguousarray(weights, dtype=np.float64)
+        self._ring = np.zeros(int(history), dtype=np.float64)
+        self._pos = np.zeros(1, dtype=np.int64)
+        self._kernel = shaper_kernel
+
+    # ----------------------------------------------------------------- hot path
+
+    def process(self, x: np.ndarray, out: np.ndarray) -> None:
+        """Shape one block ``x`` into ``out`` (equal length float64 arrays)."""
+        self._kernel(x, self._delays, self._weights, self._ring, self._pos, out)
+
+    # ----------------------------------------------------------------- state
+
+    def reset(self, value: float = 0.0) -> None:
+        """Fill the input history with ``value``.
+
+        Starting at a non-zero setpoint with ``reset(setpoint)`` makes the first outputs
+        equal the setpoint (bumpless start) instead of ramping up from 0.
+        """
+        if not math.isfinite(value):
+            raise ModelError(f"reset value = {value!r} must be finite")
+        self._ring.fill(float(value))
+        self._pos[0] = 0
+
+    @property
+    def state(self) -> np.ndarray:
+        """Copy of the input history, oldest first, newest last, shape ``(history,)``."""
+        return np.roll(self._ring, -(int(self._pos[0]) + 1))
+
+    def _load_history(self, past: np.ndarray) -> None:
+        """Load past inputs (oldest first); a shorter record is padded with its oldest value."""
+        size = self._ring.shape[0]
+        if past.shape[0] >= size:
+            self._ring[:] = past[past.shape[0] - size :]
+        else:
+            self._ring[: size - past.shape[0]] = past[0]
+            self._ring[size - past.shape[0] :] = past
+        self._pos[0] = size - 1
+
+    def with_shaper(self, new_shaper: Shaper) -> ShaperStage:
+        """A stage running ``new_shaper`` on this stage's input history.
+
+        The new stage has the same sample rate and discretisation method, and a history at
+        least as long as this one (longer if the new shaper needs it). Its first output is
+        what it would have produced had it run from the start on the same inputs (within the
+        history), so a switch after a constant input is bumpless. This stage is unchanged.
+        """
+        if not isinstance(new_shaper, Shaper):
+            raise ModelError(f"new_shaper must be a Shaper, got {type(new_shaper).__name__}")
+        delays, _ = discretize_shaper(new_shaper, self._fs, self._method)
+        history = max(self._ring.shape[0], int(delays[-1]) + 1)
+        stage = ShaperStage(new_shaper, self._fs, history, self._method)
+        stage._load_history(self.state)
+        return stage
+
+    # ----------------------------------------------------------------- read-only views
+
+    @property
+    def shaper(self) -> Shaper:
+        """The continuous impulse sequence."""
+        return self._shaper
+
+    @property
+    def sample_rate_hz(self) -> float:
+        """Sample rate in Hz."""
+        return self._fs
+
+    @property
+    def method(self) -> str:
+        """Discretisation method."""
+        return self._method
+
+    @property
+    def history(self) -> int:
+        """Ring-buffer length in samples."""
+        return int(self._ring.shape[0])
+
+    @property
+    def delays(self) -> np.ndarray:
+        """Copy of the tap delays (samples, int64)."""
+        return self._delays.copy()
+
+    @property
+    def weights(self) -> np.ndarray:
+        """Copy of the tap weights (sum 1)."""
+        return self._weights.copy()
+
+    @property
+    def delay_s(self) -> float:
+        """Largest tap delay in s (the shaper's added lag)."""
+        return float(self._delays[-1]) / self._fs
+
+    def __repr__(self) -> str:
+        return (
+            f"ShaperStage({self._shaper.name!r}, {self._fs:g} Hz, taps={self._delays.size}, "
+            f"delay={self._delays[-1]} samples)"
+        )
