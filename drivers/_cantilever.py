@@ -66,7 +66,7 @@ class AmplifierParams(BaseModel):
     """Voltage amplifier between the loop's command ``U`` and the piezo layer."""
 
     model_config = _FROZEN
-    gain: float = Field(1.0, ge=0.5, le=2.0, description="V/V; 1.0 nominal, otherwise a miscalibration")
+    gain_v_per_v: float = Field(1.0, ge=0.5, le=2.0, description="V/V; 1.0 nominal, otherwise a miscalibration")
     v_min_v: float = Field(-50.0, ge=-500.0, le=0.0, description="lower output rail (V)")
     v_max_v: float = Field(50.0, ge=0.0, le=500.0, description="upper output rail (V)")
     slew_v_per_s: float = Field(5.0e5, gt=0.0, le=1.0e9, description="output slew-rate limit (V/s)")
@@ -497,7 +497,7 @@ class CantileverPlant:
         dt = 1.0 / fs
         amp, hy, cr, se = params.amplifier, params.hysteresis, params.creep, params.sensor
         self._a, self._g0, self._g1, lag = _discretize(params, dt)
-        self._amp = np.array([amp.gain, 1.0 if amp.enabled else 0.0, amp.v_min_v, amp.v_max_v,
+        self._amp = np.array([amp.gain_v_per_v, 1.0 if amp.enabled else 0.0, amp.v_min_v, amp.v_max_v,
                               amp.slew_v_per_s * dt, lag])
         self._hyst = np.array([hy.d_um_per_v, hy.alpha * hy.d_um_per_v, hy.beta_per_v, hy.gamma_per_v,
                                hy.quadratic_per_um, hy.cubic_per_um2])

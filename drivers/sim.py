@@ -89,7 +89,7 @@ def _merge(base: dict, over: dict) -> dict:
 
 
 def _split_options(options: dict) -> tuple[dict, dict]:
-    """Separate parameter overrides (sections, or dotted ``"amplifier.gain"`` keys) from the rest."""
+    """Separate parameter overrides (sections, or dotted ``"amplifier.gain_v_per_v"`` keys) from the rest."""
     overrides: dict[str, Any] = {}
     rest: dict[str, Any] = {}
     for key, value in options.items():
@@ -115,7 +115,7 @@ def create(options: dict | None = None) -> "SimDriver":
     options : dict
         ``config`` (TOML path), ``seed`` (int >= 0), ``faults`` (list of :class:`FaultSpec`
         tables), and parameter overrides, either as sections
-        (``{"amplifier": {"gain": 1.05}}``) or dotted keys (``{"amplifier.gain": 1.05}``).
+        (``{"amplifier": {"gain_v_per_v": 1.05}}``) or dotted keys (``{"amplifier.gain_v_per_v": 1.05}``).
 
     Raises
     ------

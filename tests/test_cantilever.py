@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from scipy import signal
 from scipy.integrate import solve_ivp
+from scipy.optimize import brentq
 
 from drivers._cantilever import (
     CantileverParams,
@@ -169,7 +170,7 @@ def test_amplifier_rails_and_slew_sample_by_sample():
 
 def test_amplifier_gain_lag_and_enable():
     for gain in (1.0, 1.08):
-        p = _linear(gain=gain)
+        p = _linear(gain_v_per_v=gain)
         tau = p.amplifier.time_constant_s
         v = CantileverPlant(p, FS).trace(np.full(400, 20.0)).voltage_v
         assert v[0] == 0.0  # sample k is taken before U[k] acts
@@ -289,7 +290,13 @@ def test_characterisation_matches_the_paper():
     assert hyst == pytest.approx(18.6, abs=0.6), "paper: 18.6 % at 1 Hz, 40 V"
 
     # the step that settles at 15 um: about 40 V (paper), 50.8 % overshoot, settling near 38 ms
-    step_v = 38.25
+    def static_um(v: float) -> float:
+        plant = CantileverPlant(p, FS)
+        plant.simulate(np.full(int(0.01 * FS), v))
+        return plant.state["static_um"]
+
+    step_v = brentq(lambda v: static_um(v) - 15.0, 1.0, 50.0, xtol=1e-4)
+    assert step_v == pytest.approx(40.0, abs=3.0), "paper: 15 um corresponds to about 40 V"
     y = CantileverPlant(p, FS, seed=6).simulate(np.full(int(0.15 * FS), step_v))
     final = np.mean(y[-int(0.02 * FS):])
     assert final == pytest.approx(15.0, abs=0.1)
@@ -302,7 +309,7 @@ def test_characterisation_matches_the_paper():
 
 
 @pytest.mark.parametrize(("section", "field", "value", "match"), [
-    ("amplifier", "gain", 3.0, r"amplifier\.gain: .*less than or equal to 2.*got 3\.0"),
+    ("amplifier", "gain_v_per_v", 3.0, r"amplifier\.gain_v_per_v: .*less than or equal to 2.*got 3\.0"),
     ("amplifier", "time_constant_s", 0.0, r"amplifier\.time_constant_s: .*greater than 0.*got 0\.0"),
     ("amplifier", "v_min_v", 10.0, r"amplifier\.v_min_v: .*less than or equal to 0"),
     ("hysteresis", "alpha", 1.0, r"hysteresis\.alpha: .*less than 1"),

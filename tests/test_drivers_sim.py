@@ -79,8 +79,8 @@ def test_seed_option_and_reopen_from_rest():
 
 
 def test_parameter_overrides_sections_and_dotted_keys():
-    drv = create({"amplifier": {"gain": 1.1}, "sensor.noise_sigma_um": 0.0, "dynamics.zeta": 0.05})
-    assert drv.params.amplifier.gain == 1.1
+    drv = create({"amplifier": {"gain_v_per_v": 1.1}, "sensor.noise_sigma_um": 0.0, "dynamics.zeta": 0.05})
+    assert drv.params.amplifier.gain_v_per_v == 1.1
     assert drv.params.sensor.noise_sigma_um == 0.0
     assert drv.params.dynamics.zeta == 0.05
     assert drv.params.dynamics.omega_n_rad_s == 3092.0  # the rest still from the config file
@@ -98,7 +98,7 @@ def test_config_option_reads_another_file(tmp_path):
 
 
 @pytest.mark.parametrize(("options", "match"), [
-    ({"amplifier": {"gain": 5}}, r"amplifier\.gain: Input should be less than or equal to 2 \(got 5\)"),
+    ({"amplifier": {"gain_v_per_v": 5}}, r"amplifier\.gain_v_per_v: Input should be less than or equal to 2 \(got 5\)"),
     ({"amplifier.slew_v_per_s": -1.0}, r"amplifier\.slew_v_per_s: .*greater than 0 \(got -1\.0\)"),
     ({"sensor.noise_sigma": 1.0}, r"sensor\.noise_sigma: unknown field; valid fields are noise_sigma_um"),
     ({"amplifier.gain.x": 1.0}, r"sim\.amplifier\.gain\.x: parameters are 'section\.field'"),

@@ -82,7 +82,7 @@ def step_experiment(params: CantileverParams, fs: float, target_um: float = 15.0
                     duration_s: float = 0.2) -> dict:
     """Overshoot, settling and the fitted (omega_n, zeta) of the step that gives ``target_um``."""
     step_v = brentq(lambda v: static_after_step(params, fs, v) - target_um, 1.0,
-                    params.amplifier.v_max_v / params.amplifier.gain)
+                    params.amplifier.v_max_v / params.amplifier.gain_v_per_v)
     plant = CantileverPlant(_noiseless(params), fs)
     n = int(round(duration_s * fs))
     y = plant.simulate(np.full(n, step_v), noiseless=True)
