@@ -279,12 +279,15 @@ class RunWriter:
         Chunk compression.
     background : bool
         Write chunks on a background thread (default) or synchronously.
-    queue_messages : int
-        Bound of the background queue (messages). When full,
+    queue_messages : int, optional
+        Bound of the background queue (messages); default about 2 s of
+        samples at ``sample_rate_hz`` (at least 16 messages). When full,
         ``write_*`` waits up to ``put_timeout_s`` (back-pressure in
-        ``--no-pace`` runs), then raises.
+        ``--no-pace`` runs), then raises. Messages still queued at a crash
+        are lost too, so the bound also limits that loss.
     put_timeout_s : float
-        See ``queue_messages``.
+        See ``queue_messages``. A paced loop that must never block should
+        pass 0: a full queue then raises at once.
     overwrite : bool
         Replace an existing file.
 
@@ -314,7 +317,7 @@ class RunWriter:
         chunk_bytes: int | None = None,
         compression: str = "zstd",
         background: bool = True,
-        queue_messages: int = 1024,
+        queue_messages: int | None = None,
         put_timeout_s: float = 2.0,
         overwrite: bool = False,
     ) -> None:
@@ -333,6 +336,8 @@ class RunWriter:
             raise RecordingError(f"chunk_bytes={chunk_bytes!r} must be an integer >= 1024")
         if compression not in _COMPRESSION:
             raise RecordingError(f"compression={compression!r} must be one of {sorted(_COMPRESSION)}")
+        if queue_messages is None:
+            queue_messages = max(16, math.ceil(2.0 * rate / message_samples))
         if not (isinstance(queue_messages, int) and queue_messages >= 1):
             raise RecordingError(f"queue_messages={queue_messages!r} must be an integer >= 1")
         self._rig, self._label, self._rate = str(rig), str(label), rate
@@ -625,19 +630,23 @@ class RunWriter:
                 self._raise_state()
             return
         try:
-            self._queue.put(item, timeout=self._put_timeout_s)
+            if self._put_timeout_s > 0:
+                self._queue.put(item, timeout=self._put_timeout_s)
+            else:
+                self._queue.put_nowait(item)
         except queue.Full:
             self._fail(
                 RecordingError(
                     f"recording to {self._path} cannot keep up: {self._queue.maxsize} messages queued "
                     f"for {self._put_timeout_s} s (disk too slow?)"
-                )
+                ),
+                close=False,  # the writer thread owns the file; it closes it at close()
             )
             self._raise_state()
 
     def _wait(self, done: threading.Event, timeout_s: float, what: str) -> None:
         if not done.wait(timeout_s):
-            self._fail(RecordingError(f"{what} of run file {self._path} did not finish within {timeout_s} s"))
+            self._fail(RecordingError(f"{what} of run file {self._path} did not finish within {timeout_s} s"), close=self._thread is None)
         if self._error is not None and not self._closed:
             self._raise_state()
 
@@ -647,13 +656,15 @@ class RunWriter:
             raise self._error
         raise RecordingError(f"run file {self._path} is closed")
 
-    def _fail(self, exc: BaseException) -> None:
+    def _fail(self, exc: BaseException, close: bool = True) -> None:
+        """Record the first error; the writer side (``close=True``) also closes the file."""
         if self._error is None:
             self._error = _os_error(self._path, "writing", exc)
-        try:
-            self._stream.close()
-        except OSError:
-            pass
+        if close:
+            try:
+                self._stream.close()
+            except OSError:
+                pass
 
     def _run(self) -> None:
         assert self._queue is not None
