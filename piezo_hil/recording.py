@@ -5,9 +5,12 @@ there is small: copying each block into a preallocated float32 buffer and,
 every ``message_samples`` samples, one :func:`~piezo_hil.telemetry.encode_block`
 (the same CDR bytes as the telemetry). The MCAP writer itself (record framing,
 zstd compression of a chunk, the file writes) runs on a background thread fed
-by a bounded queue, because a chunk flush costs 0.4 to 2 ms of zstd on this
-machine (more than a 1 ms loop block); zstd and the file writes release the
-GIL. ``background=False`` writes synchronously (tools, tests).
+by a bounded queue, because a chunk flush (zstd of ~270 KB and the write)
+costs 0.5 to 0.7 ms warm and several ms in a paced loop with cold caches on
+this machine, against a 1 ms loop block; zstd and the file writes release the
+GIL. Measured in a 20 kHz paced loop: ``write_samples`` at most 0.11 ms with
+the background writer, 5 ms synchronously. ``background=False`` writes
+synchronously (tools, tests). Numbers: ``docs/wire-format.md``.
 
 File layout (readable by the mcap CLI, Foxglove, ``mcap.reader`` +
 ``mcap_ros2``):

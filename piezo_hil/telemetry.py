@@ -22,9 +22,9 @@ sequence comes last, no padding ever occurs)::
     32+16n   uint32   n, then n uint8    flags
     36+17n   end      (payload length 40 + 17 n bytes)
 
-Encoding costs about 1.5 us for a 20-sample block on the project machine
-(numpy ``astype(...).tobytes()`` and one ``bytes.join``), against about
-45 us for JSON.
+Encoding costs about 2 us for a 20-sample block and 4 us for 1000 samples
+on the project machine (numpy conversion to float32, ``tobytes`` and one
+``bytes.join``), against about 45 us for JSON of one 20-sample block.
 """
 
 from __future__ import annotations
