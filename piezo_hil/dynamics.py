@@ -243,7 +243,8 @@ def identify_second_order(
     oscillation). So the free response ``y = G + exp(-sigma t)(a cos omega_d t + b sin
     omega_d t)`` is fitted by nonlinear least squares on the record from the second
     extremum on (at the first peak the lag's own transient has not died out: starting
-    there biases zeta by about -0.6 %, half a period later by under 0.1 %), started from the period of the zero crossings (with hysteresis against noise) and
+    there biases zeta by about -0.6 %, half a period later by under 0.1 %), started from
+    the period of the zero crossings (with hysteresis against noise) and
     the log decrement of the peaks. Then ``omega_n = sqrt(sigma^2 + omega_d^2)``,
     ``zeta = sigma / omega_n``, ``gain = (G - initial) / step_size``.
 

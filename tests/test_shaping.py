@@ -283,7 +283,9 @@ def _vector(delays_or_times, weights, fs=None):
     return complex(np.sum(np.asarray(weights) * np.exp(s * t)))
 
 
-@pytest.mark.parametrize("name, fs, rounded", [("zv", 10e3, 0.024), ("zvd", 20e3, 0.035), ("zvdd", 50e3, None)])
+@pytest.mark.parametrize(
+    "name, fs, rounded", [("zv", 10e3, 0.024), ("zvd", 20e3, 0.035), ("zvdd", 50e3, None)]
+)
 def test_discretised_shaper_cancels_design_mode(name, fs, rounded):
     s = shaper(name, WN, ZETA)
     delays, weights = discretize_shaper(s, fs)
@@ -350,7 +352,8 @@ def test_discretize_errors():
 
 
 def test_shaper_errors_name_value_and_bound():
-    with pytest.raises(ModelError, match="unknown shaper name 'zz'; valid names: none, zv, zvd, zvdd, mzv, ei, 2hump_ei, 3hump_ei"):
+    valid = "none, zv, zvd, zvdd, mzv, ei, 2hump_ei, 3hump_ei"
+    with pytest.raises(ModelError, match=f"unknown shaper name 'zz'; valid names: {valid}"):
         shaper("zz", WN, ZETA)
     with pytest.raises(ModelError, match=r"omega_n = -5.0 rad/s must be a finite value > 0"):
         shaper("zv", -5.0, ZETA)
