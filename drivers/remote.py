@@ -1,0 +1,499 @@
+"""The ``remote`` driver: the plant runs in another process, sample blocks go over Zenoh.
+
+The loop side (:class:`RemoteDriver`) and the plant side (``piezo-hil plant``,
+:mod:`piezo_hil.plant`) exchange one message each way per block, so the whole
+I/O path of a real-time target, latency and loss included, is exercised.
+
+Keys (``<p>`` is ``piezo/<rig>/plant``):
+
+``<p>/u``      loop -> plant, one block of actuator voltages (binary, below)
+``<p>/y``      plant -> loop, the deflection at the same samples (binary, below)
+``<p>/ctl``    queryable on the plant, JSON in / JSON out: ``{"op": "open", "sample_rate_hz": F,
+               "block_size": N}`` -> ``{"ok": true, "stream": S, ...}``; ``{"op": "close"}``;
+               ``{"op": "health"}``; ``{"op": "stall", "enabled": B}`` (stop answering, for
+               fault tests); ``{"op": "inject", "fault": KIND, ...}`` / ``{"op": "clear_faults"}``
+               (forwarded to the hosted driver, e.g. the sim driver's faults)
+``<p>/alive``  liveliness token of the plant; :meth:`RemoteDriver.open` waits for it
+
+Block message, both directions: a 24-byte little-endian header, then ``n`` samples::
+
+    offset  type     field
+    0       2 bytes  magic b"PB"
+    2       uint8    version (1)
+    3       uint8    bytes per sample: 8 = float64, 4 = float32
+    4       uint32   stream id (from the open reply; a block of another stream is ignored)
+    8       int64    first_sample (index of the block's first sample)
+    16      uint32   n (samples in the block)
+    20      uint32   flags (below)
+    24      n * 4 or 8 bytes of samples (y: NaN where the sensor could not measure)
+
+Flags of a ``y`` block: ``GAP_FILLED`` (1) the plant held the last voltage over
+samples it never received before this block; ``REPLAYED`` (2) a repeated ``u``
+block, answered from the plant's cache without advancing the physics;
+``ERROR`` (4) the hosted driver raised, the payload after the header is the
+UTF-8 message and ``n`` is 0; ``NOT_OPEN`` (8) the plant holds no such stream
+(it restarted, or another loop opened it); the payload is a message.
+
+Why publish/subscribe rather than a query per block: measured on this machine
+between two processes on loopback, a u/y round trip takes p50 about 170 us, a
+``Querier.get`` per block about 200 us, with similar tails; pub/sub also keeps
+a stream of sequence-numbered blocks, which is what loss, duplicate and order
+detection need. The loop waits on a condition variable: spinning on the GIL
+starves Zenoh's callback thread (5 ms switch interval) and is 30 times slower.
+
+``self_clocked = False``: the plant simulates each block as soon as it arrives
+and the loop's clock paces the exchange (or ``--no-pace`` runs it flat out), as
+with the in-process sim driver. A plant on a real-time target with its own
+sample clock would set ``self_clocked`` in its open reply; this driver reports
+the value the plant gives.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import struct
+import threading
+import time
+from collections import deque
+from typing import Any, Literal, NamedTuple
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from piezo_hil.driver import DriverHealth
+from piezo_hil.errors import ConfigError, DriverError
+from piezo_hil.zenoh_session import key
+
+__all__ = [
+    "RemoteOptions",
+    "RemoteDriver",
+    "create",
+    "BlockHeader",
+    "HEADER",
+    "MAGIC",
+    "VERSION",
+    "FLAG_GAP_FILLED",
+    "FLAG_REPLAYED",
+    "FLAG_ERROR",
+    "FLAG_NOT_OPEN",
+    "DEFAULT_PLANT_ENDPOINT",
+    "plant_key",
+    "encode_block",
+    "decode_header",
+]
+
+MAGIC = b"PB"
+VERSION = 1
+HEADER = struct.Struct("<2sBBIqII")
+FLAG_GAP_FILLED = 1
+FLAG_REPLAYED = 2
+FLAG_ERROR = 4
+FLAG_NOT_OPEN = 8
+DEFAULT_PLANT_ENDPOINT = "tcp/127.0.0.1:7448"
+_DTYPES = {8: np.dtype("<f8"), 4: np.dtype("<f4")}
+_RECENT = 64  # consumed blocks remembered to tell a duplicate from an unknown block
+
+
+def plant_key(rig: str, leaf: str) -> str:
+    """Zenoh key ``piezo/<rig>/plant/<leaf>`` (leaf: u, y, ctl, alive)."""
+    return key(rig, f"plant/{leaf}")
+
+
+class BlockHeader(NamedTuple):
+    """Decoded header fields of a block message."""
+
+    itemsize: int
+    stream: int
+    first_sample: int
+    n: int
+    flags: int
+
+
+def encode_block(stream: int, first_sample: int, samples: np.ndarray, flags: int = 0,
+                 itemsize: int = 8) -> bytes:
+    """One block message: header plus ``samples`` as little-endian float64 (8) or float32 (4)."""
+    data = np.ascontiguousarray(samples, dtype=_DTYPES[itemsize])
+    return HEADER.pack(MAGIC, VERSION, itemsize, stream, first_sample, data.shape[0], flags) + data.tobytes()
+
+
+def decode_header(payload: bytes) -> BlockHeader:
+    """Check and decode a block header.
+
+    Raises
+    ------
+    ValueError
+        Too short, wrong magic or version, unknown sample size, or a length that
+        does not match ``n`` (unless the ERROR/NOT_OPEN flags say a message follows).
+    """
+    if len(payload) < HEADER.size:
+        raise ValueError(f"block message of {len(payload)} bytes is shorter than the {HEADER.size}-byte header")
+    magic, version, itemsize, stream, first, n, flags = HEADER.unpack_from(payload)
+    if magic != MAGIC or version != VERSION:
+        raise ValueError(f"block header magic/version {magic!r}/{version}, expected {MAGIC!r}/{VERSION}")
+    if itemsize not in _DTYPES:
+        raise ValueError(f"block header sample size {itemsize}, expected 4 or 8 bytes")
+    if not flags & (FLAG_ERROR | FLAG_NOT_OPEN) and len(payload) != HEADER.size + n * itemsize:
+        raise ValueError(f"block of n={n} samples of {itemsize} bytes has {len(payload) - HEADER.size} "
+                         f"bytes of data, expected {n * itemsize}")
+    return BlockHeader(itemsize, stream, first, n, flags)
+
+
+class RemoteOptions(BaseModel):
+    """Options of the ``remote`` driver."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    rig: str = Field("sim", description="plant keys are piezo/<rig>/plant/...")
+    connect: list[str] = Field(default_factory=lambda: [DEFAULT_PLANT_ENDPOINT],
+                               description="Zenoh endpoints to connect to (the plant's --listen)")
+    listen: list[str] = Field(default_factory=list, description="Zenoh endpoints to listen on")
+    mode: Literal["peer", "client"] = "peer"
+    open_timeout_s: float = Field(5.0, gt=0.0, le=600.0, description="wait for the plant's liveliness token (s)")
+    block_timeout_ms: float = Field(50.0, gt=0.0, le=60_000.0, description="wait for one block's answer (ms)")
+    dtype: Literal["float64", "float32"] = Field("float64", description="sample type on the wire")
+    zenoh: dict[str, Any] = Field(default_factory=dict,
+                                  description="extra Zenoh config 'path' -> value (e.g. transport/auth/usrpwd)")
+
+    @field_validator("rig")
+    @classmethod
+    def _rig(cls, v: str) -> str:
+        if not v or any(c in v for c in "/*?#$ "):
+            raise ValueError(f"rig={v!r} must be a non-empty key chunk without '/', '*', '?', '#', '$' or spaces")
+        return v
+
+
+def create(options: dict[str, Any]) -> "RemoteDriver":
+    """Entry point ``remote``: validate the options (no connection is made until ``open``).
+
+    Raises
+    ------
+    ConfigError
+        Naming the field, the value and the bound.
+    """
+    try:
+        opts = RemoteOptions.model_validate(dict(options))
+    except ValidationError as exc:
+        parts = []
+        for err in exc.errors():
+            loc = ".".join(str(p) for p in err["loc"])
+            parts.append(f"remote.{loc}: {err['msg'].removeprefix('Value error, ')} (got {err.get('input')!r})")
+        raise ConfigError("; ".join(parts)) from None
+    if not opts.connect and not opts.listen:
+        raise ConfigError("remote.connect: give at least one endpoint in connect or listen (got neither)")
+    return RemoteDriver(opts)
+
+
+class RemoteDriver:
+    """Loop side of the remote plant protocol (see the module docstring).
+
+    Parameters
+    ----------
+    options : RemoteOptions
+        Rig, endpoints and timeouts.
+    """
+
+    name = "remote"
+
+    def __init__(self, options: RemoteOptions) -> None:
+        self._opts = options
+        self.self_clocked = False
+        self._itemsize = 8 if options.dtype == "float64" else 4
+        self._cond = threading.Condition()
+        self._session = None
+        self._stream: int | None = None
+        self._fs = 0.0
+        self._block_size = 0
+        self._plant_alive = False
+        self._plant_epoch = 0      # incremented each time the plant's token appears
+        self._open_epoch = -1      # the epoch the current stream was opened in
+        self._received: dict[int, tuple[BlockHeader, bytes, float]] = {}
+        self._outstanding: dict[int, tuple[int, float]] = {}
+        self._recent: deque[int] = deque(maxlen=_RECENT)
+        self._max_received = -1
+        self._failure: str | None = None
+        self._plant_info: dict[str, Any] = {}
+        self._buf = bytearray()
+        self._reset_counters()
+        self.u_key = plant_key(options.rig, "u")
+        self.y_key = plant_key(options.rig, "y")
+        self.ctl_key = plant_key(options.rig, "ctl")
+        self.alive_key = plant_key(options.rig, "alive")
+
+    @property
+    def options(self) -> RemoteOptions:
+        """The validated options."""
+        return self._opts
+
+    def _reset_counters(self) -> None:
+        self._counts = dict.fromkeys(
+            ("blocks", "lost_blocks", "late_blocks", "duplicate_blocks", "out_of_order_blocks",
+             "stale_blocks", "bad_payloads", "plant_gap_blocks", "replayed_blocks", "plant_errors",
+             "plant_restarts"), 0)
+        self._rtt_last = math.nan
+        self._rtt_max = 0.0
+        self._rtt_sum = 0.0
+
+    # ------------------------------------------------------------------ open / close
+
+    def open(self, sample_rate_hz: float, block_size: int) -> None:
+        """Connect, wait for the plant's liveliness token, and open a stream on it.
+
+        Raises
+        ------
+        DriverError
+            No plant token within ``open_timeout_s`` (the message names the key), no
+            answer to the open request, or the plant refused it.
+        """
+        fs = float(sample_rate_hz)
+        if not (math.isfinite(fs) and fs > 0.0):
+            raise DriverError(f"remote.open: sample_rate_hz={sample_rate_hz!r} must be finite and > 0")
+        if int(block_size) < 1:
+            raise DriverError(f"remote.open: block_size={block_size!r} must be >= 1 sample")
+        if self._session is not None:
+            self.close()
+        import zenoh
+
+        from piezo_hil.zenoh_session import open_session
+
+        o = self._opts
+        try:
+            self._session = open_session(o.listen or None, o.connect or None, o.mode, o.zenoh or None)
+        except Exception as exc:  # zenoh.ZError and config errors alike
+            raise DriverError(f"remote.open: cannot open a Zenoh session (connect={o.connect}, "
+                              f"listen={o.listen}): {exc}") from exc
+        self._fs, self._block_size = fs, int(block_size)
+        self._reset_counters()
+        with self._cond:
+            self._plant_alive = False
+            self._failure = None
+        s = self._session
+        self._token_sub = s.liveliness().declare_subscriber(self.alive_key, self._on_token, history=True)
+        self._y_sub = s.declare_subscriber(self.y_key, self._on_y)
+        self._pub = s.declare_publisher(self.u_key, express=True, congestion_control=zenoh.CongestionControl.BLOCK,
+                                        priority=zenoh.Priority.REAL_TIME, reliability=zenoh.Reliability.RELIABLE)
+        deadline = time.monotonic() + o.open_timeout_s
+        with self._cond:
+            while not self._plant_alive:
+                left = deadline - time.monotonic()
+                if left <= 0.0:
+                    break
+                self._cond.wait(left)
+            alive = self._plant_alive
+        if not alive:
+            self.close()
+            raise DriverError(
+                f"remote.open: no plant liveliness token on {self.alive_key} within {o.open_timeout_s:g} s "
+                f"(connect={o.connect}, listen={o.listen}); start one with "
+                f"`piezo-hil plant --rig {o.rig} --listen {(o.connect or ['ENDPOINT'])[0]}`"
+            )
+        try:
+            self._handshake()
+        except DriverError:
+            self.close()
+            raise
+
+    def _handshake(self) -> None:
+        """Open a stream on the plant (also after the plant restarted)."""
+        with self._cond:
+            epoch = self._plant_epoch
+        reply = self._ctl({"op": "open", "sample_rate_hz": self._fs, "block_size": self._block_size,
+                           "dtype": self._opts.dtype}, self._opts.open_timeout_s)
+        if not reply.get("ok"):
+            raise DriverError(f"remote.open: the plant on {self.ctl_key} refused to open: {reply.get('error')}")
+        with self._cond:
+            self._stream = int(reply["stream"])
+            self._open_epoch = epoch
+            self._received.clear()
+            self._outstanding.clear()
+            self._recent.clear()
+            self._max_received = -1
+            self._failure = None
+        self._plant_info = {k: v for k, v in reply.items() if k not in ("ok", "stream")}
+        self.self_clocked = bool(reply.get("self_clocked", False))
+
+    def _ctl(self, request: dict[str, Any], timeout_s: float) -> dict[str, Any]:
+        """One JSON request to the plant's ``ctl`` queryable."""
+        if self._session is None:
+            raise DriverError("remote: the driver is not open (call open() first)")
+        try:
+            replies = list(self._session.get(self.ctl_key, payload=json.dumps(request), timeout=timeout_s))
+        except Exception as exc:
+            raise DriverError(f"remote: request {request.get('op')!r} to {self.ctl_key} failed: {exc}") from exc
+        for r in replies:
+            if r.ok is not None:
+                try:
+                    return json.loads(r.ok.payload.to_bytes())
+                except ValueError as exc:
+                    raise DriverError(f"remote: the plant's reply on {self.ctl_key} is not JSON: {exc}") from None
+            raise DriverError(f"remote: the plant answered {request.get('op')!r} with an error: "
+                              f"{r.err.payload.to_bytes().decode(errors='replace')}")
+        raise DriverError(f"remote: no plant answered {request.get('op')!r} on {self.ctl_key} "
+                          f"within {timeout_s:g} s")
+
+    def request(self, op: str, **fields: Any) -> dict[str, Any]:
+        """Send a control request to the plant (``health``, ``stall``, ``inject``, ``clear_faults``)."""
+        return self._ctl({"op": op, **fields}, self._opts.open_timeout_s)
+
+    def close(self) -> None:
+        """Close the stream on the plant (its output goes to 0 V) and the session."""
+        s, self._session = self._session, None
+        if s is None:
+            return
+        try:
+            if self._stream is not None and self._plant_alive:
+                replies = s.get(self.ctl_key, payload=json.dumps({"op": "close", "stream": self._stream}),
+                                timeout=min(1.0, self._opts.open_timeout_s))
+                for _ in replies:
+                    pass
+        except Exception:  # closing must not fail because the plant is gone
+            pass
+        finally:
+            self._stream = None
+            try:
+                s.close()
+            except Exception:
+                pass
+
+    # ------------------------------------------------------------------ callbacks (Zenoh threads)
+
+    def _on_token(self, sample) -> None:
+        import zenoh
+
+        with self._cond:
+            if sample.kind == zenoh.SampleKind.PUT:
+                if not self._plant_alive:
+                    self._plant_alive = True
+                    self._plant_epoch += 1
+            else:
+                self._plant_alive = False
+            self._cond.notify_all()
+
+    def _on_y(self, sample) -> None:
+        t = time.perf_counter()
+        payload = sample.payload.to_bytes()
+        try:
+            h = decode_header(payload)
+        except ValueError:
+            with self._cond:
+                self._counts["bad_payloads"] += 1
+            return
+        with self._cond:
+            c = self._counts
+            if h.stream != self._stream:
+                c["stale_blocks"] += 1
+                return
+            k = h.first_sample
+            if k in self._received or k in self._recent:
+                c["duplicate_blocks"] += 1
+                return
+            if k not in self._outstanding:
+                c["late_blocks"] += 1  # answered after its read timed out
+                return
+            if k < self._max_received:
+                c["out_of_order_blocks"] += 1
+            self._max_received = max(self._max_received, k)
+            self._received[k] = (h, payload, t)
+            self._cond.notify_all()
+
+    # ------------------------------------------------------------------ block I/O
+
+    def write_block(self, first_sample: int, voltage_v: np.ndarray) -> None:
+        """Publish one block of voltages to the plant.
+
+        Raises
+        ------
+        DriverError
+            Not open; a malformed block; the plant restarted and refuses a new stream.
+        """
+        if self._session is None:
+            raise DriverError("remote.write_block: the driver is not open (call open() first)")
+        if voltage_v.ndim != 1 or voltage_v.shape[0] == 0:
+            raise DriverError(f"remote.write_block: voltage_v must be 1-D and non-empty, got shape {voltage_v.shape}")
+        if self._plant_epoch != self._open_epoch and self._plant_alive:
+            self._handshake()  # the plant came back: a new stream, from rest
+            self._counts["plant_restarts"] += 1
+        k = int(first_sample)
+        n = voltage_v.shape[0]
+        size = HEADER.size + n * self._itemsize
+        if len(self._buf) != size:
+            self._buf = bytearray(size)
+        HEADER.pack_into(self._buf, 0, MAGIC, VERSION, self._itemsize, self._stream, k, n, 0)
+        np.frombuffer(self._buf, _DTYPES[self._itemsize], n, HEADER.size)[:] = voltage_v
+        with self._cond:
+            self._outstanding[k] = (n, time.perf_counter())
+        try:
+            self._pub.put(bytes(self._buf))
+        except Exception as exc:
+            with self._cond:
+                self._outstanding.pop(k, None)
+            raise DriverError(f"remote.write_block: publishing block {k} on {self.u_key} failed: {exc}") from exc
+
+    def read_block(self, first_sample: int, out: np.ndarray) -> None:
+        """Wait for the plant's answer to the block written at ``first_sample``.
+
+        Raises
+        ------
+        DriverError
+            ``"remote plant did not answer block N within X ms"`` on timeout (at once if
+            its liveliness token is gone); an error reported by the plant; a wrong length.
+        """
+        k = int(first_sample)
+        timeout = self._opts.block_timeout_ms / 1000.0
+        with self._cond:
+            if k not in self._outstanding:
+                raise DriverError(f"remote.read_block: block {k} was not written (write_block comes first)")
+            n, _ = self._outstanding[k]
+            deadline = time.monotonic() + timeout
+            while k not in self._received:
+                left = deadline - time.monotonic()
+                if left <= 0.0 or not self._plant_alive:
+                    break
+                self._cond.wait(left)
+            item = self._received.pop(k, None)
+            sent = self._outstanding.pop(k)[1]
+            self._recent.append(k)
+            if item is None:
+                self._counts["lost_blocks"] += 1
+                why = "" if self._plant_alive else f"; its liveliness token {self.alive_key} is gone"
+                self._failure = (f"remote plant did not answer block {k} within {self._opts.block_timeout_ms:g} ms "
+                                 f"(samples {k}..{k + n - 1} on {self.u_key}{why})")
+                raise DriverError(self._failure)
+        h, payload, t_arrival = item
+        if h.flags & (FLAG_ERROR | FLAG_NOT_OPEN):
+            self._counts["plant_errors"] += 1
+            msg = payload[HEADER.size:].decode(errors="replace")
+            self._failure = f"remote plant failed block {k}: {msg}"
+            raise DriverError(self._failure)
+        if h.n != n or out.shape[0] != n:
+            self._failure = f"remote plant answered block {k} with {h.n} samples, expected {n} (out has {out.shape[0]})"
+            raise DriverError(self._failure)
+        out[:] = np.frombuffer(payload, _DTYPES[h.itemsize], n, HEADER.size)
+        c = self._counts
+        c["blocks"] += 1
+        if h.flags & FLAG_GAP_FILLED:
+            c["plant_gap_blocks"] += 1
+        if h.flags & FLAG_REPLAYED:
+            c["replayed_blocks"] += 1
+        rtt = t_arrival - sent
+        self._rtt_last = rtt
+        self._rtt_max = max(self._rtt_max, rtt)
+        self._rtt_sum += rtt
+        self._failure = None
+
+    def health(self) -> DriverHealth:
+        """Counters of lost, late, duplicated and out-of-order blocks, round trips, plant liveness."""
+        c = self._counts
+        details: dict[str, Any] = dict(c)
+        details["plant_alive"] = self._plant_alive
+        details["round_trip_us_last"] = self._rtt_last * 1e6
+        details["round_trip_us_max"] = self._rtt_max * 1e6
+        details["round_trip_us_mean"] = self._rtt_sum / c["blocks"] * 1e6 if c["blocks"] else math.nan
+        details["plant"] = dict(self._plant_info)
+        if self._session is None:
+            return DriverHealth(ok=False, message="remote driver is closed", details=details)
+        if not self._plant_alive:
+            return DriverHealth(ok=False, message=f"remote plant is gone (no liveliness token on {self.alive_key})",
+                                details=details)
+        if self._failure is not None:
+            return DriverHealth(ok=False, message=self._failure, details=details)
+        return DriverHealth(ok=True, message=f"remote plant on {self.u_key}", details=details)
