@@ -289,7 +289,8 @@ class SimDriver:
         except TypeError as exc:
             raise ConfigError(f"sim.inject({fault!r}): {exc}") from None
         if spec.start_sample is None:
-            spec = spec.model_copy(update={"start_sample": self._next or 0})
+            start = (self._next or 0) if self._plant is not None else 0
+            spec = spec.model_copy(update={"start_sample": start})
         if self._plant is None:
             self._initial_faults.append(spec)
         else:
