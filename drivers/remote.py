@@ -93,6 +93,7 @@ FLAG_NOT_OPEN = 8
 DEFAULT_PLANT_ENDPOINT = "tcp/127.0.0.1:7448"
 _DTYPES = {8: np.dtype("<f8"), 4: np.dtype("<f4")}
 _RECENT = 64  # consumed blocks remembered to tell a duplicate from an unknown block
+_MAX_OUTSTANDING = 1024  # blocks written and not yet read
 
 
 def plant_key(rig: str, leaf: str) -> str:
@@ -208,7 +209,8 @@ class RemoteDriver:
         self._open_epoch = -1      # the epoch the current stream was opened in
         self._received: dict[int, tuple[BlockHeader, bytes, float]] = {}
         self._outstanding: dict[int, tuple[int, float]] = {}
-        self._recent: deque[int] = deque(maxlen=_RECENT)
+        self._recent: deque[int] = deque(maxlen=_RECENT)   # blocks answered and consumed
+        self._expired: deque[int] = deque(maxlen=_RECENT)  # blocks whose read timed out
         self._max_received = -1
         self._failure: str | None = None
         self._plant_info: dict[str, Any] = {}
@@ -306,6 +308,7 @@ class RemoteDriver:
             self._received.clear()
             self._outstanding.clear()
             self._recent.clear()
+            self._expired.clear()
             self._max_received = -1
             self._failure = None
         self._plant_info = {k: v for k, v in reply.items() if k not in ("ok", "stream")}
@@ -383,11 +386,18 @@ class RemoteDriver:
                 c["stale_blocks"] += 1
                 return
             k = h.first_sample
+            if k in self._expired:
+                self._expired.remove(k)
+                self._recent.append(k)
+                c["late_blocks"] += 1  # answered after its read timed out
+                return
             if k in self._received or k in self._recent:
                 c["duplicate_blocks"] += 1
+                if k not in self._received:
+                    self._outstanding.pop(k, None)  # a block written again after it was read
                 return
             if k not in self._outstanding:
-                c["late_blocks"] += 1  # answered after its read timed out
+                c["stale_blocks"] += 1  # never written in this stream
                 return
             if k < self._max_received:
                 c["out_of_order_blocks"] += 1
@@ -421,6 +431,9 @@ class RemoteDriver:
         np.frombuffer(self._buf, _DTYPES[self._itemsize], n, HEADER.size)[:] = voltage_v
         with self._cond:
             self._outstanding[k] = (n, time.perf_counter())
+            if len(self._outstanding) > _MAX_OUTSTANDING:  # written, never read: forget the oldest
+                self._outstanding.pop(next(iter(self._outstanding)))
+                self._counts["lost_blocks"] += 1
         try:
             self._pub.put(bytes(self._buf))
         except Exception as exc:
@@ -451,13 +464,14 @@ class RemoteDriver:
                 self._cond.wait(left)
             item = self._received.pop(k, None)
             sent = self._outstanding.pop(k)[1]
-            self._recent.append(k)
             if item is None:
+                self._expired.append(k)
                 self._counts["lost_blocks"] += 1
                 why = "" if self._plant_alive else f"; its liveliness token {self.alive_key} is gone"
                 self._failure = (f"remote plant did not answer block {k} within {self._opts.block_timeout_ms:g} ms "
                                  f"(samples {k}..{k + n - 1} on {self.u_key}{why})")
                 raise DriverError(self._failure)
+            self._recent.append(k)
         h, payload, t_arrival = item
         if h.flags & (FLAG_ERROR | FLAG_NOT_OPEN):
             self._counts["plant_errors"] += 1
