@@ -1,0 +1,1027 @@
+"""The fixed-rate control loop: blocks of samples through the stages, paced, supervised.
+
+Per block of ``block_size`` samples starting at sample ``k`` (all buffers preallocated,
+one numba call per stage, no pydantic, no allocation):
+
+    commands due at k  ->  reference generator -> shaper -> PI inverse (or 1/gain)
+    -> limiter (range, slew)  ->  driver.write_block(k) -> driver.read_block(k)
+    -> sensor check  ->  sink.on_block(k, ...)  (telemetry, recording)
+
+When not armed (disarmed, faulted, or ramping down) the chain is replaced by the ramp
+to 0 V, still through the limiter, so the slew limit holds on every path.
+
+States: ``disarmed`` (0 V), ``armed``, ``fault`` (0 V, waits for ``arm`` or ``disarm``).
+A fault (driver error, sensor invalid or stuck beyond the configured count, an overrun
+past the buffer, the I/O watchdog, a recording failure, an internal error) ramps the
+output linearly to 0 V in ``safety.ramp_ms``, starting at the next block; the fault is
+handed to the sink (published and recorded) with its cause.
+
+Commands come from other threads through :meth:`ControlLoop.submit`, which prepares them
+off the loop thread (programs, shaper designs, model files), queues them (bounded; the
+excess is shed with a counted reason), and blocks until the loop applies them at a block
+boundary; the reply's ``sample`` is the first sample they affect. A bad command changes
+nothing.
+
+Timing: a driver with ``self_clocked = True`` paces the loop; otherwise a software clock
+releases block ``k`` when its last sample is due, ``t0 + (k + n) / fs`` (sleep, then a
+short spin), or nothing waits (``pacing.enabled = false``). Lateness is measured per
+block; a block more than one block period late is counted late (flag ``late``); beyond
+``overrun.buffer_ms`` the samples not covered in time are counted lost, the clock is
+resynchronised, and ``overrun.action`` decides whether that is a fault. Sample indices
+stay contiguous: a block the driver refused (a failed write) is redone at the same index
+and its samples are counted lost.
+"""
+
+from __future__ import annotations
+
+import collections
+import gc
+import math
+import sys
+import threading
+import time
+import traceback
+from typing import Any, Protocol
+
+import numpy as np
+from numba import njit
+
+from . import telemetry as T
+from .commands import (
+    Arm,
+    CommandLimits,
+    Disarm,
+    HysteresisCompensation,
+    ReloadModel,
+    RunStart,
+    RunStop,
+    ShaperCommand,
+    Sine,
+    Status,
+    Step,
+    Trajectory,
+    error_reply,
+)
+from .config import DaemonConfig
+from .driver import Driver
+from .errors import CommandError, ConfigError, ModelError, PiezoHilError, RecordingError
+from .modelfile import CompensationModel, load_model, model_to_dict
+from .reference import ReferenceGenerator, hold_program, sine_program, trajectory_program
+from .shaping import Shaper, shaper, shaper_names
+from .stages import LimiterStage, PIStage, ShaperStage
+
+__all__ = ["ControlLoop", "LoopSink", "NullSink", "PendingCommand", "STATES", "LATENESS_BIN_US"]
+
+STATES = ("disarmed", "armed", "fault")
+"""Loop states, as published."""
+
+LATENESS_BIN_US = 10.0
+"""Resolution of the lateness histogram (us); it spans 0 to 100 ms, the rest overflows."""
+_N_BINS = 10_000
+
+
+class LoopSink(Protocol):
+    """Where the loop's output goes (telemetry, recording). Called on the loop thread only.
+
+    ``on_block`` receives the loop's buffers: copy or serialise them before returning.
+    ``open_run`` returns the run file's path, or raises :class:`RecordingError` (the arm or
+    cut is refused); a :class:`RecordingError` from ``on_block`` faults the loop.
+    """
+
+    def on_block(self, first_sample: int, reference_um: np.ndarray, shaped_um: np.ndarray,
+                 voltage_v: np.ndarray, deflection_um: np.ndarray, flags: np.ndarray) -> None: ...
+
+    def open_run(self, label: str, first_sample: int, models: dict[str, Any]) -> str: ...
+
+    def close_run(self, last_sample: int, reason: str, stats: dict[str, Any]) -> None: ...
+
+    def on_command(self, record: dict[str, Any]) -> None:
+        """``record`` = ``{"command": dict, "reply": dict, "sample": int}``."""
+
+    def on_fault(self, fault: dict[str, Any]) -> None: ...
+
+    def on_event(self, event: dict[str, Any]) -> None: ...
+
+    def on_status(self, status: dict[str, Any]) -> None: ...
+
+    def on_stats(self, stats: dict[str, Any]) -> None: ...
+
+
+class NullSink:
+    """A sink that drops everything (no telemetry, no recording)."""
+
+    def on_block(self, first_sample, reference_um, shaped_um, voltage_v, deflection_um, flags) -> None:
+        pass
+
+    def open_run(self, label: str, first_sample: int, models: dict[str, Any]) -> str:
+        return ""
+
+    def close_run(self, last_sample: int, reason: str, stats: dict[str, Any]) -> None:
+        pass
+
+    def on_command(self, record) -> None:
+        pass
+
+    def on_fault(self, fault) -> None:
+        pass
+
+    def on_event(self, event) -> None:
+        pass
+
+    def on_status(self, status) -> None:
+        pass
+
+    def on_stats(self, stats) -> None:
+        pass
+
+
+# ------------------------------------------------------------------------------ kernels
+
+
+def _idle_kernel_py(v0, j0, n_ramp, ref_value, shaped_value, base_flags, ramp_flag, ref, shaped, vcmd, flags):
+    """The not-armed block: a linear ramp from ``v0`` to 0 V over ``n_ramp`` samples, then 0 V.
+
+    Sample ``j`` of the ramp (``j = j0 + i``) commands ``v0 (1 - (j + 1) / n_ramp)``; the
+    reference and shaped signals hold ``ref_value`` / ``shaped_value``.
+    """
+    for i in range(vcmd.shape[0]):
+        j = j0 + i
+        if j < 0:
+            vcmd[i] = v0
+            flags[i] = base_flags | ramp_flag
+        elif j < n_ramp:
+            vcmd[i] = v0 * (1.0 - (j + 1.0) / n_ramp)
+            flags[i] = base_flags | ramp_flag
+        else:
+            vcmd[i] = 0.0
+            flags[i] = base_flags
+        ref[i] = ref_value
+        shaped[i] = shaped_value
+
+
+def _sensor_kernel_py(x, lo, hi, max_invalid, stuck_limit, state, invalid_flag, flags):
+    """Check one block of sensor samples.
+
+    ``state`` = ``[consecutive invalid, consecutive identical, last valid value, total
+    invalid]``, carried across blocks. Invalid (nan or outside ``[lo, hi]``) samples get
+    ``invalid_flag``. Returns 1 if the invalid run exceeded ``max_invalid``, 2 if the
+    identical run exceeded ``stuck_limit`` (when > 0), else 0.
+    """
+    bad = state[0]
+    same = state[1]
+    last = state[2]
+    total = state[3]
+    code = 0
+    for i in range(x.shape[0]):
+        v = x[i]
+        if v >= lo and v <= hi:
+            bad = 0.0
+            if v == last:
+                same += 1.0
+            else:
+                same = 0.0
+            last = v
+        else:
+            bad += 1.0
+            total += 1.0
+            flags[i] |= invalid_flag
+        if bad > max_invalid:
+            code = 1
+        elif stuck_limit > 0 and same >= stuck_limit and code == 0:
+            code = 2
+    state[0] = bad
+    state[1] = same
+    state[2] = last
+    state[3] = total
+    return code
+
+
+_idle_kernel = njit(cache=True)(_idle_kernel_py)
+_sensor_kernel = njit(cache=True)(_sensor_kernel_py)
+
+
+# ------------------------------------------------------------------------------ commands
+
+
+class PendingCommand:
+    """A command on its way to the loop; :meth:`wait` returns its reply."""
+
+    __slots__ = ("command", "prepared", "reply", "_event", "_lock", "_cancelled")
+
+    def __init__(self, command: Any, prepared: Any = None, reply: dict | None = None) -> None:
+        self.command = command
+        self.prepared = prepared
+        self.reply = reply
+        self._event = threading.Event()
+        self._lock = threading.Lock()
+        self._cancelled = False
+        if reply is not None:
+            self._event.set()
+
+    def _claim(self) -> bool:
+        """Loop side: take the command for applying (False if the caller gave up)."""
+        self._lock.acquire()
+        if self._cancelled:
+            self._lock.release()
+            return False
+        return True
+
+    def _finish(self, reply: dict) -> None:
+        self.reply = reply
+        self._event.set()
+        self._lock.release()
+
+    def done(self) -> bool:
+        """True once the reply exists."""
+        return self._event.is_set()
+
+    def wait(self, timeout_s: float | None = None) -> dict:
+        """The reply; after ``timeout_s`` the command is withdrawn and an error returned."""
+        if self._event.wait(timeout_s):
+            return self.reply  # type: ignore[return-value]
+        with self._lock:
+            if self.reply is not None:
+                return self.reply
+            self._cancelled = True
+        return error_reply(f"timeout: the loop did not handle the command within {timeout_s} s; nothing was changed")
+
+
+_STATUS_RECORD_KEYS = ("ok", "sample", "state")
+
+
+def _shaper_info(s: Shaper, stage: ShaperStage | None = None) -> dict[str, Any]:
+    info: dict[str, Any] = {"name": s.name, "impulses": s.impulses, "omega_n_rad_s": s.omega_n, "zeta": s.zeta,
+                            "duration_s": s.duration}
+    if stage is not None:
+        info["delay_samples"] = int(stage.delays[-1])
+    return info
+
+
+# ------------------------------------------------------------------------------ the loop
+
+
+class ControlLoop:
+    """The daemon's fixed-rate loop over one driver and one compensation model.
+
+    Parameters
+    ----------
+    config : DaemonConfig
+        Validated configuration.
+    driver : Driver
+        Any driver; opened by :meth:`run` and closed when it returns.
+    model : CompensationModel
+        The identified model: PI inverse, dynamics for the shaper, reference range.
+    sink : LoopSink, optional
+        Telemetry and recording (:class:`NullSink` by default).
+    model_path : str, optional
+        Where the model came from (shown in status).
+
+    Raises
+    ------
+    ConfigError
+        If the configured shaper cannot be built for the model, or the model has no inverse.
+    """
+
+    def __init__(self, config: DaemonConfig, driver: Driver, model: CompensationModel,
+                 sink: LoopSink | None = None, *, model_path: str | None = None) -> None:
+        self.config = config
+        self.driver = driver
+        self.sink: LoopSink = sink if sink is not None else NullSink()
+        n = config.block_size
+        fs = config.sample_rate_hz
+        self._n = n
+        self._fs = fs
+        self._dt = 1.0 / fs
+        self._block_s = n / fs
+        self._ramp_n = config.ramp_samples
+        self._self_clocked = bool(getattr(driver, "self_clocked", False))
+        self._pace = "driver" if self._self_clocked else ("software" if config.pacing.enabled else "none")
+        # buffers
+        self._ref = np.zeros(n)
+        self._shaped = np.zeros(n)
+        self._vcmd = np.zeros(n)
+        self._volt = np.zeros(n)
+        self._defl = np.zeros(n)
+        self._track = np.zeros(n)
+        self._flags = np.zeros(n, np.uint8)
+        lim = config.limits
+        self._limiter = LimiterStage(lim.v_min, lim.v_max, lim.slew_v_per_s, fs,
+                                     clamped_flag=T.FLAG_VOLTAGE_CLAMPED, slew_flag=T.FLAG_SLEW_LIMITED)
+        self._sensor_state = np.array([0.0, 0.0, math.nan, 0.0])
+        sc = config.sensor
+        self._sensor_lo, self._sensor_hi = float(sc.range_um[0]), float(sc.range_um[1])
+        self._max_invalid = float(sc.max_invalid_samples)
+        self._stuck = float(sc.stuck_samples)
+        comp = config.compensation
+        self._shaper_override = (comp.omega_n_rad_s, comp.zeta)
+        self._hyst = comp.hysteresis_compensation
+        self._sample = 0
+        self._written = 0
+        self._io_error: str | None = None
+        self._install_model(model, model_path)
+        try:
+            design = self._design_shaper(comp.shaper, *self._shaper_override)
+            self._shaper_stage = ShaperStage(design, fs)
+        except ModelError as err:
+            raise ConfigError(f"compensation.shaper: {err}") from None
+        self._shaper_stage.reset(self._hold_ref)
+        self._pi: PIStage | None = None
+        # state machine
+        self.state = "disarmed"
+        self._armed = False
+        self._ramping = False
+        self._ramp_v0 = 0.0
+        self._ramp_start = 0
+        self._fault: dict[str, Any] | None = None
+        self._last_fault: dict[str, Any] | None = None
+        self._run: dict[str, Any] | None = None
+        self._session_label = "run"
+        self._stop_requested = False
+        self._stop_reason = ""
+        self._running = False
+        # commands
+        cc = config.commands
+        self._inbox: collections.deque[PendingCommand] = collections.deque()
+        self._inbox_lock = threading.Lock()
+        self._deferred: list[PendingCommand] = []
+        self._queue_size = cc.queue_size
+        self._max_per_block = cc.max_per_block
+        self._counters = {"received": 0, "applied": 0, "refused": 0, "shed": 0, "timeouts": 0}
+        self._shed_reasons: collections.Counter[str] = collections.Counter()
+        # timing and statistics
+        self._t_anchor = 0.0
+        self._k_anchor = 0
+        self._spin_s = config.pacing.spin_us * 1e-6
+        self._buffer_s = config.overrun.buffer_ms * 1e-3
+        self._io_timeout_s = config.watchdog.io_timeout_ms * 1e-3
+        self._health_every_s = config.watchdog.health_interval_ms * 1e-3
+        self._status_every_s = 1.0 / config.status.rate_hz
+        self._stats_every_s = config.status.stats_interval_s
+        self._hist = np.zeros(_N_BINS + 1, np.int64)
+        self._blocks = 0
+        self._late_blocks = 0
+        self._worst_late_s = 0.0
+        self._lost = 0
+        self._overruns = 0
+        self._work_sum_s = 0.0
+        self._work_max_s = 0.0
+        self._io_max_s = 0.0
+        self._driver_errors = 0
+        self._sink_errors = 0
+        self._internal_errors = 0
+        self._faults_total = 0
+        self._started_at = 0.0
+        self._driver_health: dict[str, Any] = {"ok": True, "message": "not polled yet", "details": {}}
+
+    # ------------------------------------------------------------------ model and shaper
+
+    def _install_model(self, model: CompensationModel, path: str | None) -> None:
+        lo, hi = float(model.output_range_um[0]), float(model.output_range_um[1])
+        self._model = model
+        self._model_path = path
+        self._tracker = PIStage(model.pi)
+        self._inv_gain = 1.0 / float(model.gain_um_per_v)
+        self._refgen = ReferenceGenerator(self._fs, (lo, hi), T.FLAG_REFERENCE_LIMITED)
+        self._hold_ref = self._hold_shaped = min(max(self._tracker.output(), lo), hi)
+        self._refgen.start(hold_program(self._hold_ref), self._sample)
+        self.command_limits = CommandLimits(
+            output_range_um=(lo, hi),
+            sample_rate_hz=self._fs,
+            max_trajectory_samples=self.config.commands.max_trajectory_samples,
+            max_payload_bytes=self.config.commands.max_payload_bytes,
+            shaper_names=tuple(shaper_names()),
+        )
+
+    def _design_shaper(self, name: str, omega_n: float | None, zeta: float | None) -> Shaper:
+        dyn = self._model.dynamics
+        return shaper(name, float(dyn.omega_n if omega_n is None else omega_n),
+                      float(dyn.zeta if zeta is None else zeta))
+
+    @property
+    def model(self) -> CompensationModel:
+        """The compensation model in use."""
+        return self._model
+
+    @property
+    def sample(self) -> int:
+        """Index of the next sample the loop will produce."""
+        return self._sample
+
+    @property
+    def running(self) -> bool:
+        """True while :meth:`run` is looping."""
+        return self._running
+
+    @property
+    def limiter(self) -> LimiterStage:
+        """The output limiter (for inspection)."""
+        return self._limiter
+
+    # ------------------------------------------------------------------ commands (any thread)
+
+    def submit(self, command: Any, timeout_s: float | None = None) -> dict[str, Any]:
+        """Apply a parsed command at the next block boundary and return its reply.
+
+        Thread-safe; blocks up to ``timeout_s`` (default ``commands.reply_timeout_s``).
+        Never raises for a bad command: the reply says ``{"ok": false, "error": ...}``.
+        """
+        pending = self.submit_nowait(command)
+        return pending.wait(self.config.commands.reply_timeout_s if timeout_s is None else timeout_s)
+
+    def submit_nowait(self, command: Any) -> PendingCommand:
+        """Queue a parsed command; the returned :class:`PendingCommand` gets the reply."""
+        try:
+            prepared = self._prepare(command)
+        except Exception as err:  # a bad command never reaches the loop
+            reply = error_reply(f"{command.type}: {err}")
+            self.record_refused(command.to_dict(), reply)
+            return PendingCommand(command, reply=reply)
+        pending = PendingCommand(command, prepared)
+        with self._inbox_lock:
+            self._counters["received"] += 1
+            if not self._running and self._stop_requested:
+                return self._shed(pending, "stopping", "the daemon is shutting down")
+            if len(self._inbox) >= self._queue_size:
+                return self._shed(pending, "queue_full",
+                                  f"command queue full ({self._queue_size} waiting, commands.queue_size); retry later")
+            self._inbox.append(pending)
+        return pending
+
+    def record_refused(self, command: dict[str, Any], reply: dict[str, Any]) -> None:
+        """Count a command refused before reaching the loop, and record it at the next boundary."""
+        with self._inbox_lock:
+            self._counters["received"] += 1
+            self._counters["refused"] += 1
+            if len(self._inbox) < self._queue_size:
+                self._inbox.append(PendingCommand(command, reply=reply))
+            else:
+                self._shed_reasons["unrecorded_refusal"] += 1
+
+    def _shed(self, pending: PendingCommand, reason: str, text: str) -> PendingCommand:
+        self._counters["shed"] += 1
+        self._shed_reasons[reason] += 1
+        pending.reply = error_reply(f"shed: {text}", shed=reason)
+        pending._event.set()
+        return pending
+
+    def _prepare(self, command: Any) -> Any:
+        """Heavy, state-independent work, on the caller's thread."""
+        if isinstance(command, Step):
+            return hold_program(command.target_um)
+        if isinstance(command, Sine):
+            return sine_program(command.amplitude_um, command.frequency_hz, command.offset_um, command.cycles, self._fs)
+        if isinstance(command, Trajectory):
+            return trajectory_program(command.points_um, command.dt, self._fs)
+        if isinstance(command, ShaperCommand):
+            return self._design_shaper(command.name, command.omega_n_rad_s, command.zeta)
+        if isinstance(command, ReloadModel):
+            model = load_model(command.path)
+            model.pi.inverse()
+            return model
+        return None
+
+    def request_stop(self, reason: str = "stop requested") -> None:
+        """Ask the loop to ramp to 0 V, close the run and return from :meth:`run` (signal-safe)."""
+        self._stop_reason = reason
+        self._stop_requested = True
+
+    # ------------------------------------------------------------------ the loop
+
+    def run(self, max_samples: int | None = None) -> None:
+        """Open the driver and loop until :meth:`request_stop` (or ``max_samples`` more samples).
+
+        On return the output has ramped to 0 V, the run is closed and the driver closed.
+
+        Raises
+        ------
+        DriverError
+            If the driver cannot be opened.
+        """
+        self._warm_up()
+        self.driver.open(self._fs, self._n)
+        self._running = True
+        stop_at = None if max_samples is None else self._sample + int(max_samples)
+        gc.collect()
+        gc.freeze()  # start-up objects leave the collector's scans: shorter pauses in the loop
+        mono = time.monotonic
+        now = mono()
+        self._started_at = now
+        self._t_anchor, self._k_anchor = now, self._sample
+        next_status = now
+        next_stats = now + self._stats_every_s
+        next_health = now
+        n = self._n
+        shutting_down = False
+        give_up = math.inf
+        try:
+            while True:
+                k = self._sample
+                if self._stop_requested or (stop_at is not None and k >= stop_at):
+                    if not shutting_down:
+                        shutting_down = True
+                        self._begin_shutdown()
+                        # a driver that cannot output must not hold the shutdown forever
+                        give_up = mono() + max(1.0, 4.0 * self._ramp_n * self._dt)
+                    if not self._ramping or mono() > give_up:
+                        break
+                # ---- pacing and lateness
+                if self._blocks == 1:  # the first block loads the driver's kernels: the clock starts after it
+                    self._t_anchor, self._k_anchor = mono(), k
+                expected = self._t_anchor + (k - self._k_anchor + n) * self._dt
+                now = mono()
+                if self._pace == "software" and now < expected:
+                    wait = expected - now - self._spin_s
+                    if wait > 0:
+                        time.sleep(wait)
+                    while mono() < expected:
+                        pass
+                    now = mono()
+                late_flag = 0
+                if self._pace != "none" and self._blocks > 0:
+                    lateness = now - expected
+                    if lateness < 0.0:  # a driver clock ran ahead of the estimate: re-anchor
+                        self._t_anchor += lateness
+                        lateness = 0.0
+                    self._hist[min(int(lateness * 1e5), _N_BINS)] += 1
+                    if lateness > self._block_s:
+                        self._late_blocks += 1
+                        late_flag = T.FLAG_LATE
+                        if lateness > self._worst_late_s:
+                            self._worst_late_s = lateness
+                        if lateness > self._buffer_s:
+                            self._overrun(k, lateness, now)
+                # ---- one block
+                try:
+                    self._block(k, late_flag)
+                except Exception as err:  # the loop never dies of a bug: fault and carry on
+                    self._internal_error(err)
+                end = mono()
+                work = end - now
+                self._work_sum_s += work
+                if work > self._work_max_s:
+                    self._work_max_s = work
+                self._blocks += 1
+                # ---- housekeeping, a few times a second
+                if end >= next_health:
+                    next_health = end + self._health_every_s
+                    self._poll_health()
+                if end >= next_status:
+                    next_status = end + self._status_every_s
+                    self._safe_sink("on_status", self.status())
+                if end >= next_stats:
+                    next_stats = end + self._stats_every_s
+                    if self._run is not None:
+                        self._safe_sink("on_stats", self.stats())
+        finally:
+            self._running = False
+            self._close_run("shutdown")
+            self._drain_inbox("the daemon is shutting down")
+            gc.unfreeze()
+            self.driver.close()
+
+    def _warm_up(self) -> None:
+        """Call every kernel of the block path once, so the first real block is not a compile."""
+        n = self._n
+        x, out, out2, out3 = np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n)
+        flags = np.zeros(n, np.uint8)
+        gen = ReferenceGenerator(self._fs, self._refgen.range_um, T.FLAG_REFERENCE_LIMITED)
+        gen.generate(0, x, flags, 0)
+        ShaperStage(self._shaper_stage.shaper, self._fs).process(x, out)
+        PIStage(self._model.pi).process(x, out)
+        LimiterStage(-1.0, 1.0, 1.0, self._fs).process(x, out, flags)
+        _idle_kernel(0.0, 0, self._ramp_n, 0.0, 0.0, 0, T.FLAG_RAMPING, x, out, out2, flags)
+        _sensor_kernel(out3, -1.0, 1.0, 1.0, 0.0, np.zeros(4), T.FLAG_SENSOR_INVALID, flags)
+        np.multiply(x, self._inv_gain, out=out)
+
+    def _block(self, k: int, late_flag: int) -> None:
+        if self._inbox or self._deferred:
+            self._apply_commands(k)
+        ref, shaped, vcmd, volt, flags = self._ref, self._shaped, self._vcmd, self._volt, self._flags
+        if self._armed:
+            self._refgen.generate(k, ref, flags, T.FLAG_ARMED | late_flag)
+            self._shaper_stage.process(ref, shaped)
+            if self._pi is not None:
+                self._pi.process(shaped, vcmd)
+            else:
+                np.multiply(shaped, self._inv_gain, out=vcmd)
+        else:
+            base = late_flag | (T.FLAG_FAULT if self.state == "fault" else 0)
+            _idle_kernel(self._ramp_v0, k - self._ramp_start, self._ramp_n, self._hold_ref, self._hold_shaped,
+                         base, T.FLAG_RAMPING, ref, shaped, vcmd, flags)
+        v_before = self._limiter.last_v
+        self._limiter.process(vcmd, volt, flags)
+        driver = self.driver
+        t_io = time.monotonic()
+        try:
+            driver.write_block(k, volt)
+        except Exception as err:
+            # nothing went out: the block is redone at the same index, its samples are lost
+            self._limiter.reset(v_before)
+            self._lost += self._n
+            self._driver_errors += 1
+            self._t_anchor += self._block_s  # the clock moved on without samples
+            self._io_error = f"write_block failed at sample {k}: {err}"
+            self._fault_now(k, "driver", self._io_error, k)
+            if self._pace == "none":
+                time.sleep(self._block_s)  # no hot loop on a driver that keeps failing
+            return
+        self._written = k + self._n
+        self._tracker.process(volt, self._track)
+        defl = self._defl
+        try:
+            driver.read_block(k, defl)
+        except Exception as err:
+            defl.fill(np.nan)
+            self._driver_errors += 1
+            self._io_error = f"read_block failed at sample {k}: {err}"
+            self._fault_now(k, "driver", self._io_error, k + self._n)
+        else:
+            self._io_error = None
+        io = time.monotonic() - t_io
+        if io > self._io_max_s:
+            self._io_max_s = io
+        code = _sensor_kernel(defl, self._sensor_lo, self._sensor_hi, self._max_invalid, self._stuck,
+                              self._sensor_state, T.FLAG_SENSOR_INVALID, flags)
+        if self._armed:
+            if code == 1:
+                self._fault_now(k, "sensor", f"{int(self._sensor_state[0])} consecutive invalid sensor samples "
+                                f"(nan or outside {list(self.config.sensor.range_um)} um) at sample {k + self._n - 1}, "
+                                f"more than sensor.max_invalid_samples = {self.config.sensor.max_invalid_samples}",
+                                k + self._n)
+            elif code == 2:
+                self._fault_now(k, "sensor", f"sensor stuck: {int(self._sensor_state[1]) + 1} identical samples at "
+                                f"sample {k + self._n - 1} (sensor.stuck_samples = {self.config.sensor.stuck_samples})",
+                                k + self._n)
+            if io > self._io_timeout_s:
+                self._fault_now(k, "watchdog", f"driver I/O took {io * 1e3:.1f} ms at sample {k}, more than "
+                                f"watchdog.io_timeout_ms = {self.config.watchdog.io_timeout_ms}", k + self._n)
+        try:
+            self.sink.on_block(k, ref, shaped, volt, defl, flags)
+        except RecordingError as err:
+            self._sink_errors += 1
+            self._run_failed(k, err, k + self._n)
+        except Exception as err:
+            self._sink_errors += 1
+            if self._sink_errors <= 3:
+                print(f"piezo-hil: sink error at sample {k}: {err!r}", file=sys.stderr)
+        self._sample = k + self._n
+        if self._ramping and self._sample >= self._ramp_start + self._ramp_n:
+            self._end_ramp(self._sample)
+
+    # ------------------------------------------------------------------ timing faults
+
+    def _overrun(self, k: int, lateness: float, now: float) -> None:
+        lost = int(round(lateness * self._fs))
+        self._lost += lost
+        self._overruns += 1
+        self._t_anchor = now - (k - self._k_anchor + self._n) * self._dt  # resynchronise
+        text = (f"block at sample {k} started {lateness * 1e3:.1f} ms late, beyond overrun.buffer_ms = "
+                f"{self.config.overrun.buffer_ms}; {lost} samples lost, clock resynchronised")
+        if self.config.overrun.action == "fault" and (self._armed or self._ramping):
+            self._fault_now(k, "overrun", text, k)
+        else:
+            self._event(k, "overrun", detail=text, lost_samples=lost)
+
+    def _internal_error(self, err: Exception) -> None:
+        self._internal_errors += 1
+        if self._internal_errors <= 3:
+            traceback.print_exc(file=sys.stderr)
+        if self._written > self._sample:  # the block went out but was not published
+            self._lost += self._written - self._sample
+            self._sample = self._written
+        try:
+            self._fault_now(self._sample, "internal", f"{type(err).__name__}: {err}", self._sample)
+        except Exception:
+            pass
+        if self._internal_errors > 100:
+            time.sleep(self._block_s)  # do not spin on a persistent bug
+
+    def _poll_health(self) -> None:
+        try:
+            h = self.driver.health()
+            self._driver_health = {"ok": bool(h.ok), "message": str(h.message), "details": dict(h.details)}
+        except Exception as err:
+            self._driver_health = {"ok": False, "message": f"health() raised {type(err).__name__}: {err}", "details": {}}
+        if not self._driver_health["ok"] and self.state != "fault":
+            self._fault_now(self._sample, "driver", f"driver health: {self._driver_health['message']}",
+                            self._sample)
+
+    # ------------------------------------------------------------------ state machine
+
+    def _fault_now(self, k: int, kind: str, cause: str, ramp_from: int) -> None:
+        """Enter the fault state (detected at sample ``k``); the ramp covers ``ramp_from`` on."""
+        self._faults_total += 1
+        if self.state == "fault":
+            return  # already ramping down or waiting: the first cause stands
+        fault = {"kind": kind, "cause": cause, "sample": k, "state": self.state, "time": time.time(),
+                 "voltage_v": self._limiter.last_v}
+        was_armed = self._armed
+        self.state = "fault"
+        self._fault = self._last_fault = fault
+        if was_armed:
+            self._start_ramp(ramp_from)
+        self._safe_sink("on_fault", fault)
+
+    def _start_ramp(self, start: int) -> None:
+        self._armed = False
+        self._pi = None
+        self._hold_ref = self._refgen.last_um
+        self._hold_shaped = float(self._shaped[-1])
+        self._ramp_v0 = self._limiter.last_v
+        self._ramp_start = start
+        self._ramping = True
+
+    def _end_ramp(self, sample: int) -> None:
+        self._ramping = False
+        self._hold_ref = self._hold_shaped = self._rest_reference()
+        self._event(sample, "ramp_end", voltage_v=self._limiter.last_v)
+        self._close_run("fault" if self.state == "fault" else ("shutdown" if self._stop_requested else "disarm"))
+
+    def _rest_reference(self) -> float:
+        lo, hi = self._refgen.range_um
+        return min(max(self._tracker.output(), lo), hi)
+
+    def _begin_shutdown(self) -> None:
+        if self._armed:
+            self.state = "disarmed"
+            self._start_ramp(self._sample)
+            self._event(self._sample, "shutdown", reason=self._stop_reason)
+
+    def _run_failed(self, k: int, err: Exception, ramp_from: int) -> None:
+        """Recording broke: no run goes unrecorded, so the output ramps down."""
+        self._fault_now(k, "recording", str(err), ramp_from)
+        self._close_run("recording error")
+
+    def _close_run(self, reason: str) -> None:
+        if self._run is None:
+            return
+        run, self._run = self._run, None
+        try:
+            self.sink.close_run(self._sample - 1, reason, self.stats())
+        except Exception as err:
+            self._sink_errors += 1
+            print(f"piezo-hil: closing run {run.get('path')} failed: {err}", file=sys.stderr)
+
+    def _open_run(self, label: str, k: int) -> str:
+        models = {"compensation": model_to_dict(self._model)}
+        path = self.sink.open_run(label, k, models)
+        self._run = {"path": str(path), "label": label, "first_sample": k}
+        return str(path)
+
+    def _event(self, k: int, kind: str, **fields: Any) -> None:
+        self._safe_sink("on_event", {"event": kind, "sample": k, **fields})
+
+    def _safe_sink(self, method: str, payload: dict) -> None:
+        try:
+            getattr(self.sink, method)(payload)
+        except RecordingError as err:
+            self._sink_errors += 1
+            if self._run is not None:
+                self._run_failed(self._sample, err, self._sample)
+        except Exception as err:
+            self._sink_errors += 1
+            if self._sink_errors <= 3:
+                print(f"piezo-hil: sink.{method} failed: {err!r}", file=sys.stderr)
+
+    # ------------------------------------------------------------------ applying commands
+
+    def _drain_inbox(self, why: str) -> None:
+        with self._inbox_lock:
+            items, self._inbox = list(self._inbox), collections.deque()
+        for item in items + self._deferred:
+            if item.reply is None and item._claim():
+                item._finish(error_reply(f"shed: {why}", shed="stopping"))
+        self._deferred = []
+
+    def _apply_commands(self, k: int) -> None:
+        if self._deferred and not self._ramping:
+            deferred, self._deferred = self._deferred, []
+            for item in deferred:
+                self._apply_one(item, k)
+        for _ in range(self._max_per_block):
+            if not self._inbox:
+                break
+            item = self._inbox.popleft()
+            if item.reply is not None:  # refused before reaching us: only recorded
+                self._safe_sink("on_command", {"command": item.command, "reply": item.reply, "sample": k})
+                continue
+            if self._ramping and self._io_error is None and isinstance(item.command, Arm):
+                self._deferred.append(item)  # takes effect when the ramp to 0 V ends
+                continue
+            self._apply_one(item, k)
+
+    def _apply_one(self, item: PendingCommand, k: int) -> None:
+        if not item._claim():
+            self._counters["timeouts"] += 1
+            return
+        cmd = item.command
+        try:
+            reply = self._apply(cmd, item.prepared, k)
+        except (PiezoHilError, ValueError) as err:
+            reply = error_reply(f"{cmd.type}: {err}", sample=k)
+        except Exception as err:
+            self._internal_errors += 1
+            reply = error_reply(f"{cmd.type}: internal error {type(err).__name__}: {err}", sample=k)
+        if reply.get("ok"):
+            self._counters["applied"] += 1
+        else:
+            self._counters["refused"] += 1
+        item._finish(reply)
+        recorded = reply if not isinstance(cmd, Status) else {key: reply.get(key) for key in _STATUS_RECORD_KEYS}
+        self._safe_sink("on_command", {"command": cmd.to_dict(), "reply": recorded, "sample": k})
+
+    def _refuse_unless_armed(self, cmd: Any) -> None:
+        if not self._armed:
+            if self.state == "fault":
+                raise CommandError(f"refused in state 'fault' ({self._fault['cause'] if self._fault else ''}); "
+                                   "send arm once the cause is gone")
+            raise CommandError(f"refused in state '{self.state}': send arm first")
+
+    def _apply(self, cmd: Any, prepared: Any, k: int) -> dict[str, Any]:
+        ok: dict[str, Any] = {"ok": True, "sample": k}
+        if isinstance(cmd, Status):
+            return {**ok, **self.status()}
+        if isinstance(cmd, (Step, Sine, Trajectory)):
+            self._refuse_unless_armed(cmd)
+            self._refgen.start(prepared, k)
+            return {**ok, "reference": prepared.description, "end_sample": k + prepared.n_samples}
+        if isinstance(cmd, Arm):
+            return {**ok, **self._arm(cmd.label, k)}
+        if isinstance(cmd, Disarm):
+            return {**ok, **self._disarm(k)}
+        if isinstance(cmd, ShaperCommand):
+            stage = self._shaper_stage.with_shaper(prepared)
+            if not self._armed:
+                stage.reset(self._hold_ref)
+            self._shaper_stage = stage
+            self._shaper_override = (cmd.omega_n_rad_s, cmd.zeta)
+            info = _shaper_info(prepared, stage)
+            self._event(k, "shaper", shaper=info)
+            return {**ok, "shaper": info}
+        if isinstance(cmd, HysteresisCompensation):
+            if self._armed:
+                self._pi = PIStage.inverse_of(self._model.pi, self._tracker.state) if cmd.enabled else None
+            self._hyst = cmd.enabled
+            self._event(k, "hysteresis_compensation", enabled=cmd.enabled)
+            return {**ok, "enabled": cmd.enabled}
+        if isinstance(cmd, (RunStart, RunStop)):
+            self._refuse_unless_armed(cmd)
+            if self._ramping:
+                raise CommandError("refused while the output ramps to 0 V")
+            label = cmd.label if isinstance(cmd, RunStart) else self._session_label
+            closed = self._run["path"] if self._run else None
+            self._close_run(cmd.type)
+            try:
+                path = self._open_run(label, k)
+            except RecordingError as err:
+                self._fault_now(k, "recording", f"cannot open the next run: {err}", k)
+                raise CommandError(f"cannot open the next run ({err}); the output ramps to 0 V") from None
+            return {**ok, "run": path, "closed": closed, "label": label}
+        if isinstance(cmd, ReloadModel):
+            if self._armed or self._ramping:
+                raise CommandError(f"refused in state '{self.state}'" + (" while ramping" if self._ramping else "")
+                                   + ": disarm first")
+            self._install_model(prepared, cmd.path)
+            self._shaper_stage = ShaperStage(self._design_shaper(self._shaper_stage.shaper.name,
+                                                                 *self._shaper_override), self._fs)
+            self._shaper_stage.reset(self._hold_ref)
+            self._event(k, "reload_model", path=cmd.path)
+            return {**ok, "model": self._model_info()}
+        raise CommandError(f"unsupported command type {cmd.type!r}")
+
+    def _arm(self, label: str, k: int) -> dict[str, Any]:
+        if self._armed:
+            return {"state": "armed", "run": self._run["path"] if self._run else None, "note": "already armed"}
+        if self._io_error is not None:
+            raise CommandError(f"refused: the driver failed on the last block ({self._io_error})")
+        if self._ramping:
+            raise CommandError("refused: the output is still ramping to 0 V")
+        health = self._driver_health
+        try:
+            h = self.driver.health()
+            health = {"ok": bool(h.ok), "message": str(h.message), "details": dict(h.details)}
+            self._driver_health = health
+        except Exception as err:
+            raise CommandError(f"refused: driver health() raised {type(err).__name__}: {err}") from None
+        if not health["ok"]:
+            raise CommandError(f"refused: driver not healthy ({health['message']})")
+        if self._sensor_state[0] > 0:
+            raise CommandError(f"refused: the sensor's last {int(self._sensor_state[0])} samples are invalid "
+                               f"(nan or outside {list(self.config.sensor.range_um)} um)")
+        # bumpless: start the reference where the model says the actuator rests, the
+        # compensator from the matching state, so the first voltage is the current one
+        z = self._tracker.state
+        lo, hi = self._refgen.range_um
+        start = min(max(self._tracker.output(), lo), hi) if self._hyst else min(max(0.0, lo), hi)
+        pi = PIStage.inverse_of(self._model.pi, z) if self._hyst else None
+        path = self._open_run(label, k)  # RecordingError: refused, nothing changed
+        self._session_label = label
+        self._pi = pi
+        self._refgen.start(hold_program(start), k)
+        self._shaper_stage.reset(start)
+        self._sensor_state[1] = 0.0
+        previous = self._fault
+        self._fault = None
+        self.state = "armed"
+        self._armed = True
+        self._event(k, "arm", label=label, reference_um=start, cleared_fault=previous)
+        return {"state": "armed", "run": path, "reference_um": start}
+
+    def _disarm(self, k: int) -> dict[str, Any]:
+        was = self.state
+        if self._armed:
+            self.state = "disarmed"
+            self._start_ramp(k)
+        elif self.state == "fault":
+            self.state = "disarmed"
+            self._fault = None
+        self._event(k, "disarm", previous_state=was)
+        reply: dict[str, Any] = {"state": "disarmed", "previous_state": was}
+        if self._ramping:
+            reply["ramp_end_sample"] = self._ramp_start + self._ramp_n
+        if self._run:
+            reply["run"] = self._run["path"]
+        return reply
+
+    # ------------------------------------------------------------------ status
+
+    def _model_info(self) -> dict[str, Any]:
+        m = self._model
+        return {
+            "path": self._model_path,
+            "operators": int(m.pi.n_operators),
+            "input_range_v": list(m.input_range_v),
+            "output_range_um": list(m.output_range_um),
+            "gain_um_per_v": float(m.gain_um_per_v),
+            "omega_n_rad_s": float(m.dynamics.omega_n),
+            "zeta": float(m.dynamics.zeta),
+            "provenance": m.provenance,
+        }
+
+    def lateness_percentiles_us(self, quantiles=(0.5, 0.99, 0.999)) -> dict[str, float | None]:
+        """Block lateness percentiles (us, upper bin edge, resolution :data:`LATENESS_BIN_US`)."""
+        hist = self._hist
+        total = int(hist.sum())
+        out: dict[str, float | None] = {}
+        cum = np.cumsum(hist)
+        for q in quantiles:
+            name = "p" + f"{q * 100:g}".replace(".", "")
+            if total == 0:
+                out[name] = None
+                continue
+            idx = int(np.searchsorted(cum, math.ceil(q * total)))
+            out[name] = (idx + 1) * LATENESS_BIN_US
+        return out
+
+    def stats(self) -> dict[str, Any]:
+        """Loop statistics (published in status, recorded in runs)."""
+        blocks = max(1, self._blocks)
+        elapsed = time.monotonic() - self._started_at if self._started_at else 0.0
+        return {
+            "sample": self._sample,
+            "blocks": self._blocks,
+            "pacing": self._pace,
+            "elapsed_s": elapsed,
+            "samples_per_s": (self._blocks * self._n / elapsed) if elapsed > 0 else None,
+            "late_blocks": self._late_blocks,
+            "worst_lateness_us": self._worst_late_s * 1e6 if self._pace != "none" else None,
+            "lateness_us": self.lateness_percentiles_us() if self._pace != "none" else None,
+            "lost_samples": self._lost,
+            "repeated_samples": 0,
+            "overruns": self._overruns,
+            "work_us_mean": self._work_sum_s / blocks * 1e6,
+            "work_us_max": self._work_max_s * 1e6,
+            "io_us_max": self._io_max_s * 1e6,
+            "driver_errors": self._driver_errors,
+            "sink_errors": self._sink_errors,
+            "internal_errors": self._internal_errors,
+            "faults": self._faults_total,
+            "sensor_invalid_samples": int(self._sensor_state[3]),
+            "commands": {**self._counters, "queued": len(self._inbox), "shed_reasons": dict(self._shed_reasons)},
+        }
+
+    def status(self) -> dict[str, Any]:
+        """The daemon's state, as published on ``status`` and returned by the status command."""
+        lim = self._limiter
+        return {
+            "rig": self.config.rig,
+            "state": self.state,
+            "ramping": self._ramping,
+            "sample": self._sample,
+            "sample_rate_hz": self._fs,
+            "block_size": self._n,
+            "time": time.time(),
+            "shaper": _shaper_info(self._shaper_stage.shaper, self._shaper_stage),
+            "hysteresis_compensation": self._hyst,
+            "model": self._model_info(),
+            "reference": {**self._refgen.program.description, "start_sample": self._refgen.start_sample,
+                          "value_um": float(self._refgen.last_um)},
+            "output_v": lim.last_v,
+            "limits": {"v_min": lim.v_min, "v_max": lim.v_max, "slew_v_per_s": lim.slew_v_per_s,
+                       "reference_range_um": list(self._refgen.range_um)},
+            "fault": self._fault,
+            "last_fault": self._last_fault,
+            "run": dict(self._run) if self._run else None,
+            "driver": {"name": getattr(self.driver, "name", type(self.driver).__name__), **self._driver_health},
+            "loop": self.stats(),
+        }

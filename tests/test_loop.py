@@ -1,0 +1,463 @@
+"""Tests of the control loop with the simulated cantilever and no Zenoh.
+
+The loop runs unpaced in a thread; commands go through ``submit`` as the daemon's would,
+and a memory sink keeps every block, so each test checks the signals sample by sample.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from drivers.sim import create as create_sim
+from piezo_hil import telemetry as T
+from piezo_hil.commands import parse_command
+from piezo_hil.config import config_from_dict
+from piezo_hil.dynamics import SecondOrder
+from piezo_hil.errors import RecordingError
+from piezo_hil.hysteresis import PIModel
+from piezo_hil.loop import ControlLoop, _idle_kernel, _idle_kernel_py, _sensor_kernel, _sensor_kernel_py
+from piezo_hil.modelfile import CompensationModel
+from piezo_hil.shaping import shaper
+
+FS = 20_000.0
+N = 20
+
+
+def make_model(gain_um_per_v: float = 0.375) -> CompensationModel:
+    r = np.array([0.0, 5.0, 10.0, 15.0, 20.0, 25.0])
+    h = np.array([0.24, 0.05, 0.04, 0.03, 0.02, 0.01])
+    return CompensationModel(PIModel(r, h), SecondOrder(3092.0, 0.029), (-40.0, 40.0), (-15.0, 15.0),
+                             gain_um_per_v, {"tool": "tests/test_loop.py"})
+
+
+class MemorySink:
+    """Keeps every block and every callback (a real sink, in memory)."""
+
+    def __init__(self, fail_open: bool = False) -> None:
+        self.blocks: list[tuple] = []
+        self.runs: list[dict] = []
+        self.commands: list[dict] = []
+        self.faults: list[dict] = []
+        self.events: list[dict] = []
+        self.statuses: list[dict] = []
+        self.fail_open = fail_open
+        self.lock = threading.Lock()
+
+    def on_block(self, k, ref, shaped, volt, defl, flags):
+        with self.lock:
+            self.blocks.append((k, ref.copy(), shaped.copy(), volt.copy(), defl.copy(), flags.copy()))
+
+    def open_run(self, label, first_sample, models):
+        if self.fail_open:
+            raise RecordingError("runs folder /nowhere is not writable: Permission denied")
+        self.runs.append({"label": label, "first": first_sample, "last": None, "models": models})
+        return f"mem://{label}/{len(self.runs)}"
+
+    def close_run(self, last_sample, reason, stats):
+        self.runs[-1]["last"] = last_sample
+        self.runs[-1]["reason"] = reason
+
+    def on_command(self, record):
+        self.commands.append(record)
+
+    def on_fault(self, fault):
+        self.faults.append(fault)
+
+    def on_event(self, event):
+        self.events.append(event)
+
+    def on_status(self, status):
+        self.statuses.append(status)
+
+    def on_stats(self, stats):
+        pass
+
+    def signals(self) -> dict[str, np.ndarray]:
+        with self.lock:
+            blocks = list(self.blocks)
+        names = ("sample", "reference_um", "shaped_um", "voltage_v", "deflection_um", "flags")
+        out = {name: np.concatenate([b[i] for b in blocks]) for i, name in enumerate(names) if i}
+        out["sample"] = np.concatenate([np.arange(b[0], b[0] + len(b[1])) for b in blocks])
+        return out
+
+    def wait_for_sample(self, k: int, timeout_s: float = 10.0) -> None:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            with self.lock:
+                if self.blocks and self.blocks[-1][0] + N > k:
+                    return
+            time.sleep(0.005)
+        raise AssertionError(f"the loop did not reach sample {k} within {timeout_s} s")
+
+
+def make_loop(config: dict | None = None, model: CompensationModel | None = None, driver=None,
+              sink: MemorySink | None = None) -> tuple[ControlLoop, MemorySink]:
+    base = {"pacing": {"enabled": False}, "limits": {"v_min": -45.0, "v_max": 45.0}}
+    cfg = config_from_dict({**base, **(config or {})})
+    sink = sink or MemorySink()
+    loop = ControlLoop(cfg, driver or create_sim({}), model or make_model(), sink)
+    return loop, sink
+
+
+@contextlib.contextmanager
+def running(loop: ControlLoop):
+    thread = threading.Thread(target=loop.run, daemon=True)
+    thread.start()
+    try:
+        yield loop
+    finally:
+        loop.request_stop("test done")
+        thread.join(30)
+        assert not thread.is_alive(), "the loop did not stop"
+
+
+def send(loop: ControlLoop, obj) -> dict:
+    import json
+
+    return loop.submit(parse_command(json.dumps(obj).encode(), loop.command_limits), timeout_s=10)
+
+
+def assert_contiguous(sig):
+    s = sig["sample"]
+    assert s[0] == 0 and np.all(np.diff(s) == 1), "sample indices must be contiguous from 0"
+
+
+def assert_within_limits(sig, v_min=-45.0, v_max=45.0, slew=400_000.0):
+    v = sig["voltage_v"]
+    assert v.min() >= v_min and v.max() <= v_max, f"voltage {v.min()}..{v.max()} outside [{v_min}, {v_max}]"
+    dv = np.abs(np.diff(np.concatenate(([0.0], v))))
+    assert dv.max() <= slew / FS * (1 + 1e-12), f"slew {dv.max()} V/sample > {slew / FS}"
+
+
+# ----------------------------------------------------------------------------- kernels
+
+
+def test_idle_kernel_ramps_linearly_to_zero_numba_equals_python():
+    for kern in (_idle_kernel, _idle_kernel_py):
+        v, ref, sh, fl = np.empty(10), np.empty(10), np.empty(10), np.empty(10, np.uint8)
+        kern(8.0, 0, 4, 1.5, 2.5, T.FLAG_FAULT, T.FLAG_RAMPING, ref, sh, v, fl)
+        np.testing.assert_allclose(v, [6.0, 4.0, 2.0, 0.0, 0, 0, 0, 0, 0, 0])
+        assert fl[:4].tolist() == [T.FLAG_FAULT | T.FLAG_RAMPING] * 4 and fl[4:].tolist() == [T.FLAG_FAULT] * 6
+        assert np.all(ref == 1.5) and np.all(sh == 2.5)
+
+
+def test_sensor_kernel_counts_runs_across_blocks():
+    for kern in (_sensor_kernel, _sensor_kernel_py):
+        state = np.array([0.0, 0.0, np.nan, 0.0])
+        flags = np.zeros(4, np.uint8)
+        assert kern(np.array([1.0, np.nan, np.nan, 200.0]), -100.0, 100.0, 3.0, 0.0, state, 16, flags) == 0
+        assert flags.tolist() == [0, 16, 16, 16] and state[0] == 3
+        flags[:] = 0
+        assert kern(np.array([np.nan, 2.0, 2.0, 2.0]), -100.0, 100.0, 3.0, 3.0, state, 16, flags) == 1
+        assert state[0] == 0 and state[3] == 4 and flags.tolist() == [16, 0, 0, 0]
+        assert kern(np.array([2.0, 3.0]), -100.0, 100.0, 3.0, 3.0, state, 16, flags[:2]) == 2  # 2.0 four times
+
+
+# ----------------------------------------------------------------------------- the chain
+
+
+def test_arm_is_bumpless_and_a_step_gives_the_expected_reference_and_shaped_signal():
+    loop, sink = make_loop()
+    with running(loop):
+        arm = send(loop, {"type": "arm", "label": "step"})
+        assert arm["ok"] and arm["state"] == "armed" and arm["reference_um"] == 0.0
+        step = send(loop, {"type": "step", "target_um": 10.0})
+        assert step["ok"] and step["sample"] > arm["sample"]
+        k0 = step["sample"]
+        sink.wait_for_sample(k0 + 2000)
+    sig = sink.signals()
+    assert_contiguous(sig)
+    i0 = int(np.searchsorted(sig["sample"], k0))
+    ia = int(np.searchsorted(sig["sample"], arm["sample"]))
+    ref, shaped, volt = sig["reference_um"], sig["shaped_um"], sig["voltage_v"]
+    assert np.all(ref[ia:i0] == 0.0) and np.all(ref[i0:i0 + 2000] == 10.0)
+    assert np.all(np.abs(volt[ia:i0]) < 1e-9), "arming must not move the output"
+    # ZVD design: three impulses 1 : 2K : K^2 at 0, T/2, T (independent formula)
+    K = np.exp(-0.029 * np.pi / np.sqrt(1 - 0.029**2))
+    period = 2 * np.pi / (3092.0 * np.sqrt(1 - 0.029**2))
+    delay = int(np.ceil(period * FS))
+    assert shaped[i0 - 1] == 0.0
+    assert shaped[i0] == pytest.approx(10.0 / (1 + K) ** 2, abs=10.0 * 0.05)
+    assert np.all(np.diff(shaped[i0:i0 + delay + 2]) >= -1e-12), "a ZVD-shaped step rises monotonically"
+    np.testing.assert_allclose(shaped[i0 + delay + 1:i0 + 2000], 10.0, atol=1e-9)
+    assert np.all(sig["flags"][ia:i0 + 2000] & T.FLAG_ARMED)
+    assert_within_limits(sig)
+
+
+def test_pi_inverse_output_reproduces_the_shaped_reference_through_the_model():
+    model = make_model()
+    loop, sink = make_loop(model=model)
+    with running(loop):
+        send(loop, {"type": "arm"})
+        k0 = send(loop, {"type": "sine", "amplitude_um": 6.0, "frequency_hz": 50.0, "offset_um": 2.0, "cycles": 2})["sample"]
+        sink.wait_for_sample(k0 + 1000)
+    sig = sink.signals()
+    j = np.arange(800)
+    i0 = int(np.searchsorted(sig["sample"], k0))
+    np.testing.assert_allclose(sig["reference_um"][i0:i0 + 800], 2.0 + 6.0 * np.sin(2 * np.pi * 50 * j / FS), atol=1e-12)
+    # the direct model driven by the commanded voltage gives back the shaped reference
+    armed = np.flatnonzero(sig["flags"] & T.FLAG_ARMED)
+    end = armed[-1] + 1  # before the shutdown ramp
+    assert not np.any(sig["flags"][:end] & (T.FLAG_VOLTAGE_CLAMPED | T.FLAG_SLEW_LIMITED))
+    y = model.pi.run(sig["voltage_v"][:end])
+    np.testing.assert_allclose(y, sig["shaped_um"][:end], atol=1e-9)
+
+
+def test_linear_mode_uses_the_gain_and_the_limits_hold_sample_by_sample():
+    model = make_model(gain_um_per_v=0.2)  # 15 um needs 75 V: beyond the 45 V limit
+    loop, sink = make_loop(model=model, config={"compensation": {"hysteresis_compensation": False, "shaper": "none"}})
+    with running(loop):
+        send(loop, {"type": "arm"})
+        k0 = send(loop, {"type": "step", "target_um": 15.0})["sample"]
+        sink.wait_for_sample(k0 + 200)
+        k1 = send(loop, {"type": "step", "target_um": 4.0})["sample"]
+        sink.wait_for_sample(k1 + 200)
+    sig = sink.signals()
+    assert_within_limits(sig)
+    i0 = int(np.searchsorted(sig["sample"], k0))
+    i1 = int(np.searchsorted(sig["sample"], k1))
+    v = sig["voltage_v"]
+    assert v[i0] == pytest.approx(20.0) and sig["flags"][i0] & T.FLAG_SLEW_LIMITED  # 20 V per sample
+    assert np.all(v[i0 + 2:i1] == 45.0) and np.all(sig["flags"][i0 + 2:i1] & T.FLAG_VOLTAGE_CLAMPED)
+    np.testing.assert_allclose(v[i1 + 2:i1 + 200], 4.0 / 0.2)
+    end = np.flatnonzero(sig["flags"] & T.FLAG_ARMED)[-1] + 1
+    np.testing.assert_allclose(v[i1 + 2:end], sig["shaped_um"][i1 + 2:end] / 0.2)
+
+
+def test_trajectory_is_followed_then_held():
+    loop, sink = make_loop()
+    with running(loop):
+        send(loop, {"type": "arm"})
+        reply = send(loop, {"type": "trajectory", "points_um": [0.0, 5.0, -5.0, 1.0], "sample_rate_hz": 1000.0})
+        assert reply["ok"] and reply["end_sample"] - reply["sample"] == 61
+        sink.wait_for_sample(reply["end_sample"] + 100)
+    sig = sink.signals()
+    i0 = int(np.searchsorted(sig["sample"], reply["sample"]))
+    expect = np.interp(np.arange(161) / FS, [0.0, 0.001, 0.002, 0.003], [0.0, 5.0, -5.0, 1.0])
+    np.testing.assert_allclose(sig["reference_um"][i0:i0 + 161], expect, atol=1e-12)
+
+
+# ----------------------------------------------------------------------------- commands
+
+
+def test_bad_commands_change_nothing():
+    loop, sink = make_loop()
+    with running(loop):
+        r = send(loop, {"type": "step", "target_um": 5.0})
+        assert not r["ok"] and "refused in state 'disarmed': send arm first" in r["error"]
+        send(loop, {"type": "arm"})
+        before = loop.status()
+        for bad in ({"type": "run_start", "label": "x"},):
+            pass
+        r = send(loop, {"type": "shaper", "name": "zv", "zeta": 0.99})
+        assert r["ok"] is True  # a valid (if odd) design is accepted
+        r = send(loop, {"type": "reload_model", "path": "/nonexistent/m.json"})
+        assert not r["ok"] and "cannot read" in r["error"]
+        r = send(loop, {"type": "reload_model", "path": "configs/daemon_sim.json"})
+        assert not r["ok"]
+        after = loop.status()
+        assert after["state"] == before["state"] == "armed"
+        assert after["model"] == before["model"]
+    recorded = [c["reply"]["ok"] for c in sink.commands]
+    assert recorded.count(False) >= 3, "refused commands are recorded with their reply"
+
+
+def test_queue_overflow_is_shed_with_a_counted_reason_and_timeouts_withdraw_the_command():
+    loop, sink = make_loop({"commands": {"queue_size": 3}})
+    step = parse_command(b'{"type": "status"}', loop.command_limits)
+    pending = [loop.submit_nowait(step) for _ in range(5)]  # the loop is not running yet
+    shed = [p.reply for p in pending if p.done()]
+    assert len(shed) == 2 and all("shed: command queue full (3 waiting" in r["error"] for r in shed)
+    # a command that times out is withdrawn: applying it later must not happen
+    late = pending[0].wait(0.01)
+    assert not late["ok"] and late["error"].startswith("timeout")
+    with running(loop):
+        assert pending[1].wait(10)["ok"] and pending[2].wait(10)["ok"]
+        st = send(loop, {"type": "status"})
+    assert st["loop"]["commands"]["shed"] == 2 and st["loop"]["commands"]["shed_reasons"] == {"queue_full": 2}
+    assert st["loop"]["commands"]["timeouts"] == 1
+
+
+def test_run_start_and_stop_cut_runs_without_a_gap():
+    loop, sink = make_loop()
+    with running(loop):
+        send(loop, {"type": "arm", "label": "base"})
+        a = send(loop, {"type": "run_start", "label": "zvd_test"})
+        assert a["ok"] and a["closed"] == "mem://base/1" and a["run"] == "mem://zvd_test/2"
+        b = send(loop, {"type": "run_stop"})
+        assert b["ok"] and b["label"] == "base"
+        d = send(loop, {"type": "disarm"})
+        sink.wait_for_sample(d["ramp_end_sample"] + 100)
+    runs = sink.runs
+    assert [r["label"] for r in runs] == ["base", "zvd_test", "base"]
+    assert runs[1]["first"] == runs[0]["last"] + 1 == a["sample"]
+    assert runs[2]["first"] == runs[1]["last"] + 1 == b["sample"]
+    assert runs[2]["last"] == d["ramp_end_sample"] - 1 + (d["ramp_end_sample"] % N and N - d["ramp_end_sample"] % N)
+    assert runs[2]["reason"] == "disarm"
+    assert runs[0]["models"]["compensation"]["pi"]["weights"][0] == 0.24
+
+
+def test_arm_refused_when_recording_cannot_start():
+    loop, sink = make_loop(sink=MemorySink(fail_open=True))
+    with running(loop):
+        r = send(loop, {"type": "arm"})
+        assert not r["ok"] and "not writable" in r["error"]
+        assert loop.status()["state"] == "disarmed"
+    assert np.all(sink.signals()["voltage_v"] == 0.0)
+
+
+# ----------------------------------------------------------------------------- faults
+
+
+def test_sensor_dropout_faults_and_ramps_to_zero_within_the_configured_time():
+    driver = create_sim({})
+    loop, sink = make_loop(driver=driver, config={"safety": {"ramp_ms": 10.0}})
+    ramp_n = 200
+    with running(loop):
+        send(loop, {"type": "arm"})
+        k0 = send(loop, {"type": "step", "target_um": 12.0})["sample"]
+        sink.wait_for_sample(k0 + 400)
+        driver.inject("sensor_dropout", start_sample=loop.sample + 20_000, duration_samples=400)
+        deadline = time.monotonic() + 10
+        while loop.state != "fault" and time.monotonic() < deadline:
+            time.sleep(0.002)
+        assert loop.state == "fault"
+        fault = sink.faults[0]
+        sink.wait_for_sample(fault["sample"] + ramp_n + 1000)
+        status = send(loop, {"type": "status"})
+        assert status["state"] == "fault" and "consecutive invalid sensor samples" in status["fault"]["cause"]
+        again = send(loop, {"type": "arm"})
+        assert again["ok"], again  # the dropout is over: re-arm works
+    sig = sink.signals()
+    assert_within_limits(sig)
+    i_f = int(np.searchsorted(sig["sample"], fault["sample"]))
+    v = sig["voltage_v"]
+    end = i_f + N + ramp_n  # the ramp starts at the next block and lasts ramp_ms
+    assert abs(v[i_f]) > 10.0
+    assert np.all(v[end:end + 500] == 0.0), "0 V within the configured ramp time"
+    steps = np.diff(v[i_f + N - 1:end])
+    assert np.all(steps <= 0) and np.ptp(steps) < 1e-9, "a linear ramp"
+    assert np.all(sig["flags"][i_f + N:end] & T.FLAG_RAMPING) and np.all(sig["flags"][i_f + N:end] & T.FLAG_FAULT)
+    assert np.all(sig["flags"][i_f:i_f + N] & T.FLAG_SENSOR_INVALID)
+
+
+def test_write_error_keeps_indices_contiguous_counts_lost_samples_and_rearms():
+    driver = create_sim({})
+    loop, sink = make_loop(driver=driver)
+    with running(loop):
+        send(loop, {"type": "arm"})
+        send(loop, {"type": "step", "target_um": 8.0})
+        driver.inject("write_error", start_sample=loop.sample + 20_000)
+        deadline = time.monotonic() + 10
+        while loop.state != "fault" and time.monotonic() < deadline:
+            time.sleep(0.002)
+        assert sink.faults and sink.faults[0]["kind"] == "driver" and "write_block failed" in sink.faults[0]["cause"]
+        time.sleep(0.02)  # the loop retries the refused block once per block period
+        refused = send(loop, {"type": "arm"})
+        assert not refused["ok"] and "refused" in refused["error"]
+        driver.clear_faults("write_error")
+        sink.wait_for_sample(sink.faults[0]["sample"] + 2000)
+        assert send(loop, {"type": "arm"})["ok"]
+        st = loop.stats()
+    assert st["driver_errors"] >= 2 and st["lost_samples"] == N * st["driver_errors"]
+    sig = sink.signals()
+    assert_contiguous(sig)
+    assert_within_limits(sig)
+
+
+class StallingDriver:
+    """The sim driver with one stall of ``stall_s`` in the block at ``at_sample`` (a VM stall)."""
+
+    def __init__(self, stall_s: float, at_sample: int) -> None:
+        self.inner = create_sim({})
+        self.name, self.self_clocked = "stalling-sim", False
+        self.stall_s, self.at = stall_s, at_sample
+
+    def open(self, fs, n):
+        self.inner.open(fs, n)
+
+    def close(self):
+        self.inner.close()
+
+    def write_block(self, k, v):
+        if k == self.at:
+            time.sleep(self.stall_s)
+        self.inner.write_block(k, v)
+
+    def read_block(self, k, out):
+        self.inner.read_block(k, out)
+
+    def health(self):
+        return self.inner.health()
+
+
+@pytest.mark.parametrize("action", ["fault", "resync"])
+def test_overrun_beyond_the_buffer_is_counted_and_handled_by_policy(action):
+    cfg = {"pacing": {"enabled": True}, "overrun": {"buffer_ms": 5.0, "action": action},
+           "watchdog": {"io_timeout_ms": 1000.0}}
+    loop, sink = make_loop(cfg, driver=StallingDriver(0.05, 4000))
+    with running(loop):
+        send(loop, {"type": "arm"})
+        sink.wait_for_sample(6000)
+        st = loop.stats()
+        state = loop.state
+    assert st["overruns"] >= 1 and st["lost_samples"] >= 0.03 * FS, st
+    assert state == ("fault" if action == "fault" else "armed")
+    if action == "fault":
+        assert sink.faults[0]["kind"] == "overrun" and "beyond overrun.buffer_ms = 5.0" in sink.faults[0]["cause"]
+    else:
+        assert any(e["event"] == "overrun" for e in sink.events)
+    assert_contiguous(sink.signals())
+
+
+def test_real_time_pacing_never_runs_ahead_of_the_clock():
+    loop, sink = make_loop({"pacing": {"enabled": True}})
+    t0 = time.monotonic()
+    with running(loop):
+        time.sleep(0.3)
+        st = loop.stats()
+    elapsed = time.monotonic() - t0
+    assert st["pacing"] == "software"
+    assert loop.sample <= elapsed * FS + 2 * N, "a paced loop cannot produce samples faster than real time"
+    assert st["lateness_us"]["p50"] is not None and st["worst_lateness_us"] >= 0.0
+
+
+def test_stop_while_armed_ramps_to_zero_and_closes_the_run():
+    loop, sink = make_loop()
+    with running(loop):
+        send(loop, {"type": "arm"})
+        send(loop, {"type": "step", "target_um": 10.0})
+        time.sleep(0.05)
+    sig = sink.signals()
+    assert sig["voltage_v"][-1] == 0.0 and abs(sig["voltage_v"]).max() > 10.0
+    assert sink.runs[-1]["reason"] == "shutdown" and sink.runs[-1]["last"] == sig["sample"][-1]
+    assert_within_limits(sig)
+
+
+def test_config_errors_fail_before_the_loop_runs():
+    from piezo_hil.errors import ConfigError
+
+    cfg = config_from_dict({"compensation": {"shaper": "nope"}})
+    with pytest.raises(ConfigError, match="compensation.shaper: unknown shaper name 'nope'"):
+        ControlLoop(cfg, create_sim({}), make_model())
+
+
+def test_status_reports_state_shaper_model_and_stats():
+    loop, sink = make_loop()
+    with running(loop):
+        st = send(loop, {"type": "status"})
+        sh = send(loop, {"type": "shaper", "name": "zv"})
+        st2 = send(loop, {"type": "status"})
+    assert st["ok"] and st["state"] == "disarmed" and st["shaper"]["name"] == "zvd"
+    expected = shaper("zv", 3092.0, 0.029)
+    assert sh["shaper"]["impulses"] == 2 and sh["shaper"]["duration_s"] == pytest.approx(expected.duration)
+    assert st2["shaper"]["name"] == "zv"
+    assert st["model"]["output_range_um"] == [-15.0, 15.0] and st["limits"]["v_max"] == 45.0
+    assert st["loop"]["lost_samples"] == 0 and st["driver"]["name"] == "sim"
+    rec = [c for c in sink.commands if c["command"]["type"] == "status"][0]
+    assert set(rec["reply"]) == {"ok", "sample", "state"}, "status replies are recorded abbreviated"
