@@ -248,9 +248,12 @@ class _Step(_Collector):
             row["error"] = str(exc)
             return row
         size = abs(final - initial)
+        settling = m.settling_time_s
+        if settling > t[-1] - opt.step_final_s:  # still moving where the final value is estimated
+            settling = math.inf
         row.update(
             overshoot_percent=m.overshoot_percent,
-            settling_time_ms=1e3 * m.settling_time_s,
+            settling_time_ms=1e3 * settling,
             rise_time_ms=1e3 * m.rise_time_s,
             peak_um=m.peak,
             peak_time_ms=1e3 * m.peak_time_s,
@@ -259,8 +262,9 @@ class _Step(_Collector):
             residual_vibration_um=m.residual_vibration,
             residual_vibration_percent=100.0 * m.residual_vibration / size if size > 0 else None,
         )
-        if math.isinf(m.settling_time_s):
-            row["note"] = f"not settled within the {row['window_ms']:.1f} ms record"
+        if math.isinf(settling):
+            row["note"] = (f"not settled within the {row['window_ms']:.1f} ms record (before its last "
+                           f"{1e3 * opt.step_final_s:g} ms, which give the final value)")
         return row
 
 
@@ -573,39 +577,51 @@ def _make_collectors(segments: list[Segment], fs: float, opt: AnalysisOptions, f
     return out
 
 
-def _health(stats: list[dict], faults: list[dict], flag_hist: np.ndarray, sample_count: int) -> dict[str, Any]:
-    """Loop health: the last value (counters) and the largest value of every numeric stat."""
-    last: dict[str, Any] = {}
-    worst: dict[str, float] = {}
-    for rec in stats:
-        flat = _flatten({k: v for k, v in rec.items() if k not in ("log_time_ns", "sample")})
-        for k, v in flat.items():
-            if isinstance(v, (int, float)) and not isinstance(v, bool):
-                last[k] = v
-                worst[k] = max(worst.get(k, -math.inf), v)
-    bits = {name: int(sum(flag_hist[v] for v in range(256) if v & bit))
-            for bit, name in _flag_names().items()}
+def _health(stats: list[dict], faults: list[dict], events: list[dict], flag_hist: np.ndarray,
+            sample_count: int, block_size: int | None) -> dict[str, Any]:
+    """Loop health of one run.
 
-    def pick(*names: str, use: dict) -> Any:
-        for n in names:
-            for k, v in use.items():
-                if k == n or k.endswith("." + n):
-                    return v
-        return None
+    ``/stats`` counters are the loop's since it started (they span runs), so the run's
+    share is the increase between its first and last ``/stats`` message; late blocks are
+    counted exactly from the ``late`` flag bit the loop sets on every sample of a late block.
+    """
+    flat = [_flatten({k: v for k, v in rec.items() if k != "log_time_ns"}) for rec in stats]
 
+    def series(name: str) -> list[float]:
+        return [v for f in flat for k, v in f.items()
+                if k == name and isinstance(v, (int, float)) and not isinstance(v, bool)]
+
+    def increase(name: str) -> Any:
+        v = series(name)
+        return (v[-1] - v[0]) if len(v) >= 2 else None
+
+    bits = {name: int(sum(int(flag_hist[v]) for v in range(256) if v & bit)) for bit, name in _flag_names().items()}
+    late_samples = bits.get("late", 0)
+    overrun_events = [e for e in events if e.get("event") == "overrun"]
+    overrun_faults = [f for f in faults if f.get("kind") == "overrun"]
+    lost_events = sum(int(e.get("lost_samples") or 0) for e in overrun_events)
+    lost_stats = increase("lost_samples")
+    worst = series("worst_lateness_us")
+    last = flat[-1] if flat else {}
     return {
-        "stats_messages": len(stats),
-        "late_blocks": pick("late_blocks", use=last),
-        "lost_samples": pick("lost_samples", use=last),
-        "repeated_samples": pick("repeated_samples", use=last),
-        "worst_lateness_us": pick("max_lateness_us", "worst_lateness_us", "lateness_max_us", "lateness_us.max",
-                                  use=worst),
+        "samples": sample_count,
+        "late_blocks": late_samples // block_size if block_size else increase("late_blocks"),
+        "late_samples": late_samples,
+        "lost_samples": max(lost_events, lost_stats or 0),
+        "overruns": len(overrun_events) + len(overrun_faults),
+        "worst_lateness_us": max(worst) if worst else None,
+        "lateness_us": {k.split(".", 1)[1]: v for k, v in last.items() if k.startswith("lateness_us.")} or None,
         "fault_count": len(faults),
         "faults": [{k: v for k, v in f.items() if k != "log_time_ns"} for f in faults[:100]],
-        "samples": sample_count,
         "flag_samples": bits,
-        "stats_last": last,
+        "stats_messages": len(stats),
+        "loop_totals": {k: v for k, v in last.items() if isinstance(v, (int, float)) and not isinstance(v, bool)},
     }
+
+
+def _block_size(info: Mapping[str, Any]) -> int | None:
+    size = (info.get("config") or {}).get("block_size")
+    return int(size) if isinstance(size, int) and not isinstance(size, bool) and size > 0 else None
 
 
 def _flag_names() -> dict[int, str]:
@@ -704,7 +720,7 @@ def analyze_run(path: str | Path, options: AnalysisOptions | None = None,
     opt = options or AnalysisOptions()
     t_start = time.perf_counter()
     rf = RunFile(path)
-    commands, faults, stats = rf.commands(), rf.faults(), rf.stats()  # pass 1 (no sample decoding)
+    commands, faults, stats, events = rf.commands(), rf.faults(), rf.stats(), rf.events()  # pass 1: no decoding
     summary = rf.summary()
     try:
         info = rf.info()
@@ -718,7 +734,7 @@ def analyze_run(path: str | Path, options: AnalysisOptions | None = None,
     run["commands"] = len(commands)
     result = RunAnalysis(run=run)
     if first is None or count == 0 or not fs > 0:
-        result.health = _health(stats, faults, np.zeros(256, np.int64), 0)
+        result.health = _health(stats, faults, events, np.zeros(256, np.int64), 0, None)
         result.analysis_s = time.perf_counter() - t_start
         return result
     shaper, hyst = initial_settings(info.get("config"))
@@ -766,7 +782,7 @@ def analyze_run(path: str | Path, options: AnalysisOptions | None = None,
     result.sines = [r for c, r in rows if isinstance(c, _Sine)]
     result.trajectories = [r for c, r in rows if isinstance(c, _Trajectory)]
     result.harmonic = _harmonics(result.sines, result.trajectories, opt)
-    result.health = _health(stats, faults, flag_hist, count)
+    result.health = _health(stats, faults, events, flag_hist, count, _block_size(info))
     if rf.truncated:
         run["truncated"], run["damage"] = True, rf.damage
     result.traces = {
@@ -885,7 +901,7 @@ def format_tables(result: RunAnalysis) -> str:
         line = (f"Harmonic response ({h['source']}, shaper {h['shaper']}, PI {_fmt(h['hysteresis_compensation'])}, "
                 f"{len(h['frequency_hz'])} points {h['frequency_hz'][0]:g}-{h['frequency_hz'][-1]:g} Hz): "
                 f"peak {p['magnitude_db']:.2f} dB at {p['frequency_hz']:.1f} Hz{' (edge of sweep)' if p['at_edge'] else ''}")
-        if d is not None:
+        if d is not None and not d["at_edge"]:
             line += f", dip {d['magnitude_db']:.2f} dB at {d['frequency_hz']:.1f} Hz"
         out += ["", line]
     errs = [f"  segment {s['index']} ({'step' if s in result.steps else 'sine'}): {s['error']}"
@@ -895,12 +911,13 @@ def format_tables(result: RunAnalysis) -> str:
     hl = result.health
     flags = hl["flag_samples"]
     out += ["", "Loop health: " + ", ".join([
-        f"late blocks {_fmt(hl['late_blocks'], 'd') if isinstance(hl['late_blocks'], int) else _fmt(hl['late_blocks'], 'g')}",
+        f"late blocks {_fmt(hl['late_blocks'], 'g')} ({flags.get('late', 0)} samples flagged late)",
         f"lost samples {_fmt(hl['lost_samples'], 'g')}",
+        f"overruns {hl['overruns']}",
         f"worst lateness {_fmt(hl['worst_lateness_us'], '.0f')} us",
         f"faults {hl['fault_count']}",
-        f"samples flagged late {flags.get('late', 0)}, sensor invalid {flags.get('sensor_invalid', 0)}, "
-        f"clamped {flags.get('voltage_clamped', 0)}",
+        f"sensor invalid {flags.get('sensor_invalid', 0)} samples",
+        f"voltage clamped {flags.get('voltage_clamped', 0)} samples",
     ])]
     if hl["stats_messages"] == 0:
         out.append("  (no /stats messages in this run)")
