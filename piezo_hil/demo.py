@@ -262,9 +262,9 @@ def format_table(result: dict) -> str:
         p_os, p_ts = (f"{paper[0]:g}", paper[1]) if paper else ("", "")
         note = ""
         if s["shaper"] == "none":
-            note = "amplifier lag 0.43 ms cuts 91.3 % to ~51 %"
+            note = "D(s) alone: 91.3 %; the amplifier's first-order lag brings it to ~51 %"
         elif s["shaper"] == "zv":
-            note = "paper's residual is model error; sim shaper is exact"
+            note = "ZV is the least robust shaper: residual from PI model error (paper: model/delay error)"
         rows.append((f"step 15 um, {s['shaper']} ({s['impulses']} imp): overshoot %", p_os,
                      f"{s['overshoot_percent']:.2f}", note))
         rows.append((f"step 15 um, {s['shaper']} ({s['impulses']} imp): 2 % settling (ms)", p_ts,

@@ -1,0 +1,84 @@
+"""The demo reproduces the paper's trends on the simulated cantilever (issue 2, "Done when")."""
+
+import json
+
+import numpy as np
+import pytest
+
+from piezo_hil.cli import main
+from piezo_hil.demo import format_table, run_experiments
+
+
+@pytest.fixture(scope="module")
+def result():
+    return run_experiments(20_000.0, seed=3, harmonic_points=8)
+
+
+def _step(result, name):
+    return next(s for s in result["steps"] if s["shaper"] == name)
+
+
+def test_identification_matches_the_paper(result):
+    ident = result["identification"]
+    assert abs(ident["omega_n_rad_s"] - 3092) / 3092 < 0.005
+    assert abs(ident["zeta"] - 0.029) / 0.029 < 0.05
+    assert abs(ident["amplitude_um_at_40v"] - 15.0) < 0.5
+
+
+def test_hysteresis_before_and_after(result):
+    h = result["hysteresis"]
+    assert abs(h["before_percent"] - 18.6) < 1.0, h
+    assert 0 < h["after_percent"] < 2.0, h
+    for row in result["tracking"]:
+        if row["frequency_hz"] == 1.0:
+            assert row["compensated"]["hysteresis_percent"] < 2.0, row
+            assert row["compensated"]["tracking_rms_um"] < row["uncompensated"]["tracking_rms_um"] / 3, row
+
+
+def test_step_table_trends(result):
+    none = _step(result, "none")
+    assert 45 < none["overshoot_percent"] < 56, none
+    assert none["settling_time_ms"] > 28.5, none
+    for name, impulses in (("zvd", 3), ("zvdd", 4)):
+        s = _step(result, name)
+        assert s["impulses"] == impulses
+        assert s["overshoot_percent"] < 1.0, s
+        assert s["settling_time_ms"] < 5.0, s
+    assert _step(result, "zv")["impulses"] == 2
+    assert {s["shaper"] for s in result["steps"]} >= {"none", "zv", "zvd", "zvdd", "ei", "mzv"}
+
+
+def test_harmonic_response_peak_is_removed_by_shaping(result):
+    h = result["harmonic"]
+    f = np.asarray(h["frequency_hz"])
+    assert max(h["none"]["magnitude_db"]) > 10  # the resonance at ~492 Hz, lightly damped
+    near = np.argmin(abs(f - 492))
+    for name in ("zvd", "zvdd"):
+        assert h[name]["magnitude_db"][near] < h["none"]["magnitude_db"][near] - 20
+
+
+def test_table_names_every_step(result):
+    text = format_table(result)
+    for s in result["steps"]:
+        assert f"{s['shaper']} ({s['impulses']} imp)" in text
+    assert "50.8" in text and "18.6" in text
+
+
+def test_cli_json_and_plots(tmp_path, capsys, monkeypatch):
+    import piezo_hil.demo as demo
+
+    monkeypatch.setattr(demo, "run_experiments",
+                        lambda fs, seed, out: run_experiments(fs, seed, out, harmonic_points=4))
+    assert main(["demo", "--json", "--out", str(tmp_path)]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert set(data) >= {"steps", "hysteresis"}
+    assert set(data["hysteresis"]) >= {"before_percent", "after_percent"}
+    for s in data["steps"]:
+        assert set(s) >= {"shaper", "impulses", "overshoot_percent", "settling_time_ms"}
+    for name in ("fig09_hysteresis.png", "fig11_steps.png", "fig12_harmonic.png", "model.json"):
+        assert (tmp_path / name).stat().st_size > 1000
+
+
+def test_cli_rejects_bad_sample_rate(capsys):
+    assert main(["demo", "--sample-rate", "500", "--no-plots"]) == 2
+    assert "500" in capsys.readouterr().err
