@@ -204,19 +204,32 @@ _sensor_kernel = njit(cache=True)(_sensor_kernel_py)
 
 
 class PendingCommand:
-    """A command on its way to the loop; :meth:`wait` returns its reply."""
+    """A command on its way to the loop; :meth:`wait` returns its reply.
 
-    __slots__ = ("command", "prepared", "reply", "_event", "_lock", "_cancelled")
+    ``on_done(pending)``, if given, is called once the reply exists, on the thread that
+    produced it (the loop's, or the submitter's for a command refused or shed at once):
+    it must be quick (e.g. hand the reply to another thread).
+    """
 
-    def __init__(self, command: Any, prepared: Any = None, reply: dict | None = None) -> None:
+    __slots__ = ("command", "prepared", "reply", "_event", "_lock", "_cancelled", "_on_done")
+
+    def __init__(self, command: Any, prepared: Any = None, reply: dict | None = None, on_done=None) -> None:
         self.command = command
         self.prepared = prepared
         self.reply = reply
         self._event = threading.Event()
         self._lock = threading.Lock()
         self._cancelled = False
+        self._on_done = on_done
         if reply is not None:
             self._event.set()
+
+    def _notify(self) -> None:
+        if self._on_done is not None:
+            try:
+                self._on_done(self)
+            except Exception:
+                traceback.print_exc(file=sys.stderr)
 
     def _claim(self) -> bool:
         """Loop side: take the command for applying (False if the caller gave up)."""
@@ -230,6 +243,7 @@ class PendingCommand:
         self.reply = reply
         self._event.set()
         self._lock.release()
+        self._notify()
 
     def done(self) -> bool:
         """True once the reply exists."""
@@ -239,11 +253,17 @@ class PendingCommand:
         """The reply; after ``timeout_s`` the command is withdrawn and an error returned."""
         if self._event.wait(timeout_s):
             return self.reply  # type: ignore[return-value]
+        return self.cancel(f"timeout: the loop did not handle the command within {timeout_s} s; nothing was changed")
+
+    def cancel(self, error: str) -> dict:
+        """Withdraw the command unless the loop has handled it; returns the reply either way."""
         with self._lock:
             if self.reply is not None:
                 return self.reply
             self._cancelled = True
-        return error_reply(f"timeout: the loop did not handle the command within {timeout_s} s; nothing was changed")
+            self.reply = error_reply(error)
+            self._event.set()
+        return self.reply
 
 
 _STATUS_RECORD_KEYS = ("ok", "sample", "state")
@@ -317,6 +337,7 @@ class ControlLoop:
         self._hyst = comp.hysteresis_compensation
         self._sample = 0
         self._written = 0
+        self._publish_now = False
         self._io_error: str | None = None
         self._install_model(model, model_path)
         try:
@@ -428,23 +449,32 @@ class ControlLoop:
         pending = self.submit_nowait(command)
         return pending.wait(self.config.commands.reply_timeout_s if timeout_s is None else timeout_s)
 
-    def submit_nowait(self, command: Any) -> PendingCommand:
-        """Queue a parsed command; the returned :class:`PendingCommand` gets the reply."""
+    def submit_nowait(self, command: Any, on_done=None) -> PendingCommand:
+        """Queue a parsed command; the returned :class:`PendingCommand` gets the reply.
+
+        ``on_done(pending)`` is called when the reply exists (see :class:`PendingCommand`).
+        """
         try:
             prepared = self._prepare(command)
         except Exception as err:  # a bad command never reaches the loop
             reply = error_reply(f"{command.type}: {err}")
             self.record_refused(command.to_dict(), reply)
-            return PendingCommand(command, reply=reply)
-        pending = PendingCommand(command, prepared)
+            pending = PendingCommand(command, reply=reply, on_done=on_done)
+            pending._notify()
+            return pending
+        pending = PendingCommand(command, prepared, on_done=on_done)
+        shed = None
         with self._inbox_lock:
             self._counters["received"] += 1
             if not self._running and self._stop_requested:
-                return self._shed(pending, "stopping", "the daemon is shutting down")
-            if len(self._inbox) >= self._queue_size:
-                return self._shed(pending, "queue_full",
+                shed = self._shed(pending, "stopping", "the daemon is shutting down")
+            elif len(self._inbox) >= self._queue_size:
+                shed = self._shed(pending, "queue_full",
                                   f"command queue full ({self._queue_size} waiting, commands.queue_size); retry later")
-            self._inbox.append(pending)
+            else:
+                self._inbox.append(pending)
+        if shed is not None:
+            shed._notify()
         return pending
 
     def record_refused(self, command: dict[str, Any], reply: dict[str, Any]) -> None:
@@ -487,10 +517,12 @@ class ControlLoop:
 
     # ------------------------------------------------------------------ the loop
 
-    def run(self, max_samples: int | None = None) -> None:
+    def run(self, max_samples: int | None = None, on_started=None) -> None:
         """Open the driver and loop until :meth:`request_stop` (or ``max_samples`` more samples).
 
-        On return the output has ramped to 0 V, the run is closed and the driver closed.
+        ``on_started()`` is called once the kernels are loaded and the driver is open, just
+        before the first block. On return the output has ramped to 0 V, the run is closed
+        and the driver closed.
 
         Raises
         ------
@@ -500,6 +532,8 @@ class ControlLoop:
         self._warm_up()
         self.driver.open(self._fs, self._n)
         self._running = True
+        if on_started is not None:
+            on_started()
         stop_at = None if max_samples is None else self._sample + int(max_samples)
         gc.collect()
         gc.freeze()  # start-up objects leave the collector's scans: shorter pauses in the loop
@@ -565,8 +599,9 @@ class ControlLoop:
                 if end >= next_health:
                     next_health = end + self._health_every_s
                     self._poll_health()
-                if end >= next_status:
+                if end >= next_status or self._publish_now:
                     next_status = end + self._status_every_s
+                    self._publish_now = False
                     self._safe_sink("on_status", self.status())
                 if end >= next_stats:
                     next_stats = end + self._stats_every_s
@@ -715,6 +750,7 @@ class ControlLoop:
             return  # already ramping down or waiting: the first cause stands
         fault = {"kind": kind, "cause": cause, "sample": k, "state": self.state, "time": time.time(),
                  "voltage_v": self._limiter.last_v}
+        self._publish_now = True
         was_armed = self._armed
         self.state = "fault"
         self._fault = self._last_fault = fault
@@ -733,6 +769,7 @@ class ControlLoop:
 
     def _end_ramp(self, sample: int) -> None:
         self._ramping = False
+        self._publish_now = True
         self._hold_ref = self._hold_shaped = self._rest_reference()
         self._event(sample, "ramp_end", voltage_v=self._limiter.last_v)
         self._close_run("fault" if self.state == "fault" else ("shutdown" if self._stop_requested else "disarm"))
@@ -802,6 +839,9 @@ class ControlLoop:
             if not self._inbox:
                 break
             item = self._inbox.popleft()
+            if item._cancelled:  # the caller gave up waiting
+                self._counters["timeouts"] += 1
+                continue
             if item.reply is not None:  # refused before reaching us: only recorded
                 self._safe_sink("on_command", {"command": item.command, "reply": item.reply, "sample": k})
                 continue
@@ -924,11 +964,13 @@ class ControlLoop:
         self._fault = None
         self.state = "armed"
         self._armed = True
+        self._publish_now = True
         self._event(k, "arm", label=label, reference_um=start, cleared_fault=previous)
         return {"state": "armed", "run": path, "reference_um": start}
 
     def _disarm(self, k: int) -> dict[str, Any]:
         was = self.state
+        self._publish_now = True
         if self._armed:
             self.state = "disarmed"
             self._start_ramp(k)

@@ -1,0 +1,411 @@
+"""``piezo-hil serve``: the lab daemon around the control loop.
+
+One process serves one rig under the Zenoh key prefix ``piezo/<rig>``:
+
+- ``cmd``: a queryable taking one JSON command (:mod:`piezo_hil.commands`) and replying
+  ``{"ok": true, "sample": N, ...}`` once the loop has applied it at sample ``N``, or
+  ``{"ok": false, "error": "..."}``;
+- ``telemetry``: every sample, one CDR ``SampleBlock`` per loop block
+  (:func:`piezo_hil.telemetry.encode_block`; each block carries its ``first_sample``);
+- ``status``: JSON, ``status.rate_hz`` times a second and on every state change;
+- ``alive``: a liveliness token while the loop runs.
+
+While armed every sample goes into one MCAP run file (:class:`~piezo_hil.recording.RunWriter`)
+with every command and reply, every fault, the loop statistics, the config and the model.
+
+Threads: the loop runs on the main thread (SIGINT / SIGTERM ask it to ramp to 0 V, close
+the run and return; exit status 0). Zenoh's threads parse and validate commands and queue
+them to the loop without waiting; one I/O thread sends the replies and the status
+publications, so neither JSON nor a slow client ever runs on the loop's thread. Run files
+are finished (summary, footer) on short-lived threads.
+
+Examples
+--------
+Serve the simulated cantilever, then drive it from another terminal::
+
+    piezo-hil serve --listen tcp/127.0.0.1:7447
+    piezo-hil send --connect tcp/127.0.0.1:7447 '{"type": "arm"}'
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import queue
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+from .commands import error_reply, parse_command
+from .config import DEFAULT_CONFIG, DaemonConfig, load_config
+from .driver import Driver, load_driver
+from .errors import CommandError, ConfigError, PiezoHilError, RecordingError
+from .loop import ControlLoop, PendingCommand
+from .modelfile import CompensationModel, load_model
+from .recording import RunWriter, check_writable, json_dumps, run_path
+from .telemetry import encode_block
+from .zenoh_session import key, open_session
+
+__all__ = ["configure_serve", "run_serve", "Daemon", "DaemonSink"]
+
+
+class DaemonSink:
+    """The loop's sink in the daemon: telemetry on Zenoh, samples and records into the run file.
+
+    Runs on the loop thread (see :class:`~piezo_hil.loop.LoopSink`); the costly parts (JSON of
+    the status, finishing a run file) are handed to other threads.
+    """
+
+    def __init__(self, config: DaemonConfig) -> None:
+        self.config = config
+        self._fs = float(config.sample_rate_hz)
+        self._writer: RunWriter | None = None
+        self._telemetry = None
+        self._io: queue.SimpleQueue | None = None
+        self._closers: list[threading.Thread] = []
+        self.telemetry_errors = 0
+        self.last_run_error: str | None = None
+
+    def attach(self, telemetry_publisher, io_queue: queue.SimpleQueue) -> None:
+        """Publish telemetry on ``telemetry_publisher``; hand status publications to ``io_queue``."""
+        self._telemetry = telemetry_publisher
+        self._io = io_queue
+
+    # -- per block ------------------------------------------------------------------------
+
+    def on_block(self, first_sample, reference_um, shaped_um, voltage_v, deflection_um, flags) -> None:
+        pub = self._telemetry
+        if pub is not None:
+            payload = encode_block(first_sample, self._fs, reference_um, shaped_um, voltage_v, deflection_um, flags)
+            try:
+                pub.put(payload)
+            except Exception:
+                self.telemetry_errors += 1
+        writer = self._writer
+        if writer is not None:
+            try:
+                writer.write_samples(first_sample, reference_um, shaped_um, voltage_v, deflection_um, flags)
+            except RecordingError:
+                self._abandon(writer)
+                raise
+
+    # -- runs -----------------------------------------------------------------------------
+
+    def open_run(self, label: str, first_sample: int, models: dict[str, Any]) -> str:
+        """Open a run file in ``runs_dir`` (checked writable first).
+
+        Raises
+        ------
+        RecordingError
+            If the folder cannot be written or the file cannot be created.
+        """
+        runs_dir = Path(self.config.runs_dir)
+        check_writable(runs_dir)
+        path = run_path(runs_dir, self.config.rig, label)
+        n = 1
+        while path.exists():  # two runs started within the same millisecond
+            n += 1
+            path = run_path(runs_dir, self.config.rig, f"{label}-{n}")
+        self._writer = RunWriter(path, rig=self.config.rig, label=label, sample_rate_hz=self._fs,
+                                 config=self.config.to_dict(), models=models)
+        self.last_run_error = None
+        return str(path)
+
+    def close_run(self, last_sample: int, reason: str, stats: dict[str, Any]) -> None:
+        writer, self._writer = self._writer, None
+        if writer is None:
+            return
+        try:
+            writer.write_stats(stats, sample=last_sample)
+            writer.write_event({"event": "run_end", "reason": reason}, sample=last_sample)
+        except RecordingError as err:
+            self.last_run_error = str(err)
+        self._finish_later(writer)
+
+    def _abandon(self, writer: RunWriter) -> None:
+        if self._writer is writer:
+            self._writer = None
+        self._finish_later(writer)
+
+    def _finish_later(self, writer: RunWriter) -> None:
+        def finish() -> None:
+            try:
+                writer.close()
+            except RecordingError as err:
+                self.last_run_error = str(err)
+                print(f"piezo-hil serve: {err}", file=sys.stderr)
+
+        self._closers = [t for t in self._closers if t.is_alive()]
+        t = threading.Thread(target=finish, name="piezo-hil-run-close", daemon=False)
+        t.start()
+        self._closers.append(t)
+
+    def join(self, timeout_s: float = 30.0) -> None:
+        """Wait until every run file is finished."""
+        for t in self._closers:
+            t.join(timeout_s)
+        self._closers = []
+
+    # -- records --------------------------------------------------------------------------
+
+    def on_command(self, record: dict[str, Any]) -> None:
+        if self._writer is not None:
+            self._writer.write_command(record["command"], record["reply"], record["sample"])
+
+    def on_fault(self, fault: dict[str, Any]) -> None:
+        if self._writer is not None:
+            self._writer.write_fault(fault, sample=fault.get("sample"))
+
+    def on_event(self, event: dict[str, Any]) -> None:
+        if self._writer is not None:
+            self._writer.write_event(event, sample=event.get("sample"))
+
+    def on_stats(self, stats: dict[str, Any]) -> None:
+        if self._writer is not None:
+            self._writer.write_stats(stats, sample=stats.get("sample"))
+
+    def on_status(self, status: dict[str, Any]) -> None:
+        writer = self._writer
+        status["recording"] = writer.status() if writer is not None else None
+        status["telemetry_errors"] = self.telemetry_errors
+        status["last_run_error"] = self.last_run_error
+        if self._io is not None:
+            self._io.put(("status", status))
+
+
+def _preview(payload: bytes, limit: int = 200) -> str:
+    text = payload[:limit].decode("utf-8", errors="replace")
+    return text + ("..." if len(payload) > limit else "")
+
+
+class Daemon:
+    """The loop, its sink and the Zenoh interface of one rig.
+
+    Parameters
+    ----------
+    config : DaemonConfig
+    driver : Driver
+    model : CompensationModel
+    model_path : str, optional
+        Shown in status.
+    """
+
+    def __init__(self, config: DaemonConfig, driver: Driver, model: CompensationModel,
+                 model_path: str | None = None) -> None:
+        self.config = config
+        self.sink = DaemonSink(config)
+        self.loop = ControlLoop(config, driver, model, self.sink, model_path=model_path)
+        self._io: queue.SimpleQueue = queue.SimpleQueue()
+        self._io_thread: threading.Thread | None = None
+        self._session = None
+        self._token = None
+        self._started = threading.Event()
+        self.prefix = f"piezo/{config.rig}"
+
+    @classmethod
+    def from_config(cls, config: DaemonConfig) -> Daemon:
+        """Load the model and create the driver named in ``config``.
+
+        Raises
+        ------
+        ConfigError
+            No model configured, a bad model file, or an unknown / misconfigured driver.
+        """
+        if config.model is None:
+            raise ConfigError("model: no compensation model configured; set model = \"<file>.json\" in the config")
+        model = load_model(config.model)
+        driver = load_driver(config.driver.name, config.driver.options)
+        return cls(config, driver, model, str(config.model))
+
+    @property
+    def started(self) -> threading.Event:
+        """Set once the loop runs and the liveliness token is declared."""
+        return self._started
+
+    def stop(self, reason: str = "stop requested") -> None:
+        """Ask the daemon to ramp to 0 V, close the run and return from :meth:`serve`."""
+        self.loop.request_stop(reason)
+
+    # -- serving --------------------------------------------------------------------------
+
+    def serve(self, install_signals: bool = True) -> int:
+        """Open the Zenoh session and run the loop until stopped; returns the exit status."""
+        import zenoh
+
+        z = self.config.zenoh
+        try:
+            session = open_session(z.listen or None, z.connect or None, z.mode, z.options or None)
+        except Exception as err:
+            print(f"piezo-hil serve: cannot open the Zenoh session (listen {z.listen}, connect {z.connect}): {err}",
+                  file=sys.stderr)
+            return 1
+        self._session = session
+        rig = self.config.rig
+        json_enc = zenoh.Encoding.APPLICATION_JSON
+        status_pub = session.declare_publisher(key(rig, "status"), encoding=json_enc)
+        telemetry_pub = session.declare_publisher(
+            key(rig, "telemetry"), encoding=zenoh.Encoding.APPLICATION_CDR,
+            congestion_control=zenoh.CongestionControl.DROP)
+        self.sink.attach(telemetry_pub, self._io)
+        self._io_thread = threading.Thread(target=self._io_main, args=(status_pub, json_enc),
+                                           name="piezo-hil-io", daemon=True)
+        self._io_thread.start()
+        queryable = session.declare_queryable(key(rig, "cmd"), self._on_query)
+        previous = {}
+        if install_signals and threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                previous[sig] = signal.signal(sig, self._on_signal)
+        rc = 0
+        try:
+            self.loop.run(on_started=self._on_started)
+        except PiezoHilError as err:
+            print(f"piezo-hil serve: {err}", file=sys.stderr)
+            rc = 1
+        finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+            if self._token is not None:
+                self._token.undeclare()
+            queryable.undeclare()
+            self.sink.join()
+            self._io.put(("stop",))
+            self._io_thread.join(5.0)
+            try:
+                telemetry_pub.undeclare()
+                status_pub.undeclare()
+            finally:
+                session.close()
+        stats = self.loop.stats()
+        print(f"piezo-hil serve: stopped at sample {stats['sample']}: {stats['blocks']} blocks, "
+              f"{stats['late_blocks']} late, {stats['lost_samples']} samples lost", flush=True)
+        return rc
+
+    def _on_started(self) -> None:
+        self._token = self._session.liveliness().declare_token(key(self.config.rig, "alive"))
+        z = self.config.zenoh
+        where = []
+        if z.listen:
+            where.append("listening on " + ", ".join(z.listen))
+        if z.connect:
+            where.append("connected to " + ", ".join(z.connect))
+        stats = self.loop.stats()
+        print(f"piezo-hil serve: serving {self.prefix}/{{cmd,telemetry,status,alive}}; "
+              f"{'; '.join(where) or 'no endpoints'}; zenoh id {self._session.zid()}; "
+              f"driver {self.config.driver.name} at {self.config.sample_rate_hz:g} Hz, "
+              f"{self.config.block_size}-sample blocks, pacing {stats['pacing']}; runs in {self.config.runs_dir}",
+              flush=True)
+        self._started.set()
+
+    def _on_signal(self, signum, frame) -> None:
+        self.loop.request_stop(signal.Signals(signum).name)
+
+    # -- commands (Zenoh threads) ----------------------------------------------------------
+
+    def _on_query(self, query) -> None:
+        try:
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            try:
+                cmd = parse_command(payload, self.loop.command_limits)
+            except CommandError as err:
+                reply = error_reply(str(err))
+                self.loop.record_refused({"raw": _preview(payload)}, reply)
+                self._io.put(("reply", query, reply))
+                return
+            pending = self.loop.submit_nowait(cmd, on_done=self._on_done)
+            deadline = time.monotonic() + self.config.commands.reply_timeout_s
+            self._io.put(("track", query, pending, deadline))
+        except Exception as err:  # never let a query die without a reply
+            self._io.put(("reply", query, error_reply(f"internal error: {type(err).__name__}: {err}")))
+
+    def _on_done(self, pending: PendingCommand) -> None:
+        self._io.put(("done", pending))
+
+    def _io_main(self, status_pub, json_enc) -> None:
+        """Reply to queries and publish status, off the loop's thread."""
+        tracked: dict[int, tuple[Any, PendingCommand, float]] = {}
+
+        def answer(query, reply) -> None:
+            try:
+                query.reply(query.key_expr, json_dumps(reply, "reply"), encoding=json_enc)
+            except Exception as err:
+                print(f"piezo-hil serve: reply failed: {err}", file=sys.stderr)
+            finally:
+                try:
+                    query.drop()
+                except Exception:
+                    pass
+
+        while True:
+            try:
+                item = self._io.get(timeout=0.05)
+            except queue.Empty:
+                item = None
+            if item is not None:
+                kind = item[0]
+                if kind == "stop":
+                    break
+                if kind == "reply":
+                    answer(item[1], item[2])
+                elif kind == "track":
+                    _, query, pending, deadline = item
+                    if pending.done():
+                        answer(query, pending.reply)
+                    else:
+                        tracked[id(pending)] = (query, pending, deadline)
+                elif kind == "done":
+                    entry = tracked.pop(id(item[1]), None)
+                    if entry is not None:
+                        answer(entry[0], entry[1].reply)
+                elif kind == "status":
+                    try:
+                        status_pub.put(json_dumps(item[1], "status"))
+                    except Exception as err:
+                        print(f"piezo-hil serve: status publication failed: {err}", file=sys.stderr)
+            if tracked:
+                now = time.monotonic()
+                for ident, (query, pending, deadline) in list(tracked.items()):
+                    if now > deadline:
+                        del tracked[ident]
+                        timeout_s = self.config.commands.reply_timeout_s
+                        answer(query, pending.cancel(
+                            f"timeout: the loop did not handle the command within {timeout_s} s; nothing was changed"))
+        for query, pending, _ in tracked.values():
+            answer(query, pending.cancel("shed: the daemon is shutting down"))
+
+
+# ------------------------------------------------------------------------------ CLI
+
+
+def configure_serve(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``piezo-hil serve``."""
+    parser.add_argument("--config", metavar="FILE", type=Path, default=None,
+                        help=f"daemon config (TOML); default: the simulated cantilever, {DEFAULT_CONFIG}")
+    parser.add_argument("--rig", metavar="NAME", help="rig name: Zenoh key prefix piezo/<NAME>")
+    parser.add_argument("--runs", metavar="DIR", type=Path, help="folder for the run files (MCAP)")
+    parser.add_argument("--no-pace", action="store_true", help="run as fast as possible (no software clock)")
+    parser.add_argument("--listen", metavar="ENDPOINT", action="append",
+                        help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    parser.add_argument("--connect", metavar="ENDPOINT", action="append",
+                        help="Zenoh endpoint to connect to, e.g. a zenohd router (repeatable)")
+
+
+def run_serve(args: argparse.Namespace) -> int:
+    """Run the daemon until SIGINT / SIGTERM; 0 on a clean stop, 2 for a bad config, 1 otherwise."""
+    overrides: dict[str, Any] = {
+        "rig": args.rig,
+        "runs_dir": None if args.runs is None else str(args.runs),
+        "zenoh.listen": args.listen,
+        "zenoh.connect": args.connect,
+    }
+    if args.no_pace:
+        overrides["pacing.enabled"] = False
+    try:
+        config = load_config(args.config, overrides)
+        daemon = Daemon.from_config(config)
+    except PiezoHilError as err:
+        print(f"piezo-hil serve: {err}", file=sys.stderr)
+        return 2
+    return daemon.serve()
