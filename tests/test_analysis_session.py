@@ -413,3 +413,26 @@ def test_terminal_tables(step_run, capsys):
 def test_build_json_shape():
     assert build_json([RecordingError("x: not an MCAP file")], ["x"]) == {
         "runs": [{"path": "x", "error": "x: not an MCAP file"}]}
+
+
+def test_report_writes_markdown_and_figures(step_run, tmp_path, capsys):
+    path, _ = step_run
+    sine_run(tmp_path / "sine.mcap")
+    freqs = [200.0, 450.0, 490.0, 530.0, 900.0]
+    parts = [steady_sine(f) for f in freqs]
+    starts = np.cumsum([0] + [len(p[0]) for p in parts[:-1]])
+    write_run(tmp_path / "sweep.mcap", np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts]),
+              [(int(s), {"type": "sine", "amplitude_um": 1.0, "frequency_hz": f, "cycles": 6})
+               for s, f in zip(starts, freqs)])
+    out = tmp_path / "report"
+    assert main(["analyze", "--report", str(out), str(path), str(tmp_path / "sine.mcap"),
+                 str(tmp_path / "sweep.mcap")]) == 0
+    capsys.readouterr()
+    md = (out / "report.md").read_text()
+    for title in ("### Steps", "### Sines", "### Step responses", "### Hysteresis loops", "### Harmonic response",
+                  "### Tracking error over time", "### Loop health"):
+        assert title in md, title
+    images = [line[line.index("(") + 1 : -1] for line in md.splitlines() if line.startswith("![")]
+    assert len(images) == 3 + 2 + 2  # steps run: steps, tracking; sine run: hysteresis, tracking; sweep: +bode
+    for name in images:
+        assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name

@@ -747,7 +747,10 @@ def analyze_run(path: str | Path, options: AnalysisOptions | None = None,
     active: list[_Collector] = []
     done: dict[int, dict] = {}
     flag_hist = np.zeros(256, np.int64)
-    timeline = _Timeline(first, opt.timeline_bins, int(info.get("message_samples") or 1000))
+    width = int(info.get("message_samples") or 1000)
+    while width % 2 == 0 and width > 64:  # finer bins for short runs; doublings stay multiples of a message
+        width //= 2
+    timeline = _Timeline(first, opt.timeline_bins, width)
     nxt = 0
     seen = 0
     for block in rf.iter_blocks():  # pass 2
