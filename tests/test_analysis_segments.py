@@ -59,7 +59,8 @@ def test_disarm_and_faults_end_a_segment():
     cmds = [rec(100, STEP(5.0)), rec(700, {"type": "disarm"}), rec(800, {"type": "arm"}), rec(1000, STEP(2.0))]
     faults = [{"log_time_ns": 0, "sample": 1500, "code": "sensor"}]
     segs = find_segments(cmds, sample_rate_hz=FS, end_sample=2000, faults=faults)
-    assert [(s.start_sample, s.stop_sample, s.end_reason) for s in segs] == [(100, 700, "disarm"), (1000, 1500, "fault")]
+    assert [(s.start_sample, s.stop_sample, s.end_reason) for s in segs] == [
+        (100, 700, "disarm"), (1000, 1500, "fault")]
 
 
 def test_sine_and_trajectory_program_lengths_match_the_reference_generator():

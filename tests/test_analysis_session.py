@@ -436,3 +436,24 @@ def test_report_writes_markdown_and_figures(step_run, tmp_path, capsys):
     assert len(images) == 3 + 2 + 2  # steps run: steps, tracking; sine run: hysteresis, tracking; sweep: +bode
     for name in images:
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
+
+
+def test_a_run_without_samples(tmp_path, capsys):
+    RunWriter(tmp_path / "empty.mcap", rig="test", label="e", sample_rate_hz=FS, config=CONFIG, models={},
+              background=False).close()
+    res = analyze_run(tmp_path / "empty.mcap")
+    assert (res.steps, res.sines, res.run["sample_count"], res.health["samples"]) == ([], [], 0, 0)
+    assert main(["analyze", str(tmp_path / "empty.mcap")]) == 0
+    assert "0 samples" in capsys.readouterr().out
+
+
+def test_run_segments_and_segment_samples_for_calibration(step_run):
+    from piezo_hil.analysis.session import run_segments, segment_samples
+
+    path, (s1, s2) = step_run
+    segs = run_segments(path)
+    assert [(s.kind, s.start_sample, s.stop_sample, s.shaper) for s in segs] == [
+        ("step", s1, s2, "none"), ("step", s2, s2 + 6000, "zvd")]
+    data = segment_samples(path, segs[0])
+    assert data["first_sample"] == s1 and len(data["deflection_um"]) == s2 - s1
+    assert np.allclose(data["deflection_um"], 15.0 * unit_step(np.arange(s2 - s1) * DT), atol=1e-5)

@@ -209,7 +209,8 @@ def _run_section(run: RunAnalysis, out: Path, stem: str) -> list[str]:
             ["#", "f (Hz)", "ampl. (um)", "shaper", "PI", "hysteresis U (%)", "hysteresis ref (%)",
              "rms err (um)", "peak err (um)", "rms err (%)", "gain (dB)", "phase (deg)"],
             [[str(s["index"]), _num(s["frequency_hz"], "g"), _num(s["amplitude_um"], "g"), s["shaper"],
-              _num(s["hysteresis_compensation"]), _num(s["hysteresis_percent"]), _num(s["hysteresis_reference_percent"]),
+              _num(s["hysteresis_compensation"]), _num(s["hysteresis_percent"]),
+              _num(s["hysteresis_reference_percent"]),
               _num(s["tracking_rms_um"], ".3f"), _num(s["tracking_peak_um"], ".3f"), _num(s["tracking_rms_percent"]),
               _num(s["gain_db"]), _num(s["phase_deg"], ".1f")] for s in run.sines])
         lines.append("")

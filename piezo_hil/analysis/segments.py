@@ -143,7 +143,8 @@ def _program_samples(cmd: Mapping[str, Any], reply: Mapping[str, Any], sample_ra
 
 def _check_motion(cmd: Mapping[str, Any], where: str) -> None:
     kind = cmd["type"]
-    need = {"step": ("target_um",), "sine": ("amplitude_um", "frequency_hz", "cycles"), "trajectory": ("points_um",)}[kind]
+    need = {"step": ("target_um",), "sine": ("amplitude_um", "frequency_hz", "cycles"),
+            "trajectory": ("points_um",)}[kind]
     for key in need:
         if key not in cmd:
             raise ModelError(f"{where}: a {kind} command without {key!r}: {dict(cmd)}")
@@ -197,7 +198,8 @@ def find_segments(
     ...         {"sample": 90, "command": {"type": "shaper", "name": "zv"}, "reply": {"ok": True, "sample": 100}},
     ...         {"sample": 95, "command": {"type": "step", "target_um": 9.0}, "reply": {"ok": False, "error": "x"}},
     ...         {"sample": 190, "command": {"type": "step", "target_um": 0.0}, "reply": {"ok": True, "sample": 200}}]
-    >>> [(s.start_sample, s.stop_sample, s.shaper) for s in find_segments(cmds, sample_rate_hz=1e4, end_sample=300, shaper="none")]
+    >>> segs = find_segments(cmds, sample_rate_hz=1e4, end_sample=300, shaper="none")
+    >>> [(s.start_sample, s.stop_sample, s.shaper) for s in segs]
     [(20, 200, 'none'), (200, 300, 'zv')]
     """
     if not (math.isfinite(sample_rate_hz) and sample_rate_hz > 0):

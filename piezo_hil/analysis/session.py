@@ -14,9 +14,25 @@ keeps only what its figures need, so memory does not grow with the run's length:
 - the whole run accumulates a tracking-error timeline of at most ``timeline_bins`` bins
   and a histogram of the flag bits.
 
-Output (:meth:`RunAnalysis.to_dict`, and ``--json``): see :func:`analyze_run` and
-:func:`run_analyze`. A run cut short by a crash is analysed up to its last complete
-chunk; its ``truncated``/``damage`` fields say what was lost.
+A run cut short by a crash is analysed up to its last complete chunk; its
+``truncated``/``damage`` fields say what was lost.
+
+``--json`` prints one object::
+
+    {"runs": [RUN, ...],            # one entry per file, in the order given
+     ...RUN's keys...}              # only with exactly one readable file: its keys at the top too
+
+    RUN = {"path", "rig", "label", "sample_rate_hz", "first_sample", "last_sample",
+           "sample_count", "duration_s", "truncated", "damage", "commands", "segments",
+           "steps": [STEP, ...], "sines": [SINE, ...], "trajectories": [...],
+           "harmonic": [...],       # only when a sweep or a broadband trajectory is present
+           "health": {...}}
+    or {"path", "error"} for a file that cannot be read
+
+with STEP, SINE, harmonic and health fields as listed in :func:`analyze_run`. Numbers
+that do not exist (an unsettled step's settling time, a figure that could not be
+computed) are ``null``; such a row carries an ``error`` or ``note`` string. Exit status:
+0, or 2 if a file could not be read (the others are still analysed).
 """
 
 from __future__ import annotations
@@ -41,6 +57,7 @@ __all__ = [
     "RunAnalysis",
     "analyze_run",
     "analyze_files",
+    "run_segments",
     "segment_samples",
     "format_tables",
     "configure_analyze",
@@ -392,7 +409,8 @@ class _Sine(_Collector):
                      "voltage_gain_v_per_um", "voltage_phase_deg", "deflection_offset_um"):
             row[name] = None
         if self.n_cycles < 1:
-            row["error"] = f"less than one whole cycle recorded ({(self.seg.motion_stop_sample - self.seg.start_sample) / self.period:.2f})"
+            have = (self.seg.motion_stop_sample - self.seg.start_sample) / self.period
+            row["error"] = f"less than one whole cycle recorded ({have:.2f})"
             return row
         errors = []
         try:
@@ -722,10 +740,7 @@ def analyze_run(path: str | Path, options: AnalysisOptions | None = None,
     rf = RunFile(path)
     commands, faults, stats, events = rf.commands(), rf.faults(), rf.stats(), rf.events()  # pass 1: no decoding
     summary = rf.summary()
-    try:
-        info = rf.info()
-    except RecordingError:
-        info = {}
+    info = _info(rf)
     fs = float(summary.get("sample_rate_hz") or info.get("sample_rate_hz") or 0.0)
     first = summary.get("first_sample")
     count = int(summary.get("sample_count") or 0)
@@ -733,13 +748,12 @@ def analyze_run(path: str | Path, options: AnalysisOptions | None = None,
                                        "sample_count", "duration_s", "truncated", "damage")}
     run["commands"] = len(commands)
     result = RunAnalysis(run=run)
-    if first is None or count == 0 or not fs > 0:
+    segments = _segments(rf, summary, info)
+    if not segments and (first is None or count == 0 or not fs > 0):
+        run["segments"] = 0
         result.health = _health(stats, faults, events, np.zeros(256, np.int64), 0, None)
         result.analysis_s = time.perf_counter() - t_start
         return result
-    shaper, hyst = initial_settings(info.get("config"))
-    segments = find_segments(commands, sample_rate_hz=fs, end_sample=first + count, first_sample=first,
-                             shaper=shaper, hysteresis_compensation=hyst, faults=faults)
     run["segments"] = len(segments)
     collectors = _make_collectors(segments, fs, opt, first)
     order = sorted(range(len(collectors)), key=lambda i: collectors[i].lo)
@@ -795,6 +809,37 @@ def analyze_run(path: str | Path, options: AnalysisOptions | None = None,
     }
     result.analysis_s = time.perf_counter() - t_start
     return result
+
+
+def run_segments(path: str | Path) -> list[Segment]:
+    """The segments of a run file (from its commands, faults and config; no sample decoding).
+
+    Raises
+    ------
+    RecordingError
+        If the file cannot be read or is not MCAP.
+    """
+    from ..runfile import RunFile
+
+    rf = RunFile(path)
+    return _segments(rf, rf.summary(), _info(rf))
+
+
+def _info(rf) -> dict[str, Any]:
+    try:
+        return rf.info()
+    except RecordingError:  # no /config and no metadata: still a readable MCAP file
+        return {}
+
+
+def _segments(rf, summary: Mapping[str, Any], info: Mapping[str, Any]) -> list[Segment]:
+    first, count = summary.get("first_sample"), int(summary.get("sample_count") or 0)
+    fs = float(summary.get("sample_rate_hz") or info.get("sample_rate_hz") or 0.0)
+    if first is None or count == 0 or not fs > 0:
+        return []
+    shaper, hyst = initial_settings(info.get("config"))
+    return find_segments(rf.commands(), sample_rate_hz=fs, end_sample=first + count, first_sample=first,
+                         shaper=shaper, hysteresis_compensation=hyst, faults=rf.faults())
 
 
 def segment_samples(path: str | Path, segment: Segment) -> dict[str, Any]:
@@ -887,7 +932,8 @@ def format_tables(result: RunAnalysis) -> str:
         out.append(_table(
             ["#", "t (s)", "f Hz", "ampl um", "shaper", "PI", "cycles", "hyst U %", "hyst ref %", "rms um",
              "peak um", "rms %", "gain dB", "phase deg"],
-            [[str(s["index"]), _fmt(s["start_time_s"], ".3f"), _fmt(s["frequency_hz"], "g"), _fmt(s["amplitude_um"], "g"),
+            [[str(s["index"]), _fmt(s["start_time_s"], ".3f"), _fmt(s["frequency_hz"], "g"),
+              _fmt(s["amplitude_um"], "g"),
               s["shaper"], _fmt(s["hysteresis_compensation"]), f"{s['cycles_analysed']}/{s['cycles_whole']}",
               _fmt(s["hysteresis_percent"]), _fmt(s["hysteresis_reference_percent"]), _fmt(s["tracking_rms_um"], ".3f"),
               _fmt(s["tracking_peak_um"], ".3f"), _fmt(s["tracking_rms_percent"]), _fmt(s["gain_db"]),
@@ -903,7 +949,8 @@ def format_tables(result: RunAnalysis) -> str:
         p, d = h["peak"], h["dip"]
         line = (f"Harmonic response ({h['source']}, shaper {h['shaper']}, PI {_fmt(h['hysteresis_compensation'])}, "
                 f"{len(h['frequency_hz'])} points {h['frequency_hz'][0]:g}-{h['frequency_hz'][-1]:g} Hz): "
-                f"peak {p['magnitude_db']:.2f} dB at {p['frequency_hz']:.1f} Hz{' (edge of sweep)' if p['at_edge'] else ''}")
+                f"peak {p['magnitude_db']:.2f} dB at {p['frequency_hz']:.1f} Hz"
+                f"{' (edge of sweep)' if p['at_edge'] else ''}")
         if d is not None and not d["at_edge"]:
             line += f", dip {d['magnitude_db']:.2f} dB at {d['frequency_hz']:.1f} Hz"
         out += ["", line]
