@@ -50,6 +50,7 @@ import numpy as np
 
 from ..errors import ModelError, PiezoHilError, RecordingError
 from .harmonic import CrossSpectrum, GainPhase, SineFit, harmonic_response
+from .metrics import step_metrics
 from .segments import Segment, find_segments, initial_settings
 
 __all__ = [
@@ -260,7 +261,7 @@ class _Step(_Collector):
             return row
         final = float(np.mean(y[-n_final:]))
         try:
-            m = step_metrics_fn()(t, y, final=final, band=opt.band, initial=initial)
+            m = step_metrics(t, y, final=final, band=opt.band, initial=initial)
         except ModelError as exc:
             row["error"] = str(exc)
             return row
@@ -283,13 +284,6 @@ class _Step(_Collector):
             row["note"] = (f"not settled within the {row['window_ms']:.1f} ms record (before its last "
                            f"{1e3 * opt.step_final_s:g} ms, which give the final value)")
         return row
-
-
-def step_metrics_fn():
-    """:func:`piezo_hil.analysis.metrics.step_metrics` (imported on first use)."""
-    from .metrics import step_metrics
-
-    return step_metrics
 
 
 class _Stats:
@@ -415,12 +409,14 @@ class _Sine(_Collector):
         errors = []
         try:
             off, amp = self.fit.result()
+            if not abs(amp[0]) > 1e-9:
+                raise ModelError(f"the reference has no component at {self.f:g} Hz (amplitude {abs(amp[0]):.3g} um)")
             g = GainPhase.from_complex(self.f, amp[2] / amp[0])
             gu = GainPhase.from_complex(self.f, amp[1] / amp[0])
             row.update(gain=g.gain, gain_db=g.gain_db, phase_deg=g.phase_deg, voltage_gain_v_per_um=gu.gain,
                        voltage_phase_deg=gu.phase_deg, deflection_offset_um=float(off[2]))
             row["_complex_gain"] = complex(amp[2] / amp[0])
-        except (ModelError, ZeroDivisionError, FloatingPointError) as exc:
+        except ModelError as exc:
             errors.append(f"gain/phase: {exc}")
         if self.avg is not None:
             r, u, y = self.avg.values()
