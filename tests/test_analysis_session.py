@@ -457,3 +457,14 @@ def test_run_segments_and_segment_samples_for_calibration(step_run):
     data = segment_samples(path, segs[0])
     assert data["first_sample"] == s1 and len(data["deflection_um"]) == s2 - s1
     assert np.allclose(data["deflection_um"], 15.0 * unit_step(np.arange(s2 - s1) * DT), atol=1e-5)
+
+
+def test_a_zero_amplitude_sine_is_reported_not_divided(tmp_path):
+    n = 4000
+    ref = np.full(n, 3.0)
+    write_run(tmp_path / "zero.mcap", ref, ref + 0.01,
+              [(0, {"type": "sine", "amplitude_um": 0.0, "frequency_hz": 10.0, "offset_um": 3.0, "cycles": 2})])
+    row = analyze_run(tmp_path / "zero.mcap").sines[0]
+    assert row["gain"] is None and "no component at 10 Hz" in row["error"]
+    assert row["hysteresis_percent"] is None and "drive range" in row["error"]
+    assert row["tracking_rms_um"] == pytest.approx(0.01, rel=1e-4)
