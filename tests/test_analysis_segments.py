@@ -85,10 +85,12 @@ def test_a_sine_cut_short_by_the_next_command_stops_there():
     assert segs[0].motion_stop_sample == 30_000
 
 
-def test_reply_samples_override_the_computed_program_length():
+def test_the_daemons_reply_overrides_the_computed_program_length():
     sine = {"type": "sine", "amplitude_um": 5.0, "frequency_hz": 1.0, "cycles": 1}
-    segs = find_segments([rec(0, sine, samples=12_345)], sample_rate_hz=FS, end_sample=100_000)
-    assert segs[0].program_samples == 12_345
+    cmds = [rec(0, sine, end_sample=12_345), rec(20_000, sine, reference={"kind": "sine", "samples": 4321}),
+            rec(40_000, sine, samples=999), rec(60_000, STEP(1.0), end_sample=60_000)]
+    segs = find_segments(cmds, sample_rate_hz=FS, end_sample=100_000)
+    assert [s.program_samples for s in segs] == [12_345, 4321, 999, None]
 
 
 def test_segments_are_clipped_to_the_recorded_samples():

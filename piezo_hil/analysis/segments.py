@@ -124,21 +124,30 @@ def initial_settings(config: Mapping[str, Any] | None) -> tuple[str, bool]:
     return str(shaper), bool(hyst)
 
 
-def _program_samples(cmd: Mapping[str, Any], reply: Mapping[str, Any], sample_rate_hz: float) -> int | None:
-    """Length of a sine or trajectory program, as the reference generator computes it."""
+def _int(value: Any) -> int | None:
+    return int(value) if isinstance(value, int) and not isinstance(value, bool) else None
+
+
+def _program_samples(cmd: Mapping[str, Any], reply: Mapping[str, Any], at: int, sample_rate_hz: float) -> int | None:
+    """Length of a sine or trajectory program: from the daemon's reply (``end_sample``, or
+    ``reference.samples``) when it says, else computed as the reference generator does."""
     kind = cmd.get("type")
-    for key in ("samples", "program_samples"):
-        if isinstance(reply.get(key), int) and not isinstance(reply.get(key), bool):
-            return int(reply[key])
+    if kind not in ("sine", "trajectory"):
+        return None
+    end = _int(reply.get("end_sample"))
+    if end is not None and end >= at:
+        return end - at
+    ref = reply.get("reference")
+    for value in ((ref.get("samples") if isinstance(ref, Mapping) else None), reply.get("samples")):
+        if _int(value) is not None:
+            return _int(value)
     if kind == "sine":
         return int(round(float(cmd["cycles"]) * sample_rate_hz / float(cmd["frequency_hz"])))
-    if kind == "trajectory":
-        points = cmd.get("points_um") or []
-        dt = cmd.get("dt_s")
-        if dt is None:
-            dt = 1.0 / float(cmd["sample_rate_hz"])
-        return int(math.floor((len(points) - 1) * float(dt) * sample_rate_hz + 1e-9)) + 1
-    return None
+    points = cmd.get("points_um") or []
+    dt = cmd.get("dt_s")
+    if dt is None:
+        dt = 1.0 / float(cmd["sample_rate_hz"])
+    return int(math.floor((len(points) - 1) * float(dt) * sample_rate_hz + 1e-9)) + 1
 
 
 def _check_motion(cmd: Mapping[str, Any], where: str) -> None:
@@ -244,7 +253,7 @@ def find_segments(
             close(at, "next_command")
             current = {"kind": kind, "start": at, "command": dict(cmd), "shaper": state["shaper"],
                        "hyst": state["hysteresis_compensation"], "changes": [],
-                       "program": _program_samples(cmd, reply, sample_rate_hz)}
+                       "program": _program_samples(cmd, reply, at, sample_rate_hz)}
         elif kind in _STOPS or kind == "fault":
             close(at, "disarm" if kind in _STOPS else "fault")
         elif kind == "shaper":
