@@ -117,6 +117,12 @@ def test_initial_settings_read_the_config_with_the_daemon_defaults():
     assert initial_settings({"compensation": {"shaper": "zv", "hysteresis_compensation": False}}) == ("zv", False)
     assert initial_settings({}) == ("zvd", True)
     assert initial_settings(None) == ("zvd", True)
+    cfg = {"compensation": {"shaper": "zv", "hysteresis_compensation": True}}
+    events = [{"event": "arm", "label": "x"},
+              {"event": "run_open", "shaper": {"name": "zvdd", "impulses": 4}, "hysteresis_compensation": False},
+              {"event": "arm", "shaper": "none"}]
+    assert initial_settings(cfg, events) == ("zvdd", False)  # the first event carrying the state
+    assert initial_settings(cfg, [{"event": "shaper", "shaper": {"name": "ei"}}]) == ("zv", True)
 
 
 def test_non_motion_commands_and_malformed_records_are_ignored():

@@ -112,15 +112,27 @@ def effect_sample(record: Mapping[str, Any]) -> int | None:
     return None
 
 
-def initial_settings(config: Mapping[str, Any] | None) -> tuple[str, bool]:
-    """Shaper name and hysteresis compensation at the start of a run, from its config.
+def initial_settings(config: Mapping[str, Any] | None, events: Iterable[Mapping[str, Any]] = ()) -> tuple[str, bool]:
+    """Shaper name and hysteresis compensation at the start of a run.
 
-    Reads ``config["compensation"]["shaper"]`` and ``["hysteresis_compensation"]``
-    (the daemon's defaults, ``"zvd"`` and True, when absent).
+    From ``config["compensation"]`` (``shaper``, ``hysteresis_compensation``; the daemon's
+    defaults ``"zvd"`` and True when absent), overridden by the first run event that
+    carries the loop's state (``"event"`` in ``run_open``, ``run_start``, ``arm``, with
+    ``shaper`` as a name or ``{"name": ...}`` and/or ``hysteresis_compensation``): a run
+    cut by ``run_start`` inherits settings changed in the previous run.
     """
     comp = (config or {}).get("compensation") or {}
     shaper = comp.get("shaper", "zvd") if isinstance(comp, Mapping) else "zvd"
     hyst = comp.get("hysteresis_compensation", True) if isinstance(comp, Mapping) else True
+    for ev in events:
+        if ev.get("event") not in ("run_open", "run_start", "arm"):
+            continue
+        if "shaper" not in ev and "hysteresis_compensation" not in ev:
+            continue
+        sh = ev.get("shaper", shaper)
+        shaper = sh.get("name", shaper) if isinstance(sh, Mapping) else sh
+        hyst = ev.get("hysteresis_compensation", hyst)
+        break
     return str(shaper), bool(hyst)
 
 

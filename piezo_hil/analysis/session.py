@@ -833,7 +833,7 @@ def _segments(rf, summary: Mapping[str, Any], info: Mapping[str, Any]) -> list[S
     fs = float(summary.get("sample_rate_hz") or info.get("sample_rate_hz") or 0.0)
     if first is None or count == 0 or not fs > 0:
         return []
-    shaper, hyst = initial_settings(info.get("config"))
+    shaper, hyst = initial_settings(info.get("config"), rf.events())
     return find_segments(rf.commands(), sample_rate_hz=fs, end_sample=first + count, first_sample=first,
                          shaper=shaper, hysteresis_compensation=hyst, faults=rf.faults())
 
