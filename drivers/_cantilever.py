@@ -3,13 +3,27 @@
 Signal chain, one sample period ``dt = 1 / sample_rate_hz`` at a time::
 
     U (V) -> amplifier (gain, rails, slew, first-order lag, enable)  -> v (V)
-          -> Bouc-Wen hysteresis (rate-independent) + mild asymmetric static curve -> s (um)
+          -> rate-independent hysteresis q(v), one of two laws (below)    -> q (um)
+          -> mild asymmetric static curve s = q + a q^2 + b q^3            -> s (um)
           -> optional creep (slow first-order Kelvin-Voigt elements driven by s)  -> p (um)
           -> second-order dynamics D(s) = wn^2 / (s^2 + 2 zeta wn s + wn^2)       -> y (um)
           -> laser sensor (Gaussian noise, 10 nm quantisation, range -> NaN)      -> measured (um)
 
-The hysteresis truth is deliberately *not* a Prandtl-Ishlinskii model: identifying
-a 15-operator PI model on it leaves a realistic small residual.
+Hysteresis laws (``hysteresis.law``):
+
+``"operators"``  a dense set of play (backlash) operators, ``q = d ((1 - alpha) v +
+                 alpha sum_j w_j F_{r_j}[v])``, with thresholds ``r_j = r_max ((j - 1/2) / N)^p``
+                 (cell centres of a power-law grid) and weights ``w_j`` the mass of the density
+                 ``exp(-r / lambda)`` over each cell, normalised to 1. It obeys Masing's rules
+                 (the virgin curve and every minor loop are the scaled major loop), as measured
+                 piezo loops nearly do.
+``"bouc_wen"``   the rate-independent Bouc-Wen law ``q = d v - h``,
+                 ``dh = alpha d dv - beta |dv| h - gamma dv |h|``; it does not obey Masing's
+                 rules (its virgin curve and small loops are not the scaled major loop).
+
+Neither is the identified model's class (15 operators on a uniform grid, no output
+asymmetry, no creep): identifying a PI model on the simulated sensor leaves a
+realistic small residual.
 
 Timing: ``U[k]`` is held over ``[t_k, t_{k+1})`` (ZOH), and sample ``k`` of the
 outputs is the value *at* ``t_k`` (sampled before ``U[k]`` acts), so the plant,
@@ -18,7 +32,8 @@ like ``scipy.signal.lsim``, responds to ``U[k]`` from sample ``k + 1`` on.
 Exactness: the amplifier lag is discretised exactly; inside one period its
 output is monotone, so the rate-independent hysteresis evaluated at the period's
 end points is exact (the Bouc-Wen law is integrated in closed form over the
-voltage increment). Between samples the hysteresis output is assumed to follow
+voltage increment; a play operator is exact at the end points of any monotone
+input). Between samples the hysteresis output is assumed to follow
 the amplifier's exponential shape ("exponential hold"), and the lag + D(s)
 cascade is discretised exactly with it (``scipy.linalg.expm``, once): with a
 linear hysteresis and no slew limiting the whole chain is the exact sampled
@@ -31,7 +46,7 @@ import math
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping, get_args
+from typing import Any, Literal, Mapping, get_args
 
 import numpy as np
 from numba import njit
@@ -42,7 +57,10 @@ from piezo_hil.errors import ConfigError
 
 __all__ = [
     "AmplifierParams",
+    "BoucWenParams",
+    "OperatorParams",
     "HysteresisParams",
+    "LAWS",
     "DynamicsParams",
     "CreepParams",
     "SensorParams",
@@ -80,31 +98,89 @@ class AmplifierParams(BaseModel):
         return self
 
 
-class HysteresisParams(BaseModel):
-    """Rate-independent Bouc-Wen hysteresis followed by a static polynomial.
+class BoucWenParams(BaseModel):
+    """Rate-independent Bouc-Wen law ``q = d v - h``, ``dh = alpha d dv - beta |dv| h - gamma dv |h|``.
 
-    ``q = d v - h`` with ``dh = alpha d dv - beta |dv| h - gamma dv |h|`` (integrated
-    on voltage increments, so rate-independent), then
-    ``s = q + quadratic_per_um q^2 + cubic_per_um2 q^3`` (the asymmetry of a
-    unimorph under large fields of either sign).
+    Integrated in closed form on voltage increments, so rate-independent.
     """
 
     model_config = _FROZEN
     d_um_per_v: float = Field(0.5, gt=0.0, le=10.0, description="linear piezo coefficient (um/V)")
     alpha: float = Field(0.3, ge=0.0, lt=1.0, description="hysteretic fraction of d (0 = no hysteresis)")
-    beta_per_v: float = Field(0.03, gt=0.0, le=10.0, description="Bouc-Wen loop-shape rate (1/V)")
-    gamma_per_v: float = Field(0.0, ge=-10.0, le=10.0, description="Bouc-Wen asymmetry rate (1/V), |gamma| < beta")
-    quadratic_per_um: float = Field(0.0, ge=-0.05, le=0.05, description="quadratic term of the static curve (1/um)")
-    cubic_per_um2: float = Field(0.0, ge=-0.01, le=0.01, description="cubic term of the static curve (1/um^2)")
+    beta_per_v: float = Field(0.03, gt=0.0, le=10.0, description="loop-shape rate (1/V)")
+    gamma_per_v: float = Field(0.0, ge=-10.0, le=10.0, description="asymmetry rate (1/V), |gamma| < beta")
 
     @model_validator(mode="after")
-    def _gamma(self) -> "HysteresisParams":
+    def _gamma(self) -> "BoucWenParams":
         if not abs(self.gamma_per_v) < self.beta_per_v:
             raise ValueError(
                 f"gamma_per_v={self.gamma_per_v} must satisfy |gamma_per_v| < beta_per_v={self.beta_per_v} "
                 "(otherwise the Bouc-Wen state is unbounded)"
             )
         return self
+
+    def q_bound_um(self, v_abs_max: float) -> float:
+        """Largest ``|q|`` (um) reachable with ``|v| <= v_abs_max`` (the state's bound included)."""
+        return self.d_um_per_v * (v_abs_max + self.alpha / (self.beta_per_v - abs(self.gamma_per_v)))
+
+
+class OperatorParams(BaseModel):
+    """A dense play-operator set with a non-uniform threshold grid and a smooth weight density.
+
+    ``q = d ((1 - alpha) v + alpha sum_j w_j F_{r_j}[v])``, ``j = 1..N``. The thresholds
+    are the centres ``r_j = r_max ((j - 1/2) / N)^p`` of the cells with edges
+    ``r_max (j / N)^p``; ``w_j`` is the mass of the density ``exp(-r / lambda)`` over
+    cell ``j``, normalised so that ``sum w_j = 1`` (so ``d`` is the slope once every
+    operator moves and ``d (1 - alpha)`` the slope just after a reversal).
+    """
+
+    model_config = _FROZEN
+    d_um_per_v: float = Field(0.5, gt=0.0, le=10.0, description="slope once every operator moves (um/V)")
+    alpha: float = Field(0.3, ge=0.0, lt=1.0, description="hysteretic fraction of d (0 = no hysteresis)")
+    n_operators: int = Field(32, ge=1, le=128, description="number of play operators N")
+    threshold_max_v: float = Field(50.0, gt=0.0, le=500.0, description="upper edge r_max of the threshold grid (V)")
+    threshold_exponent: float = Field(1.5, ge=0.25, le=4.0, description="grid exponent p (> 1: dense at small r)")
+    weight_decay_v: float = Field(20.0, gt=0.0, le=1.0e4, description="decay length lambda of the density (V)")
+
+    def thresholds_and_weights(self) -> tuple[np.ndarray, np.ndarray]:
+        """Thresholds ``r_j`` (V) and normalised weights ``w_j`` (sum 1), each of shape (N,)."""
+        n, r_max, p, lam = self.n_operators, self.threshold_max_v, self.threshold_exponent, self.weight_decay_v
+        edges = r_max * (np.arange(n + 1) / n) ** p
+        r = r_max * ((np.arange(n) + 0.5) / n) ** p
+        # mass of exp(-r / lambda) over [edges_j, edges_j+1], normalised: differences of expm1 stay
+        # accurate for any lambda (a huge lambda is the uniform density over r)
+        cdf = -np.expm1(-edges / lam)
+        w = np.diff(cdf) / cdf[-1]
+        return r, w
+
+    def q_bound_um(self, v_abs_max: float) -> float:
+        """Largest ``|q|`` (um) reachable with ``|v| <= v_abs_max`` (a play output stays in the input's range)."""
+        return self.d_um_per_v * v_abs_max
+
+
+LAWS = ("operators", "bouc_wen")
+
+
+class HysteresisParams(BaseModel):
+    """Rate-independent hysteresis (one of two laws) followed by a static polynomial.
+
+    ``law`` selects ``operators`` (:class:`OperatorParams`) or ``bouc_wen``
+    (:class:`BoucWenParams`); both sections are kept (and validated), only the selected
+    one acts. Then ``s = q + quadratic_per_um q^2 + cubic_per_um2 q^3`` (the asymmetry
+    of a unimorph under large fields of either sign).
+    """
+
+    model_config = _FROZEN
+    law: Literal["operators", "bouc_wen"] = Field("operators", description="which hysteresis law acts")
+    operators: OperatorParams = OperatorParams()
+    bouc_wen: BoucWenParams = BoucWenParams()
+    quadratic_per_um: float = Field(0.0, ge=-0.05, le=0.05, description="quadratic term of the static curve (1/um)")
+    cubic_per_um2: float = Field(0.0, ge=-0.01, le=0.01, description="cubic term of the static curve (1/um^2)")
+
+    @property
+    def active(self) -> OperatorParams | BoucWenParams:
+        """The selected law's parameters."""
+        return self.operators if self.law == "operators" else self.bouc_wen
 
 
 class DynamicsParams(BaseModel):
@@ -168,11 +244,9 @@ class CantileverParams(BaseModel):
 
     @model_validator(mode="after")
     def _monotone_static_curve(self) -> "CantileverParams":
-        # The polynomial must keep the static curve increasing over every q the rails allow
-        # (|q| <= d * max|V| + the Bouc-Wen state's bound alpha d / (beta - |gamma|)).
+        # The polynomial must keep the static curve increasing over every q the rails allow.
         hy, amp = self.hysteresis, self.amplifier
-        q_max = hy.d_um_per_v * (max(-amp.v_min_v, amp.v_max_v)
-                                  + hy.alpha / (hy.beta_per_v - abs(hy.gamma_per_v)))
+        q_max = hy.active.q_bound_um(max(-amp.v_min_v, amp.v_max_v))
         for q in np.linspace(-q_max, q_max, 201):
             slope = 1.0 + 2.0 * hy.quadratic_per_um * q + 3.0 * hy.cubic_per_um2 * q * q
             if slope <= 0.0:
@@ -254,13 +328,16 @@ def load_cantilever_config(path: str | Path) -> tuple[CantileverParams, int]:
 
 # --------------------------------------------------------------------------- kernel
 
-# state vector layout (all at t_k): amplifier output v (V), Bouc-Wen state h (um),
-# static output s (um), dynamics input p = s + creep (um), deflection x1 (um), velocity x2 (um/s)
+# state vector layout (all at t_k): amplifier output v (V), hysteretic part h = d v - q (um; the
+# Bouc-Wen state, or derived from the operators), static output s (um), dynamics input
+# p = s + creep (um), deflection x1 (um), velocity x2 (um/s)
 _V, _H, _S, _P, _X1, _X2 = range(6)
 _STATE_SIZE = 6
+# hyst parameter vector: law code, d, then the law's constants, then the polynomial
+_LAW_CODE = {"bouc_wen": 0.0, "operators": 1.0}
 
 
-def _plant_kernel_py(u, noise, state, creep_state, amp, hyst, creep_frac, creep_rate,
+def _plant_kernel_py(u, noise, state, op_state, creep_state, amp, hyst, op_r, op_w, creep_frac, creep_rate,
                      dyn_a, dyn_g0, dyn_g1, sensor, out, true_out, volt_out):
     """Advance the plant over ``u`` (one value per sample period), writing three outputs.
 
@@ -272,12 +349,17 @@ def _plant_kernel_py(u, noise, state, creep_state, amp, hyst, creep_frac, creep_
         Standard normal draws for the sensor noise.
     state : ndarray (6,)
         ``v, h, s, p, x1, x2`` at the first sample (updated in place).
+    op_state : ndarray (N,)
+        Play-operator outputs (V), updated in place (law ``operators``; unused otherwise).
     creep_state : ndarray (m,)
         Creep element outputs (um), updated in place; ``m = 0`` disables creep.
     amp : ndarray (6,)
         ``gain, enabled (1/0), v_min, v_max, max |dv| per sample, lag = 1 - exp(-dt/tau)``.
-    hyst : ndarray (6,)
-        ``d, alpha*d, beta, gamma, quadratic, cubic``.
+    hyst : ndarray (7,)
+        ``law (0 Bouc-Wen, 1 operators), d, c1, c2, c3, quadratic, cubic`` with
+        ``c1, c2, c3 = alpha d, beta, gamma`` (Bouc-Wen) or ``(1 - alpha) d, 0, 0`` (operators).
+    op_r, op_w : ndarray (N,)
+        Operator thresholds (V) and weights ``alpha d w_j`` (um/V).
     creep_frac, creep_rate : ndarray (m,)
         Final fraction of each element and its per-sample rate ``1 - exp(-dt/tau_j)``.
     dyn_a : ndarray (2, 2); dyn_g0, dyn_g1 : ndarray (2,)
@@ -299,12 +381,14 @@ def _plant_kernel_py(u, noise, state, creep_state, amp, hyst, creep_frac, creep_
     v_max = amp[3]
     dv_max = amp[4]
     lag = amp[5]
-    d = hyst[0]
-    a = hyst[1]
-    c_neg = hyst[2] - hyst[3]  # Bouc-Wen rate while the state opposes the motion
-    c_pos = hyst[2] + hyst[3]  # and while it agrees with it
-    k2 = hyst[4]
-    k3 = hyst[5]
+    operators = hyst[0] != 0.0
+    d = hyst[1]
+    a = hyst[2]  # Bouc-Wen: alpha d; operators: the linear part (1 - alpha) d
+    c_neg = hyst[3] - hyst[4]  # Bouc-Wen rate while the state opposes the motion
+    c_pos = hyst[3] + hyst[4]  # and while it agrees with it
+    k2 = hyst[5]
+    k3 = hyst[6]
+    n_op = op_state.shape[0]
     res = sensor[0]
     inv_res = 1.0 / res if res > 0.0 else 0.0
     sigma = sensor[1]
@@ -357,27 +441,39 @@ def _plant_kernel_py(u, noise, state, creep_state, amp, hyst, creep_frac, creep_
             n_limited += 1
         v_new = v + dv
 
-        # --- Bouc-Wen, closed form over the monotone increment dv. With w = sign(dv) h and
-        # xi = |dv|: dw/dxi = a - c w, c = c_neg while w < 0, c_pos once w >= 0.
-        if dv != 0.0:
-            sgn = 1.0 if dv > 0.0 else -1.0
-            xi = abs(dv)
-            w = sgn * h
-            if w < 0.0:
-                if a > 0.0:
-                    xi0 = math.log1p(-c_neg * w / a) / c_neg  # distance to w = 0
-                else:
-                    xi0 = math.inf
-                if xi <= xi0:
-                    w = w + (a / c_neg - w) * (-math.expm1(-c_neg * xi))
-                    xi = 0.0
-                else:
-                    xi -= xi0
-                    w = 0.0
-            if xi > 0.0:
-                w = w + (a / c_pos - w) * (-math.expm1(-c_pos * xi))
-            h = sgn * w
-        q = d * v_new - h
+        if operators:
+            # --- play operators at the end of the (monotone) increment: exact. The loop has no
+            # dependence between operators, and the kernel is compiled with reassociation
+            # allowed, so the weighted sum vectorises.
+            acc = 0.0
+            for j in range(n_op):
+                zj = min(max(op_state[j], v_new - op_r[j]), v_new + op_r[j])
+                op_state[j] = zj
+                acc += op_w[j] * zj
+            q = a * v_new + acc
+            h = d * v_new - q
+        else:
+            # --- Bouc-Wen, closed form over the monotone increment dv. With w = sign(dv) h and
+            # xi = |dv|: dw/dxi = a - c w, c = c_neg while w < 0, c_pos once w >= 0.
+            if dv != 0.0:
+                sgn = 1.0 if dv > 0.0 else -1.0
+                xi = abs(dv)
+                w = sgn * h
+                if w < 0.0:
+                    if a > 0.0:
+                        xi0 = math.log1p(-c_neg * w / a) / c_neg  # distance to w = 0
+                    else:
+                        xi0 = math.inf
+                    if xi <= xi0:
+                        w = w + (a / c_neg - w) * (-math.expm1(-c_neg * xi))
+                        xi = 0.0
+                    else:
+                        xi -= xi0
+                        w = 0.0
+                if xi > 0.0:
+                    w = w + (a / c_pos - w) * (-math.expm1(-c_pos * xi))
+                h = sgn * w
+            q = d * v_new - h
         s_new = q * (1.0 + q * (k2 + q * k3))
 
         # --- creep (ZOH on s), then the dynamics' input at t_{k+1}
@@ -406,7 +502,10 @@ def _plant_kernel_py(u, noise, state, creep_state, amp, hyst, creep_frac, creep_
     return n_limited, n_out
 
 
-plant_kernel = njit(cache=True)(_plant_kernel_py)
+# Reassociation only (no finite-math assumption, so the sensor's NaN logic is untouched): it lets
+# the operator sum vectorise (about 3x faster with 32 operators); results differ from the Python
+# kernel by rounding only.
+plant_kernel = njit(cache=True, fastmath={"reassoc"})(_plant_kernel_py)
 
 
 # --------------------------------------------------------------------------- stage object
@@ -499,8 +598,19 @@ class CantileverPlant:
         self._a, self._g0, self._g1, lag = _discretize(params, dt)
         self._amp = np.array([amp.gain_v_per_v, 1.0 if amp.enabled else 0.0, amp.v_min_v, amp.v_max_v,
                               amp.slew_v_per_s * dt, lag])
-        self._hyst = np.array([hy.d_um_per_v, hy.alpha * hy.d_um_per_v, hy.beta_per_v, hy.gamma_per_v,
+        law = hy.active
+        if hy.law == "operators":
+            r, w = law.thresholds_and_weights()
+            consts = ((1.0 - law.alpha) * law.d_um_per_v, 0.0, 0.0)
+            self._op_r = np.ascontiguousarray(r)
+            self._op_w = law.alpha * law.d_um_per_v * w
+        else:
+            consts = (law.alpha * law.d_um_per_v, law.beta_per_v, law.gamma_per_v)
+            self._op_r = np.zeros(0)
+            self._op_w = np.zeros(0)
+        self._hyst = np.array([_LAW_CODE[hy.law], law.d_um_per_v, *consts,
                                hy.quadratic_per_um, hy.cubic_per_um2])
+        self._op_state = np.zeros(self._op_r.shape[0])
         m = len(cr.fractions) if cr.enabled else 0
         self._creep_frac = np.array(cr.fractions[:m], dtype=float)
         self._creep_rate = -np.expm1(-dt / np.array(cr.time_constants_s[:m], dtype=float))
@@ -527,12 +637,16 @@ class CantileverPlant:
 
     @property
     def state(self) -> dict[str, float]:
-        """A copy of the state at the next sample: ``voltage_v, bouc_wen_um, static_um, input_um,
-        deflection_um, velocity_um_s, creep_um``."""
+        """A copy of the state at the next sample: ``voltage_v, hysteretic_um, static_um, input_um,
+        deflection_um, velocity_um_s, creep_um``.
+
+        ``hysteretic_um`` is ``d v - q``: the Bouc-Wen state ``h``, or what the operators
+        hold back from the linear response; ``operators_v`` (a tuple) are the play outputs.
+        """
         st = self._state
-        return {"voltage_v": st[_V], "bouc_wen_um": st[_H], "static_um": st[_S], "input_um": st[_P],
+        return {"voltage_v": st[_V], "hysteretic_um": st[_H], "static_um": st[_S], "input_um": st[_P],
                 "deflection_um": st[_X1], "velocity_um_s": st[_X2],
-                "creep_um": float(self._creep_state.sum())}
+                "creep_um": float(self._creep_state.sum()), "operators_v": tuple(self._op_state.tolist())}
 
     @property
     def limited_samples(self) -> int:
@@ -555,6 +669,7 @@ class CantileverPlant:
         if seed is not None:
             self._seed = int(seed)
         self._state[:] = 0.0
+        self._op_state[:] = 0.0
         self._creep_state[:] = 0.0
         self._rng = np.random.default_rng(self._seed)
         self._n_limited = 0
@@ -586,9 +701,9 @@ class CantileverPlant:
         v_out = self._volt_buf[:n] if voltage_out is None else voltage_out
         if t_out.shape[0] != n or v_out.shape[0] != n:
             raise ValueError(f"true_out/voltage_out: lengths must equal len(u) = {n}")
-        n_lim, n_out = plant_kernel(u, noise, self._state, self._creep_state, self._amp, self._hyst,
-                                    self._creep_frac, self._creep_rate, self._a, self._g0, self._g1,
-                                    self._sensor, out, t_out, v_out)
+        n_lim, n_out = plant_kernel(u, noise, self._state, self._op_state, self._creep_state, self._amp,
+                                    self._hyst, self._op_r, self._op_w, self._creep_frac, self._creep_rate,
+                                    self._a, self._g0, self._g1, self._sensor, out, t_out, v_out)
         self._n_limited += n_lim
         self._n_out += n_out
 

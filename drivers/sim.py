@@ -89,15 +89,21 @@ def _merge(base: dict, over: dict) -> dict:
 
 
 def _split_options(options: dict) -> tuple[dict, dict]:
-    """Separate parameter overrides (sections, or dotted ``"amplifier.gain_v_per_v"`` keys) from the rest."""
+    """Separate parameter overrides (sections, or dotted keys such as ``"amplifier.gain_v_per_v"``
+    and ``"hysteresis.operators.alpha"``) from the rest."""
     overrides: dict[str, Any] = {}
     rest: dict[str, Any] = {}
     for key, value in options.items():
         head, _, tail = str(key).partition(".")
         if head in _SECTIONS and tail:
-            if "." in tail:
-                raise ConfigError(f"sim.{key}: parameters are 'section.field' (got {key!r})")
-            overrides = _merge(overrides, {head: {tail: value}})
+            parts = tail.split(".")
+            if not all(parts):
+                raise ConfigError(f"sim.{key}: parameters are 'section.field' or 'section.table.field' "
+                                  f"(got {key!r})")
+            nested: Any = value
+            for part in reversed(parts):
+                nested = {part: nested}
+            overrides = _merge(overrides, {head: nested})
         elif key in _SECTIONS:
             if not isinstance(value, dict):
                 raise ConfigError(f"sim.{key}: expected a table of parameters (got {value!r})")
@@ -115,7 +121,8 @@ def create(options: dict | None = None) -> "SimDriver":
     options : dict
         ``config`` (TOML path), ``seed`` (int >= 0), ``faults`` (list of :class:`FaultSpec`
         tables), and parameter overrides, either as sections
-        (``{"amplifier": {"gain_v_per_v": 1.05}}``) or dotted keys (``{"amplifier.gain_v_per_v": 1.05}``).
+        (``{"amplifier": {"gain_v_per_v": 1.05}}``) or dotted keys (``{"amplifier.gain_v_per_v": 1.05}``,
+        ``{"hysteresis.law": "bouc_wen"}``, ``{"hysteresis.operators.alpha": 0.6}``).
 
     Raises
     ------

@@ -2,7 +2,9 @@
 
 Reference values come from independent computations: scipy.signal.lsim of the
 amplifier lag cascaded with D(s), scipy.integrate.solve_ivp of the Bouc-Wen ODE,
-the damped period 2 pi / omega_d, and the paper's characterisation numbers.
+a numpy play-operator loop and scipy.integrate.quad of the weight density for the
+operator law, Masing's rules, the damped period 2 pi / omega_d, and the paper's
+characterisation numbers.
 """
 
 from __future__ import annotations
@@ -12,12 +14,14 @@ import math
 import numpy as np
 import pytest
 from scipy import signal
-from scipy.integrate import solve_ivp
+from scipy.integrate import quad, solve_ivp
 from scipy.optimize import brentq
 
 from drivers._cantilever import (
+    LAWS,
     CantileverParams,
     CantileverPlant,
+    OperatorParams,
     _plant_kernel_py,
     load_cantilever_config,
     plant_kernel,
@@ -29,23 +33,52 @@ FS = 20_000.0
 DT = 1.0 / FS
 
 
+def _update(data: dict, fields: dict) -> None:
+    for key, value in fields.items():
+        if isinstance(value, dict):
+            _update(data[key], value)
+        else:
+            data[key] = value
+
+
 def _params(**sections) -> CantileverParams:
-    """Shipped truth parameters with some fields of some sections replaced."""
+    """Shipped truth parameters with some fields of some (nested) sections replaced."""
     base, _ = load_cantilever_config(config_path("sim_cantilever.toml"))
     data = base.model_dump()
-    for name, fields in sections.items():
-        data[name].update(fields)
+    _update(data, sections)
     return CantileverParams.model_validate(data)
+
+
+def _law(law: str, **sections) -> CantileverParams:
+    """Shipped parameters with hysteresis law ``law`` selected."""
+    hy = {"law": law, **sections.pop("hysteresis", {})}
+    return _params(hysteresis=hy, **sections)
 
 
 def _exact_sensor() -> dict:
     return {"noise_sigma_um": 0.0, "resolution_um": 0.0}
 
 
-def _linear(**amp) -> CantileverParams:
+def _linear(law: str = "operators", **amp) -> CantileverParams:
     """No hysteresis, no polynomial, no creep, ideal sensor: the chain is linear."""
-    return _params(hysteresis={"alpha": 0.0, "quadratic_per_um": 0.0, "cubic_per_um2": 0.0},
-                   creep={"enabled": False}, sensor=_exact_sensor(), amplifier=amp)
+    return _law(law, hysteresis={"operators": {"alpha": 0.0}, "bouc_wen": {"alpha": 0.0},
+                                 "quadratic_per_um": 0.0, "cubic_per_um2": 0.0},
+                creep={"enabled": False}, sensor=_exact_sensor(), amplifier=amp)
+
+
+def _instant(law: str, **sections) -> CantileverParams:
+    """An amplifier far faster than a sample (v = U within one period), no creep, ideal sensor."""
+    return _law(law, amplifier={"time_constant_s": 1e-7, "slew_v_per_s": 1e9}, creep={"enabled": False},
+                sensor=_exact_sensor(), **sections)
+
+
+def _statics(plant: CantileverPlant, v: np.ndarray) -> np.ndarray:
+    """Static output after each voltage of ``v``, one sample each (needs an instant amplifier)."""
+    out = np.empty(len(v))
+    for i, vi in enumerate(v):
+        plant.step_block(np.array([vi]), np.empty(1))
+        out[i] = plant.state["static_um"]
+    return out
 
 
 def _rich_drive(n: int, seed: int = 0) -> np.ndarray:
@@ -60,8 +93,9 @@ def _rich_drive(n: int, seed: int = 0) -> np.ndarray:
 # ----------------------------------------------------------------------------- kernel and blocks
 
 
-def test_blocks_equal_sample_by_sample():
-    p = _params(creep={"fractions": [0.01, 0.02], "time_constants_s": [0.001, 0.004]})
+@pytest.mark.parametrize("law", LAWS)
+def test_blocks_equal_sample_by_sample(law):
+    p = _law(law, creep={"fractions": [0.01, 0.02], "time_constants_s": [0.001, 0.004]})
     u = _rich_drive(3000)
     whole = CantileverPlant(p, FS, seed=7).trace(u)
 
@@ -83,23 +117,26 @@ def test_blocks_equal_sample_by_sample():
     assert plant.state == one.state
 
 
-def test_numba_kernel_equals_python_kernel():
-    plant = CantileverPlant(_params(creep={"enabled": True}), FS, seed=3)
+@pytest.mark.parametrize("law", LAWS)
+def test_numba_kernel_equals_python_kernel(law):
+    plant = CantileverPlant(_law(law, creep={"enabled": True}), FS, seed=3)
     u = _rich_drive(2000, seed=5)
-    args = (plant._amp, plant._hyst, plant._creep_frac, plant._creep_rate, plant._a, plant._g0,
-            plant._g1, plant._sensor)
     noise = np.random.default_rng(0).standard_normal(2000)
     outs = []
     for kernel in (plant_kernel, _plant_kernel_py):
-        state, creep = np.zeros(6), np.zeros(len(plant._creep_frac))
+        state, ops, creep = np.zeros(6), np.zeros(len(plant._op_r)), np.zeros(len(plant._creep_frac))
         o = [np.empty(2000) for _ in range(3)]
-        counts = kernel(u, noise, state, creep, *args, *o)
-        outs.append((o, state, counts))
-    (o_nb, s_nb, c_nb), (o_py, s_py, c_py) = outs
+        counts = kernel(u, noise, state, ops, creep, plant._amp, plant._hyst, plant._op_r, plant._op_w,
+                        plant._creep_frac, plant._creep_rate, plant._a, plant._g0, plant._g1, plant._sensor, *o)
+        outs.append((o, state, ops, counts))
+    (o_nb, s_nb, z_nb, c_nb), (o_py, s_py, z_py, c_py) = outs
+    # the compiled kernel may reassociate the operator sum: equal up to rounding
     for a, b in zip(o_nb, o_py):
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-9)
     np.testing.assert_allclose(s_nb, s_py, rtol=1e-12, atol=1e-9)
+    np.testing.assert_allclose(z_nb, z_py, rtol=1e-12, atol=1e-12)
     assert c_nb == c_py and c_nb[0] > 0  # the drive reaches the rails
+    assert len(z_nb) == (32 if law == "operators" else 0)
 
 
 def test_reset_reproduces_the_run():
@@ -115,10 +152,11 @@ def test_reset_reproduces_the_run():
 # ----------------------------------------------------------------------------- linear chain vs lsim
 
 
+@pytest.mark.parametrize("law", LAWS)
 @pytest.mark.parametrize("fs", [10_000.0, 20_000.0])
-def test_linear_step_matches_lsim_of_lag_and_second_order(fs):
-    p = _linear()
-    d = p.hysteresis.d_um_per_v
+def test_linear_step_matches_lsim_of_lag_and_second_order(fs, law):
+    p = _linear(law)
+    d = p.hysteresis.active.d_um_per_v
     tau, wn, z = p.amplifier.time_constant_s, p.dynamics.omega_n_rad_s, p.dynamics.zeta
     n = int(0.06 * fs)
     u = np.zeros(n)
@@ -197,22 +235,102 @@ def _bouc_wen_ivp(v: np.ndarray, hy) -> np.ndarray:
 
 
 def test_bouc_wen_closed_form_matches_ode_integration():
-    hy = _params().hysteresis
+    p = _instant("bouc_wen")
+    hy = p.hysteresis.bouc_wen
     # a few large monotone increments (tens of volts per sample, through h = 0) and reversals
     u = np.array([0.0, 10.0, 40.0, 25.0, -3.0, -40.0, 15.0, 12.0, 40.0, -40.0, 0.0])
-    p = _params(amplifier={"time_constant_s": 1e-7, "slew_v_per_s": 1e9}, creep={"enabled": False}, sensor=_exact_sensor())
     plant = CantileverPlant(p, FS)
     h_sim = []
     for ui in u[1:]:
         plant.step_block(np.array([ui]), np.empty(1))
-        h_sim.append(plant.state["bouc_wen_um"])
+        h_sim.append(plant.state["hysteretic_um"])
     v = np.concatenate(([0.0], u[1:]))  # with tau << dt the amplifier reaches U within a sample
     h_ref = _bouc_wen_ivp(v, hy)[1:]
     np.testing.assert_allclose(h_sim, h_ref, rtol=1e-8, atol=1e-9)
 
 
-def test_hysteresis_is_rate_independent():
-    p = _params(creep={"enabled": False}, sensor=_exact_sensor())
+def test_operator_grid_and_weights_match_their_formulas():
+    op = _params().hysteresis.operators
+    n, r_max, p, lam = op.n_operators, op.threshold_max_v, op.threshold_exponent, op.weight_decay_v
+    r, w = op.thresholds_and_weights()
+    j = np.arange(1, n + 1)
+    np.testing.assert_allclose(r, r_max * ((j - 0.5) / n) ** p, rtol=1e-14)
+    edges = r_max * (np.arange(n + 1) / n) ** p
+    assert np.all((edges[:-1] < r) & (r < edges[1:])), "each threshold inside its cell"
+    total = quad(lambda x: math.exp(-x / lam), 0.0, r_max)[0]
+    ref = [quad(lambda x: math.exp(-x / lam), a, b)[0] / total for a, b in zip(edges[:-1], edges[1:])]
+    np.testing.assert_allclose(w, ref, rtol=1e-10)
+    assert w.sum() == pytest.approx(1.0, abs=1e-14)
+    # not the identification's uniform grid r_i = i * 40 / 15: spacing grows along the grid
+    gaps = np.diff(r)
+    assert gaps[-1] > 4 * gaps[0]
+    # a long decay length is nearly the uniform density: each weight is its cell's share of r_max,
+    # within the density's variation exp(-r_max / lambda) = 1 - 0.5 %
+    _, w_flat = OperatorParams(n_operators=8, threshold_exponent=2.0, weight_decay_v=1e4).thresholds_and_weights()
+    cells = np.diff(50.0 * (np.arange(9) / 8) ** 2.0) / 50.0
+    np.testing.assert_allclose(w_flat, cells, rtol=50.0 / 1e4)
+
+
+def _play_reference(v: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """Play operators from the zero state: ``z = clip(z, v - r, v + r)`` at each sample."""
+    z = np.zeros_like(r)
+    out = np.empty((len(v), len(r)))
+    for k, vk in enumerate(v):
+        z = np.clip(z, vk - r, vk + r)
+        out[k] = z
+    return out
+
+
+def test_operator_law_matches_a_play_operator_reference():
+    p = _instant("operators")
+    hy = p.hysteresis
+    op = hy.operators
+    rng = np.random.default_rng(4)
+    # steps of random size (through many reversals and every threshold) and a slow sweep
+    v = np.concatenate((np.cumsum(rng.normal(0.0, 6.0, 300)).clip(-48, 48), np.linspace(-45, 45, 200)))
+    statics = _statics(CantileverPlant(p, FS), v)
+    r, w = op.thresholds_and_weights()
+    q = op.d_um_per_v * ((1 - op.alpha) * v + op.alpha * _play_reference(v, r) @ w)
+    s_ref = q + hy.quadratic_per_um * q**2 + hy.cubic_per_um2 * q**3
+    np.testing.assert_allclose(statics, s_ref, rtol=1e-12, atol=1e-12)
+
+
+def _masing_errors(law: str) -> tuple[float, float]:
+    """Largest departure from Masing's rules (um), for the major branch and a minor loop.
+
+    Masing: with the virgin curve ``phi``, a branch reversing at ``(v_r, q_r)`` is
+    ``q_r -+ 2 phi(|v - v_r| / 2)``.
+    """
+    p = _instant(law, hysteresis={"quadratic_per_um": 0.0, "cubic_per_um2": 0.0})
+    up = np.linspace(0.0, 40.0, 801)  # 0.05 V: every half-distance below falls on this grid
+    virgin = _statics(CantileverPlant(p, FS), up)
+
+    def phi(x):
+        return np.interp(x, up, virgin)
+
+    plant = CantileverPlant(p, FS)
+    _statics(plant, up)  # to the 40 V tip
+    down = np.linspace(40.0, -20.0, 601)
+    q_down = _statics(plant, down)
+    major = np.max(np.abs(q_down - (q_down[0] - 2 * phi((40.0 - down) / 2))))
+    minor_v = np.linspace(-20.0, 0.0, 201)  # a small loop from the -20 V reversal
+    q_minor = _statics(plant, minor_v)
+    minor = np.max(np.abs(q_minor - (q_minor[0] + 2 * phi((minor_v - minor_v[0]) / 2))))
+    return float(major), float(minor)
+
+
+def test_operator_law_obeys_masing_rules_and_bouc_wen_does_not():
+    """Why the operator law is the default: the virgin curve and the small loops are the scaled
+    major loop, as the paper's PI compensation assumes; the Bouc-Wen law departs by over 1 um."""
+    major, minor = _masing_errors("operators")
+    assert major < 1e-9 and minor < 1e-9, (major, minor)
+    bw_major, bw_minor = _masing_errors("bouc_wen")
+    assert bw_major > 0.5 and bw_minor > 0.5, (bw_major, bw_minor)
+
+
+@pytest.mark.parametrize("law", LAWS)
+def test_hysteresis_is_rate_independent(law):
+    p = _law(law, creep={"enabled": False}, sensor=_exact_sensor())
     # the same voltage path, once in 10 samples a segment and once in 1000: identical static output
     path = [0.0, 30.0, -20.0, 40.0, 5.0]
     finals = []
@@ -280,6 +398,7 @@ def test_characterisation_matches_the_paper():
     from piezo_hil.hysteresis import hysteresis_percent
 
     p = _params()
+    assert p.hysteresis.law == "operators", "the shipped truth"
     n = int(2 * FS)
     u = 40.0 * np.sin(2 * np.pi * np.arange(n) / FS)
     y = CantileverPlant(p, FS, seed=5).simulate(u)
@@ -305,6 +424,24 @@ def test_characterisation_matches_the_paper():
     assert settling == pytest.approx(0.038, abs=0.003), "NOTES.md: about 38 ms (Table I: > 28.5 ms)"
 
 
+def test_bouc_wen_still_gives_the_paper_loop_when_selected():
+    """The shipped Bouc-Wen section keeps its tuning: 15 um, 18.6 % (the lag is tuned for the
+    operator law, so its step overshoots a little more: about 52 %)."""
+    from piezo_hil.hysteresis import hysteresis_percent
+
+    p = _law("bouc_wen")
+    n = int(2 * FS)
+    u = 40.0 * np.sin(2 * np.pi * np.arange(n) / FS)
+    y = CantileverPlant(p, FS, seed=5).simulate(u)
+    loop = slice(n // 2, n)
+    assert np.ptp(y[loop]) / 2 == pytest.approx(15.0, abs=0.3)
+    assert hysteresis_percent(u[loop], y[loop]) == pytest.approx(18.6, abs=0.6)
+    y = CantileverPlant(p, FS, seed=6).simulate(np.full(int(0.15 * FS), 38.25))
+    overshoot, _ = _overshoot_and_settling(y, FS)
+    assert np.mean(y[-int(0.02 * FS):]) == pytest.approx(15.0, abs=0.1)
+    assert overshoot == pytest.approx(52.2, abs=1.0)
+
+
 # ----------------------------------------------------------------------------- validation
 
 
@@ -312,16 +449,27 @@ def test_characterisation_matches_the_paper():
     ("amplifier", "gain_v_per_v", 3.0, r"amplifier\.gain_v_per_v: .*less than or equal to 2.*got 3\.0"),
     ("amplifier", "time_constant_s", 0.0, r"amplifier\.time_constant_s: .*greater than 0.*got 0\.0"),
     ("amplifier", "v_min_v", 10.0, r"amplifier\.v_min_v: .*less than or equal to 0"),
-    ("hysteresis", "alpha", 1.0, r"hysteresis\.alpha: .*less than 1"),
-    ("hysteresis", "gamma_per_v", 0.05, r"gamma_per_v=0\.05 must satisfy \|gamma_per_v\| < beta_per_v=0\.03"),
+    ("hysteresis.operators", "alpha", 1.0, r"hysteresis\.operators\.alpha: .*less than 1"),
+    ("hysteresis.operators", "n_operators", 0, r"hysteresis\.operators\.n_operators: .*greater than or equal to 1"),
+    ("hysteresis.operators", "weight_decay_v", -5.0, r"hysteresis\.operators\.weight_decay_v: .*greater than 0"),
+    ("hysteresis.bouc_wen", "alpha", 1.0, r"hysteresis\.bouc_wen\.alpha: .*less than 1"),
+    ("hysteresis.bouc_wen", "gamma_per_v", 0.05,
+     r"gamma_per_v=0\.05 must satisfy \|gamma_per_v\| < beta_per_v=0\.03"),
+    ("hysteresis", "law", "preisach", r"hysteresis\.law: Input should be 'operators' or 'bouc_wen' \(got 'preisach'\)"),
     ("dynamics", "zeta", -0.1, r"dynamics\.zeta: .*greater than or equal to 0"),
     ("sensor", "range_max_um", -200.0, r"range_min_um=-100\.0 must be below range_max_um=-200\.0"),
     ("creep", "fractions", [0.001], r"fractions has 1 elements but time_constants_s has 2"),
-    ("hysteresis", "d_um_per_s", 1.0, r"hysteresis\.d_um_per_s: unknown field; valid fields are alpha"),
+    ("hysteresis", "alpha", 0.5, r"hysteresis\.alpha: unknown field; valid fields are bouc_wen, cubic_per_um2, "
+                                 r"law, operators, quadratic_per_um"),
+    ("hysteresis.operators", "beta_per_v", 0.03, r"hysteresis\.operators\.beta_per_v: unknown field; valid fields "
+                                                 r"are alpha, d_um_per_v, n_operators"),
 ])
 def test_bad_parameters_name_field_value_and_bound(section, field, value, match):
     data = _params().model_dump()
-    data[section][field] = value
+    table = data
+    for part in section.split("."):
+        table = table[part]
+    table[field] = value
     with pytest.raises(ConfigError, match=match):
         CantileverParams.from_mapping(data, "test")
 

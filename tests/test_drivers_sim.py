@@ -86,12 +86,30 @@ def test_parameter_overrides_sections_and_dotted_keys():
     assert drv.params.dynamics.omega_n_rad_s == 3092.0  # the rest still from the config file
 
 
+def test_hysteresis_law_and_its_parameters_from_options():
+    ops = create({"hysteresis.operators.alpha": 0.5, "seed": 2})
+    assert ops.params.hysteresis.law == "operators" and ops.params.hysteresis.operators.alpha == 0.5
+    bw = create({"hysteresis": {"law": "bouc_wen", "bouc_wen": {"beta_per_v": 0.04}}, "seed": 2})
+    assert bw.params.hysteresis.law == "bouc_wen" and bw.params.hysteresis.bouc_wen.beta_per_v == 0.04
+    # the shipped Bouc-Wen section keeps its own tuning (d, alpha)
+    assert bw.params.hysteresis.bouc_wen.alpha == pytest.approx(0.412314)
+    u = 40.0 * np.sin(2 * np.pi * 5 * np.arange(4000) / FS)
+    for drv in (ops, bw):
+        drv.open(FS, BLOCK)
+    y_ops, y_bw = _run(ops, u), _run(bw, u)
+    assert ops.plant.state["operators_v"] != (0.0,) * 32 and bw.plant.state["operators_v"] == ()
+    # both are hysteretic cantilevers of similar amplitude, but different laws
+    assert np.ptp(y_ops) > 20.0 and np.ptp(y_bw) > 20.0
+    assert np.max(np.abs(y_ops - y_bw)) > 0.5
+
+
 def test_config_option_reads_another_file(tmp_path):
     cfg = tmp_path / "mine.toml"
     cfg.write_text("seed = 9\n[amplifier]\nv_max_v = 20.0\n[sensor]\nnoise_sigma_um = 0.0\n")
     drv = _open({"config": str(cfg)})
     assert drv.params.amplifier.v_max_v == 20.0
-    assert drv.params.hysteresis.alpha == 0.3  # a field the file leaves out takes the model default
+    # a field the file leaves out takes the model default
+    assert drv.params.hysteresis.law == "operators" and drv.params.hysteresis.operators.alpha == 0.3
     _run(drv, np.full(2000, 40.0))
     assert drv.last_voltage_v.max() == pytest.approx(20.0)
     assert drv.health().details["amplifier_limited_samples"] == 2000
@@ -101,7 +119,11 @@ def test_config_option_reads_another_file(tmp_path):
     ({"amplifier": {"gain_v_per_v": 5}}, r"amplifier\.gain_v_per_v: Input should be less than or equal to 2 \(got 5\)"),
     ({"amplifier.slew_v_per_s": -1.0}, r"amplifier\.slew_v_per_s: .*greater than 0 \(got -1\.0\)"),
     ({"sensor.noise_sigma": 1.0}, r"sensor\.noise_sigma: unknown field; valid fields are noise_sigma_um"),
-    ({"amplifier.gain.x": 1.0}, r"sim\.amplifier\.gain\.x: parameters are 'section\.field'"),
+    ({"amplifier..x": 1.0}, r"sim\.amplifier\.\.x: parameters are 'section\.field' or 'section\.table\.field'"),
+    ({"amplifier.gain.x": 1.0}, r"amplifier\.gain: unknown field; valid fields are enabled, gain_v_per_v"),
+    ({"hysteresis.law": "preisach"}, r"hysteresis\.law: Input should be 'operators' or 'bouc_wen'"),
+    ({"hysteresis.operators.n_operators": 0},
+     r"hysteresis\.operators\.n_operators: Input should be greater than or equal to 1 \(got 0\)"),
     ({"hysteresis": 3}, r"sim\.hysteresis: expected a table of parameters \(got 3\)"),
     ({"sample_rate": 1}, r"sim\.sample_rate: unknown field; valid fields are amplifier, config, creep"),
     ({"seed": -2}, r"sim\.seed: Input should be greater than or equal to 0 \(got -2\)"),

@@ -11,11 +11,13 @@ Runs the paper's experiments on ``drivers._cantilever.CantileverPlant`` built fr
 
 Every measurement is this file's own (independent of the project's identification
 code); where ``piezo_hil.hysteresis`` / ``piezo_hil.analysis`` exist their numbers
-are printed too. ``--search`` adjusts ``hysteresis.d_um_per_v``,
-``hysteresis.alpha`` and ``amplifier.time_constant_s`` (the other parameters
-fixed) to hit the targets, and prints the values to write into the TOML::
+are printed too. ``--search`` adjusts the selected hysteresis law's scale and
+width (``hysteresis.<law>.d_um_per_v`` and ``hysteresis.<law>.alpha``, for
+``law = "operators"`` or ``"bouc_wen"``) and ``amplifier.time_constant_s`` (the
+other parameters fixed) to hit the targets, and prints the values to write into
+the TOML. ``--law`` measures (or tunes) the other law of the same file::
 
-    python tools/tune_sim.py [--config PATH] [--sample-rate 20000] [--search]
+    python tools/tune_sim.py [--config PATH] [--sample-rate 20000] [--law operators|bouc_wen] [--search]
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import brentq, curve_fit
 
-from drivers._cantilever import CantileverParams, CantileverPlant, load_cantilever_config
+from drivers._cantilever import LAWS, CantileverParams, CantileverPlant, load_cantilever_config
 from piezo_hil.paths import config_path
 
 TARGETS = {
@@ -109,16 +111,25 @@ def measure(params: CantileverParams, fs: float) -> dict:
     return {"sine": sine, "step": step}
 
 
+def with_law(params: CantileverParams, law: str) -> CantileverParams:
+    """The same parameters with ``hysteresis.law`` set to ``law``."""
+    data = params.model_dump()
+    data["hysteresis"]["law"] = law
+    return CantileverParams.model_validate(data)
+
+
 def _with(params: CantileverParams, d: float, alpha: float, tau: float) -> CantileverParams:
-    hy = params.hysteresis.model_copy(update={"d_um_per_v": d, "alpha": alpha})
-    amp = params.amplifier.model_copy(update={"time_constant_s": tau})
-    return CantileverParams.model_validate({**params.model_dump(), "hysteresis": hy.model_dump(),
-                                            "amplifier": amp.model_dump()})
+    """``params`` with the selected law's ``d_um_per_v`` and ``alpha`` and the amplifier lag replaced."""
+    data = params.model_dump()
+    data["hysteresis"][params.hysteresis.law].update({"d_um_per_v": d, "alpha": alpha})
+    data["amplifier"]["time_constant_s"] = tau
+    return CantileverParams.model_validate(data)
 
 
 def search(params: CantileverParams, fs: float) -> CantileverParams:
     """Fixed-point search: alpha for the hysteresis %, d for the amplitude, tau for the overshoot."""
-    d, alpha, tau = params.hysteresis.d_um_per_v, params.hysteresis.alpha, params.amplifier.time_constant_s
+    law = params.hysteresis.active
+    d, alpha, tau = law.d_um_per_v, law.alpha, params.amplifier.time_constant_s
     for it in range(8):
         alpha = brentq(lambda a: sine_experiment(_with(params, d, a, tau), fs)["hysteresis_percent"]
                        - TARGETS["hysteresis_percent"], 0.02, 0.95, xtol=1e-5)
@@ -174,7 +185,7 @@ def report(params: CantileverParams, fs: float) -> None:
     print(f"sample rate {fs:g} Hz")
     print(f"{'quantity':34s} {'measured':>10s} {'target':>10s}")
     for name, got, want in rows:
-        print(f"{name:34s} {got:10.4g} {want:10.4g}")
+        print(f"{name:34s} {got:10.4f} {want:10.4f}")
     print(f"loop offset (um): {sine['offset_um']:.3f};  step voltage for 15 um: {step['step_v']:.3f} V")
     print("\n".join(_project_numbers(sine, step)))
 
@@ -183,13 +194,17 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--config", type=Path, default=config_path("sim_cantilever.toml"))
     ap.add_argument("--sample-rate", type=float, default=20_000.0)
-    ap.add_argument("--search", action="store_true", help="tune d, alpha and the amplifier lag")
+    ap.add_argument("--law", choices=LAWS, help="hysteresis law to use (default: the file's)")
+    ap.add_argument("--search", action="store_true", help="tune the law's d and alpha and the amplifier lag")
     args = ap.parse_args()
     params, _ = load_cantilever_config(args.config)
+    if args.law is not None:
+        params = with_law(params, args.law)
+    print(f"hysteresis law: {params.hysteresis.law}")
     if args.search:
         params = search(params, args.sample_rate)
-        hy, amp = params.hysteresis, params.amplifier
-        print(f"[hysteresis] d_um_per_v = {hy.d_um_per_v:.6g}, alpha = {hy.alpha:.6g}")
+        law, amp = params.hysteresis.active, params.amplifier
+        print(f"[hysteresis.{params.hysteresis.law}] d_um_per_v = {law.d_um_per_v:.6g}, alpha = {law.alpha:.6g}")
         print(f"[amplifier] time_constant_s = {amp.time_constant_s:.6g}")
     report(params, args.sample_rate)
 
