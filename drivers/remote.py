@@ -151,6 +151,8 @@ class RemoteOptions(BaseModel):
     mode: Literal["peer", "client"] = "peer"
     open_timeout_s: float = Field(5.0, gt=0.0, le=600.0, description="wait for the plant's liveliness token (s)")
     block_timeout_ms: float = Field(50.0, gt=0.0, le=60_000.0, description="wait for one block's answer (ms)")
+    retry_timeout_ms: float = Field(5.0, gt=0.0, le=60_000.0,
+                                    description="the wait after a timeout, until the plant answers again (ms)")
     dtype: Literal["float64", "float32"] = Field("float64", description="sample type on the wire")
     zenoh: dict[str, Any] = Field(default_factory=dict,
                                   description="extra Zenoh config 'path' -> value (e.g. transport/auth/usrpwd)")
@@ -444,6 +446,10 @@ class RemoteDriver:
     def read_block(self, first_sample: int, out: np.ndarray) -> None:
         """Wait for the plant's answer to the block written at ``first_sample``.
 
+        The wait is ``block_timeout_ms``; after a failed block it is ``retry_timeout_ms``
+        until a block is answered again, so a hung plant does not slow the loop to one
+        block per timeout while it ramps down and waits.
+
         Raises
         ------
         DriverError
@@ -451,7 +457,11 @@ class RemoteDriver:
             its liveliness token is gone); an error reported by the plant; a wrong length.
         """
         k = int(first_sample)
-        timeout = self._opts.block_timeout_ms / 1000.0
+        # once a block timed out, a hung plant must not cost the loop a full timeout per block:
+        # wait only retry_timeout_ms until it answers again
+        ms = self._opts.block_timeout_ms if self._failure is None else min(self._opts.block_timeout_ms,
+                                                                           self._opts.retry_timeout_ms)
+        timeout = ms / 1000.0
         with self._cond:
             if k not in self._outstanding:
                 raise DriverError(f"remote.read_block: block {k} was not written (write_block comes first)")
@@ -468,7 +478,7 @@ class RemoteDriver:
                 self._expired.append(k)
                 self._counts["lost_blocks"] += 1
                 why = "" if self._plant_alive else f"; its liveliness token {self.alive_key} is gone"
-                self._failure = (f"remote plant did not answer block {k} within {self._opts.block_timeout_ms:g} ms "
+                self._failure = (f"remote plant did not answer block {k} within {ms:g} ms "
                                  f"(samples {k}..{k + n - 1} on {self.u_key}{why})")
                 raise DriverError(self._failure)
             self._recent.append(k)

@@ -187,24 +187,38 @@ def test_stalled_plant_times_out_with_driver_error(plant):
         h = drv.health()
         assert not h.ok and "did not answer block 100" in h.message
         assert h.details["lost_blocks"] == 1 and h.details["plant_alive"] is True
+        # until the plant answers again, a block waits retry_timeout_ms only
+        drv.write_block(6 * BLOCK, np.zeros(BLOCK))
+        with pytest.raises(DriverError, match=r"did not answer block 120 within 5 ms"):
+            drv.read_block(6 * BLOCK, np.empty(BLOCK))
         # the plant answers again: the loop continues (the plant bridges the lost block)
         drv.request("stall", enabled=False)
-        y = _run(drv, np.zeros(BLOCK), start=6 * BLOCK)
+        y = _run(drv, np.zeros(2 * BLOCK), start=7 * BLOCK)
         assert np.isfinite(y).all()
         h = drv.health()
-        assert h.ok and h.details["plant_gap_blocks"] == 1
+        assert h.ok and h.details["plant_gap_blocks"] == 1 and h.details["lost_blocks"] == 2
+        # answered again: the full timeout is back
+        drv.request("stall", enabled=True)
+        drv.write_block(9 * BLOCK, np.zeros(BLOCK))
+        with pytest.raises(DriverError, match=r"did not answer block 180 within 100 ms"):
+            drv.read_block(9 * BLOCK, np.empty(BLOCK))
     finally:
         drv.close()
 
 
 def test_answer_after_timeout_is_counted_late(plant):
-    drv = load_driver("remote", {"rig": plant.rig, "connect": [plant.endpoint], "block_timeout_ms": 0.001})
+    drv = load_driver("remote", {"rig": plant.rig, "connect": [plant.endpoint], "block_timeout_ms": 50.0})
     drv.open(FS, BLOCK)
     try:
+        drv.request("stall", enabled=True)
         drv.write_block(0, np.zeros(BLOCK))
-        with pytest.raises(DriverError, match="did not answer block 0 within 0.001 ms"):
+        with pytest.raises(DriverError, match="did not answer block 0 within 50 ms"):
             drv.read_block(0, np.empty(BLOCK))
+        late = encode_block(plant.stream, 0, np.zeros(BLOCK))
+        plant.session.put(plant_key(plant.rig, "y"), late)
         assert _wait_for(lambda: drv.health().details["late_blocks"] == 1)
+        plant.session.put(plant_key(plant.rig, "y"), late)  # a second copy is a duplicate
+        assert _wait_for(lambda: drv.health().details["duplicate_blocks"] == 1)
     finally:
         drv.close()
 
