@@ -503,8 +503,8 @@ def _plant_kernel_py(u, noise, state, op_state, creep_state, amp, hyst, op_r, op
 
 
 # Reassociation only (no finite-math assumption, so the sensor's NaN logic is untouched): it lets
-# the operator sum vectorise (about 3x faster with 32 operators); results differ from the Python
-# kernel by rounding only.
+# the operator sum vectorise (with 32 operators the kernel takes 17 instead of 32 ns/sample);
+# results differ from the Python kernel by rounding only.
 plant_kernel = njit(cache=True, fastmath={"reassoc"})(_plant_kernel_py)
 
 
