@@ -274,7 +274,7 @@ class SimDriver:
         }
         if plant is None:
             return DriverHealth(ok=False, message="closed", details=details)
-        msg = f"simulated cantilever at {self._sample_rate_hz:g} Hz"
+        msg = f"simulated cantilever at {self._sample_rate_hz:g} Hz, hysteresis law {self._params.hysteresis.law}"
         if self._faults:
             msg += "; injected faults: " + ", ".join(f.kind for f in self._faults)
         return DriverHealth(ok=True, message=msg, details=details)

@@ -43,6 +43,7 @@ def test_honours_the_driver_protocol_and_entry_point():
     assert isinstance(drv.health(), DriverHealth) and not drv.health().ok  # not open yet
     drv.open(FS, BLOCK)
     assert drv.health().ok
+    assert drv.health().message == "simulated cantilever at 20000 Hz, hysteresis law operators"
     drv.close()
     assert not drv.health().ok
 
