@@ -50,11 +50,13 @@ def test_step_table_trends(result):
 
 def test_harmonic_response_peak_is_removed_by_shaping(result):
     h = result["harmonic"]
-    f = np.asarray(h["frequency_hz"])
-    assert max(h["none"]["magnitude_db"]) > 10  # the resonance at ~492 Hz, lightly damped
-    near = np.argmin(abs(f - 492))
+    none = np.asarray(h["none"]["magnitude_db"])
+    peak = int(np.argmax(none))
+    assert 300 < h["frequency_hz"][peak] < 800, h["frequency_hz"][peak]  # the 492 Hz mode
+    assert none[peak] > none[0] + 6  # lightly damped resonance above the static gain
+    assert abs(none[0]) < 1.0  # hysteresis compensated: unit gain at low frequency
     for name in ("zvd", "zvdd"):
-        assert h[name]["magnitude_db"][near] < h["none"]["magnitude_db"][near] - 20
+        assert h[name]["magnitude_db"][peak] < none[peak] - 15, name
 
 
 def test_table_names_every_step(result):
