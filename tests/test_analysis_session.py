@@ -172,6 +172,7 @@ def test_sine_hysteresis_of_a_backlash_loop(tmp_path):
     expected = 100 * 2 * h1 * r / (h0 * 40 + h1 * 35 - h1 * 5)
     assert row["hysteresis_percent"] == pytest.approx(expected, abs=0.05)
     assert row["hysteresis_reference_percent"] == pytest.approx(expected, abs=0.05)  # ref is proportional to U
+    assert row["hysteresis_shaped_percent"] == pytest.approx(expected, abs=0.05)  # shaped = ref here
     assert (row["cycles_whole"], row["cycles_analysed"]) == (3, 2)
     a0, a1 = pre + n_sine // 3, pre + n_sine
     assert (row["analysed_from_sample"], row["analysed_to_sample"]) == (a0, a1)
@@ -468,3 +469,49 @@ def test_a_zero_amplitude_sine_is_reported_not_divided(tmp_path):
     assert row["gain"] is None and "no component at 10 Hz" in row["error"]
     assert row["hysteresis_percent"] is None and "drive range" in row["error"]
     assert row["tracking_rms_um"] == pytest.approx(0.01, rel=1e-4)
+
+
+# ---------------------------------------------------------------------------- a run recorded by the daemon
+def test_a_run_recorded_by_the_daemon_on_the_simulated_cantilever(tmp_path):
+    """The shipped config and model, a real daemon (real-time pacing): a ZVD step and a
+    compensated sine, recorded and analysed (issue 4's targets: < 1 % overshoot, < 5 ms
+    settling, < 2 % compensated hysteresis)."""
+    import signal as _signal
+    import socket
+    import time
+
+    from piezo_hil.client import Client
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    rig = f"analysis{port}"
+    endpoint = f"tcp/127.0.0.1:{port}"
+    proc = subprocess.Popen([sys.executable, "-m", "piezo_hil.cli", "serve", "--rig", rig, "--runs",
+                             str(tmp_path / "runs"), "--listen", endpoint],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        with Client(rig, connect=endpoint) as c:
+            assert c.wait_alive(timeout=90.0), "the daemon did not come up"
+            send = lambda cmd: c.command(cmd, timeout=10.0)  # noqa: E731
+            assert send({"type": "arm", "label": "analysis"})["ok"]
+            assert send({"type": "shaper", "name": "zvd"})["ok"]
+            step = send({"type": "step", "target_um": 10.0})
+            time.sleep(0.2)
+            assert send({"type": "shaper", "name": "none"})["ok"]  # the paper's hysteresis test has no shaper
+            sine = send({"type": "sine", "amplitude_um": 5.0, "offset_um": 5.0, "frequency_hz": 2.0, "cycles": 2})
+            time.sleep(1.2)
+            assert send({"type": "disarm"})["ok"]
+    finally:
+        proc.send_signal(_signal.SIGTERM)
+        assert proc.wait(60) == 0, proc.stderr.read()
+    (run,) = (tmp_path / "runs").glob("*.mcap")
+    res = analyze_run(run)
+    st, sn = res.steps[0], res.sines[0]
+    assert (st["start_sample"], st["shaper"], st["target_um"]) == (step["sample"], "zvd", 10.0)
+    assert st["overshoot_percent"] < 1.0 and st["settling_time_ms"] < 5.0, st
+    assert sn["start_sample"] == sine["sample"] and sn["cycles_whole"] == 2
+    assert sn["shaper"] == "none" and sn["hysteresis_reference_percent"] < 2.0 < sn["hysteresis_percent"], sn
+    assert sn["hysteresis_shaped_percent"] == pytest.approx(sn["hysteresis_reference_percent"], abs=0.05)
+    assert res.health["stats_messages"] >= 1 and res.health["lost_samples"] == 0
+    assert res.run["truncated"] is False

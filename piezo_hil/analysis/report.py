@@ -84,6 +84,9 @@ def _plot_hysteresis(run: RunAnalysis, path: Path) -> bool:
     traces = run.traces.get("sines") or {}
     if not traces:
         return False
+    # loops are read at quasi-static rates: draw the lowest-frequency sines (within a decade)
+    f_min = min(tr["frequency_hz"] for tr in traces.values())
+    traces = {i: tr for i, tr in traces.items() if tr["frequency_hz"] <= 10.0 * f_min}
     fig, axes = _figure(11, 4.5, ncols=2)
     rows = {s["index"]: s for s in run.sines}
     for idx, tr in sorted(traces.items()):
@@ -207,10 +210,11 @@ def _run_section(run: RunAnalysis, out: Path, stem: str) -> list[str]:
         lines += ["### Sines", ""]
         lines += _md_table(
             ["#", "f (Hz)", "ampl. (um)", "shaper", "PI", "hysteresis U (%)", "hysteresis ref (%)",
+             "hysteresis shaped (%)",
              "rms err (um)", "peak err (um)", "rms err (%)", "gain (dB)", "phase (deg)"],
             [[str(s["index"]), _num(s["frequency_hz"], "g"), _num(s["amplitude_um"], "g"), s["shaper"],
               _num(s["hysteresis_compensation"]), _num(s["hysteresis_percent"]),
-              _num(s["hysteresis_reference_percent"]),
+              _num(s["hysteresis_reference_percent"]), _num(s["hysteresis_shaped_percent"]),
               _num(s["tracking_rms_um"], ".3f"), _num(s["tracking_peak_um"], ".3f"), _num(s["tracking_rms_percent"]),
               _num(s["gain_db"]), _num(s["phase_deg"], ".1f")] for s in run.sines])
         lines.append("")

@@ -177,7 +177,7 @@ class _Collector:
     def begin(self) -> None:
         """Allocate the buffers (only for the collectors active now: memory stays bounded)."""
 
-    def feed(self, k0: int, ref: np.ndarray, volt: np.ndarray, defl: np.ndarray) -> None:
+    def feed(self, k0: int, ref: np.ndarray, shaped: np.ndarray, volt: np.ndarray, defl: np.ndarray) -> None:
         raise NotImplementedError
 
     def result(self) -> dict[str, Any]:
@@ -212,7 +212,7 @@ class _Step(_Collector):
         self.ref = np.full(n, np.nan)
         self.defl = np.full(n, np.nan)
 
-    def feed(self, k0, ref, volt, defl) -> None:
+    def feed(self, k0, ref, shaped, volt, defl) -> None:
         i = k0 - self.lo
         self.ref[i : i + len(ref)] = ref
         self.defl[i : i + len(defl)] = defl
@@ -374,9 +374,9 @@ class _Sine(_Collector):
 
     def begin(self) -> None:
         if self.a1 > self.h0:
-            self.avg = _Averager(self.h0, self.a1, self.opt.max_trace_samples, 3)
+            self.avg = _Averager(self.h0, self.a1, self.opt.max_trace_samples, 4)
 
-    def feed(self, k0, ref, volt, defl) -> None:
+    def feed(self, k0, ref, shaped, volt, defl) -> None:
         j = np.arange(k0 - self.seg.start_sample, k0 - self.seg.start_sample + len(ref), dtype=np.float64)
         r, u, y = (np.asarray(s, dtype=np.float64) for s in (ref, volt, defl))
         ok = np.isfinite(y) & np.isfinite(u)
@@ -386,7 +386,7 @@ class _Sine(_Collector):
             self.fit.update(self.omega * j[ok], r[ok], u[ok], y[ok])
         self.stats.add(r, y)
         if self.avg is not None:
-            self.avg.add(k0, r, u, y)
+            self.avg.add(k0, r, shaped, u, y)
 
     def result(self) -> dict[str, Any]:
         try:
@@ -399,8 +399,8 @@ class _Sine(_Collector):
 
         row = self.row
         row.update(self.stats.fields())
-        for name in ("hysteresis_percent", "hysteresis_reference_percent", "gain", "gain_db", "phase_deg",
-                     "voltage_gain_v_per_um", "voltage_phase_deg", "deflection_offset_um"):
+        for name in ("hysteresis_percent", "hysteresis_reference_percent", "hysteresis_shaped_percent", "gain",
+                     "gain_db", "phase_deg", "voltage_gain_v_per_um", "voltage_phase_deg", "deflection_offset_um"):
             row[name] = None
         if self.n_cycles < 1:
             have = (self.seg.motion_stop_sample - self.seg.start_sample) / self.period
@@ -419,17 +419,18 @@ class _Sine(_Collector):
         except ModelError as exc:
             errors.append(f"gain/phase: {exc}")
         if self.avg is not None:
-            r, u, y = self.avg.values()
-            ok = np.isfinite(r) & np.isfinite(u) & np.isfinite(y)
-            r, u, y = r[ok], u[ok], y[ok]
-            for key, x in (("hysteresis_percent", u), ("hysteresis_reference_percent", r)):
+            values = self.avg.values()
+            r, sh, u, y = values[:, np.all(np.isfinite(values), axis=0)]
+            for key, x in (("hysteresis_percent", u), ("hysteresis_reference_percent", r),
+                           ("hysteresis_shaped_percent", sh)):
                 try:
                     row[key] = hysteresis_percent(x, y)
                 except ModelError as exc:
                     errors.append(f"{key}: {exc}")
             row["hysteresis_trace_decimation"] = self.avg.factor
             if self.keep:
-                self.trace = {"reference_um": r, "voltage_v": u, "deflection_um": y, "frequency_hz": self.f}
+                self.trace = {"reference_um": r, "shaped_um": sh, "voltage_v": u, "deflection_um": y,
+                              "frequency_hz": self.f}
         if errors:
             row["error"] = "; ".join(errors)
         return row
@@ -448,7 +449,7 @@ class _Trajectory(_Collector):
     def begin(self) -> None:
         self.spec = CrossSpectrum(self.nfft, self.fs)
 
-    def feed(self, k0, ref, volt, defl) -> None:
+    def feed(self, k0, ref, shaped, volt, defl) -> None:
         y = np.asarray(defl, dtype=np.float64)
         if not np.isfinite(y).all():  # hold the last finite value over sensor dropouts
             y = _fill_nan(y)
@@ -713,7 +714,8 @@ def analyze_run(path: str | Path, options: AnalysisOptions | None = None,
         ``sines`` rows: ``frequency_hz``, ``amplitude_um``, ``offset_um``, ``cycles``,
         ``cycles_whole``, ``cycles_analysed`` (the last half of the whole cycles),
         ``hysteresis_percent`` (U = voltage_v vs deflection), ``hysteresis_reference_percent``
-        (reference vs deflection), ``tracking_rms_um``, ``tracking_peak_um``,
+        (reference vs deflection), ``hysteresis_shaped_percent`` (shaped reference vs
+        deflection: without the shaper's delay, what the PI inverse leaves), ``tracking_rms_um``, ``tracking_peak_um``,
         ``tracking_rms_percent``, ``tracking_peak_percent`` (of the reference range),
         ``gain``, ``gain_db``, ``phase_deg`` (deflection / reference),
         ``voltage_gain_v_per_um``, ``voltage_phase_deg``.
@@ -765,7 +767,8 @@ def analyze_run(path: str | Path, options: AnalysisOptions | None = None,
     seen = 0
     for block in rf.iter_blocks():  # pass 2
         k0 = int(block["first_sample"])
-        ref, volt, defl, flags = block["reference_um"], block["voltage_v"], block["deflection_um"], block["flags"]
+        ref, shaped, volt, defl = block["reference_um"], block["shaped_um"], block["voltage_v"], block["deflection_um"]
+        flags = block["flags"]
         n = flags.shape[0]
         k1 = k0 + n
         flag_hist += np.bincount(flags, minlength=256)
@@ -779,7 +782,8 @@ def analyze_run(path: str | Path, options: AnalysisOptions | None = None,
             for c in active:
                 a, b = max(c.lo, k0), min(c.hi, k1)
                 if b > a:
-                    c.feed(a, ref[a - k0 : b - k0], volt[a - k0 : b - k0], defl[a - k0 : b - k0])
+                    i, j = a - k0, b - k0
+                    c.feed(a, ref[i:j], shaped[i:j], volt[i:j], defl[i:j])
                 if c.hi <= k1:
                     done[id(c)] = c.result()
                 else:
@@ -926,12 +930,14 @@ def format_tables(result: RunAnalysis) -> str:
     if result.sines:
         out += ["", "Sines"]
         out.append(_table(
-            ["#", "t (s)", "f Hz", "ampl um", "shaper", "PI", "cycles", "hyst U %", "hyst ref %", "rms um",
+            ["#", "t (s)", "f Hz", "ampl um", "shaper", "PI", "cycles", "hyst U %", "hyst ref %", "hyst shaped %",
+             "rms um",
              "peak um", "rms %", "gain dB", "phase deg"],
             [[str(s["index"]), _fmt(s["start_time_s"], ".3f"), _fmt(s["frequency_hz"], "g"),
               _fmt(s["amplitude_um"], "g"),
               s["shaper"], _fmt(s["hysteresis_compensation"]), f"{s['cycles_analysed']}/{s['cycles_whole']}",
-              _fmt(s["hysteresis_percent"]), _fmt(s["hysteresis_reference_percent"]), _fmt(s["tracking_rms_um"], ".3f"),
+              _fmt(s["hysteresis_percent"]), _fmt(s["hysteresis_reference_percent"]),
+              _fmt(s["hysteresis_shaped_percent"]), _fmt(s["tracking_rms_um"], ".3f"),
               _fmt(s["tracking_peak_um"], ".3f"), _fmt(s["tracking_rms_percent"]), _fmt(s["gain_db"]),
               _fmt(s["phase_deg"], ".1f")] for s in result.sines]))
     if result.trajectories:
