@@ -216,6 +216,9 @@ class RemoteDriver:
         self._max_received = -1
         self._failure: str | None = None
         self._plant_info: dict[str, Any] = {}
+        self._reopen_thread: threading.Thread | None = None
+        self._reopen_not_before = 0.0
+        self._reopen_error: str | None = None
         self._buf = bytearray()
         self._reset_counters()
         self.u_key = plant_key(options.rig, "u")
@@ -296,25 +299,51 @@ class RemoteDriver:
             self.close()
             raise
 
-    def _handshake(self) -> None:
-        """Open a stream on the plant (also after the plant restarted)."""
+    def _handshake(self, restart: bool = False) -> None:
+        """Open a stream on the plant: in :meth:`open`, or on a helper thread after a restart."""
         with self._cond:
             epoch = self._plant_epoch
         reply = self._ctl({"op": "open", "sample_rate_hz": self._fs, "block_size": self._block_size,
                            "dtype": self._opts.dtype}, self._opts.open_timeout_s)
         if not reply.get("ok"):
-            raise DriverError(f"remote.open: the plant on {self.ctl_key} refused to open: {reply.get('error')}")
+            raise DriverError(f"remote: the plant on {self.ctl_key} refused to open: {reply.get('error')}")
         with self._cond:
             self._stream = int(reply["stream"])
             self._open_epoch = epoch
-            self._received.clear()
-            self._outstanding.clear()
-            self._recent.clear()
-            self._expired.clear()
-            self._max_received = -1
-            self._failure = None
+            self._reopen_error = None
+            if restart:
+                self._counts["plant_restarts"] += 1
+            else:
+                self._received.clear()
+                self._outstanding.clear()
+                self._recent.clear()
+                self._expired.clear()
+                self._max_received = -1
+                self._failure = None
+                self.self_clocked = bool(reply.get("self_clocked", False))
         self._plant_info = {k: v for k, v in reply.items() if k not in ("ok", "stream")}
-        self.self_clocked = bool(reply.get("self_clocked", False))
+
+    def _maybe_reopen(self) -> None:
+        """After the plant's token came back, open a new stream on a helper thread.
+
+        The plant may take a second to answer (a new process loads its kernels); the
+        loop must not stall meanwhile, so its blocks fail at once until the stream is open.
+        """
+        t = self._reopen_thread
+        if t is not None and t.is_alive():
+            return
+        if time.monotonic() < self._reopen_not_before:
+            return
+        self._reopen_thread = threading.Thread(target=self._reopen, name="remote-plant-reopen", daemon=True)
+        self._reopen_thread.start()
+
+    def _reopen(self) -> None:
+        try:
+            self._handshake(restart=True)
+        except DriverError as exc:
+            with self._cond:
+                self._reopen_error = str(exc)
+                self._reopen_not_before = time.monotonic() + 1.0
 
     def _ctl(self, request: dict[str, Any], timeout_s: float) -> dict[str, Any]:
         """One JSON request to the plant's ``ctl`` queryable."""
@@ -412,30 +441,37 @@ class RemoteDriver:
     def write_block(self, first_sample: int, voltage_v: np.ndarray) -> None:
         """Publish one block of voltages to the plant.
 
+        After the plant restarted (its liveliness token came back) the block is not
+        sent: a helper thread opens a new stream, and :meth:`read_block` fails at once
+        until it is open.
+
         Raises
         ------
         DriverError
-            Not open; a malformed block; the plant restarted and refuses a new stream.
+            Not open; a malformed block; publishing failed.
         """
         if self._session is None:
             raise DriverError("remote.write_block: the driver is not open (call open() first)")
         if voltage_v.ndim != 1 or voltage_v.shape[0] == 0:
             raise DriverError(f"remote.write_block: voltage_v must be 1-D and non-empty, got shape {voltage_v.shape}")
-        if self._plant_epoch != self._open_epoch and self._plant_alive:
-            self._handshake()  # the plant came back: a new stream, from rest
-            self._counts["plant_restarts"] += 1
         k = int(first_sample)
         n = voltage_v.shape[0]
-        size = HEADER.size + n * self._itemsize
-        if len(self._buf) != size:
-            self._buf = bytearray(size)
-        HEADER.pack_into(self._buf, 0, MAGIC, VERSION, self._itemsize, self._stream, k, n, 0)
-        np.frombuffer(self._buf, _DTYPES[self._itemsize], n, HEADER.size)[:] = voltage_v
         with self._cond:
-            self._outstanding[k] = (n, time.perf_counter())
+            sendable = self._open_epoch == self._plant_epoch  # False: the plant restarted, no stream yet
+            stream = self._stream
+            self._outstanding[k] = (n, time.perf_counter(), sendable)
             if len(self._outstanding) > _MAX_OUTSTANDING:  # written, never read: forget the oldest
                 self._outstanding.pop(next(iter(self._outstanding)))
                 self._counts["lost_blocks"] += 1
+        if not sendable:
+            if self._plant_alive:
+                self._maybe_reopen()
+            return
+        size = HEADER.size + n * self._itemsize
+        if len(self._buf) != size:
+            self._buf = bytearray(size)
+        HEADER.pack_into(self._buf, 0, MAGIC, VERSION, self._itemsize, stream, k, n, 0)
+        np.frombuffer(self._buf, _DTYPES[self._itemsize], n, HEADER.size)[:] = voltage_v
         try:
             self._pub.put(bytes(self._buf))
         except Exception as exc:
@@ -465,7 +501,14 @@ class RemoteDriver:
         with self._cond:
             if k not in self._outstanding:
                 raise DriverError(f"remote.read_block: block {k} was not written (write_block comes first)")
-            n, _ = self._outstanding[k]
+            n, _, sent = self._outstanding[k]
+            if not sent:
+                del self._outstanding[k]
+                self._counts["lost_blocks"] += 1
+                why = f": {self._reopen_error}" if self._reopen_error else ""
+                self._failure = (f"remote plant restarted: block {k} not sent while a new stream is opened on "
+                                 f"{self.ctl_key}{why}")
+                raise DriverError(self._failure)
             deadline = time.monotonic() + timeout
             while k not in self._received:
                 left = deadline - time.monotonic()
@@ -473,13 +516,13 @@ class RemoteDriver:
                     break
                 self._cond.wait(left)
             item = self._received.pop(k, None)
-            sent = self._outstanding.pop(k)[1]
+            t_sent = self._outstanding.pop(k)[1]
             if item is None:
                 self._expired.append(k)
                 self._counts["lost_blocks"] += 1
-                why = "" if self._plant_alive else f"; its liveliness token {self.alive_key} is gone"
-                self._failure = (f"remote plant did not answer block {k} within {ms:g} ms "
-                                 f"(samples {k}..{k + n - 1} on {self.u_key}{why})")
+                when = f"within {ms:g} ms" if self._plant_alive else f"(its liveliness token {self.alive_key} is gone)"
+                self._failure = (f"remote plant did not answer block {k} {when} "
+                                 f"(samples {k}..{k + n - 1} on {self.u_key})")
                 raise DriverError(self._failure)
             self._recent.append(k)
         h, payload, t_arrival = item
@@ -498,7 +541,7 @@ class RemoteDriver:
             c["plant_gap_blocks"] += 1
         if h.flags & FLAG_REPLAYED:
             c["replayed_blocks"] += 1
-        rtt = t_arrival - sent
+        rtt = t_arrival - t_sent
         self._rtt_last = rtt
         self._rtt_max = max(self._rtt_max, rtt)
         self._rtt_sum += rtt

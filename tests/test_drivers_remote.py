@@ -304,11 +304,24 @@ def test_plant_restart_opens_a_new_stream_from_rest(plant, remote):
     restarted.start()
     try:
         assert _wait_for(lambda: remote.health().details["plant_alive"])
-        y = _run(remote, u, start=11 * BLOCK)
-        assert remote.health().details["plant_restarts"] == 1
+        # blocks fail at once (not sent) while a helper thread opens the new stream
+        k = 11 * BLOCK
+        y0 = np.empty(BLOCK)
+        deadline = time.monotonic() + 30.0
+        while True:
+            remote.write_block(k, u[:BLOCK])
+            try:
+                remote.read_block(k, y0)
+                break
+            except DriverError as exc:
+                assert "remote plant restarted: block" in str(exc) and time.monotonic() < deadline
+                k += BLOCK
+                time.sleep(0.001)
+        y = _run(remote, u[BLOCK:], start=k + BLOCK)
+        assert remote.health().details["plant_restarts"] == 1 and remote.health().ok
         ref = load_driver("sim", {})
         ref.open(FS, BLOCK)
-        np.testing.assert_array_equal(y, _run(ref, u))  # a fresh plant, from rest
+        np.testing.assert_array_equal(np.concatenate([y0, y]), _run(ref, u))  # a fresh plant, from rest
     finally:
         restarted.stop()
 
@@ -379,7 +392,9 @@ def test_killed_plant_process_makes_read_block_raise():
         proc.kill()
         proc.wait(timeout=30)
         drv.write_block(20 * BLOCK, np.zeros(BLOCK))
-        with pytest.raises(DriverError, match=r"remote plant did not answer block 400 within 200 ms"):
+        # at once if the token's loss was seen, else after the timeout
+        with pytest.raises(DriverError, match=r"remote plant did not answer block 400 (within 200 ms|\(its liveliness "
+                                              r"token piezo/proc\d+b/plant/alive is gone\))"):
             drv.read_block(20 * BLOCK, np.empty(BLOCK))
         assert _wait_for(lambda: not drv.health().details["plant_alive"])
         assert drv.health().ok is False
