@@ -41,6 +41,12 @@ a stream of sequence-numbered blocks, which is what loss, duplicate and order
 detection need. The loop waits on a condition variable: spinning on the GIL
 starves Zenoh's callback thread (5 ms switch interval) and is 30 times slower.
 
+Faults: a block not answered within ``block_timeout_ms`` raises
+:class:`~piezo_hil.errors.DriverError` (at once when the plant's liveliness token
+is gone), then blocks wait ``retry_timeout_ms`` until one is answered again. When
+the token comes back (a restarted plant) a helper thread opens a new stream
+while blocks fail at once, so the loop never stalls on the plant.
+
 ``self_clocked = False``: the plant simulates each block as soon as it arrives
 and the loop's clock paces the exchange (or ``--no-pace`` runs it flat out), as
 with the in-process sim driver. A plant on a real-time target with its own
