@@ -500,7 +500,7 @@ def test_a_run_recorded_by_the_daemon_on_the_simulated_cantilever(tmp_path):
             time.sleep(0.2)
             assert send({"type": "shaper", "name": "none"})["ok"]  # the paper's hysteresis test has no shaper
             sine = send({"type": "sine", "amplitude_um": 5.0, "offset_um": 5.0, "frequency_hz": 2.0, "cycles": 2})
-            time.sleep(1.2)
+            time.sleep(1.5)
             assert send({"type": "disarm"})["ok"]
     finally:
         proc.send_signal(_signal.SIGTERM)
