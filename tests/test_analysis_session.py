@@ -473,7 +473,7 @@ def test_a_zero_amplitude_sine_is_reported_not_divided(tmp_path):
 
 # ---------------------------------------------------------------------------- a run recorded by the daemon
 def test_a_run_recorded_by_the_daemon_on_the_simulated_cantilever(tmp_path):
-    """The shipped config and model, a real daemon (real-time pacing): a ZVD step and a
+    """The shipped config and model, a real daemon (unpaced): a ZVD step and a
     compensated sine, recorded and analysed (issue 4's targets: < 1 % overshoot, < 5 ms
     settling, < 2 % compensated hysteresis)."""
     import signal as _signal
@@ -487,20 +487,28 @@ def test_a_run_recorded_by_the_daemon_on_the_simulated_cantilever(tmp_path):
         port = s.getsockname()[1]
     rig = f"analysis{port}"
     endpoint = f"tcp/127.0.0.1:{port}"
+    # --no-pace: a stall of this shared machine cannot fault the loop (overrun) and cut the sine
     proc = subprocess.Popen([sys.executable, "-m", "piezo_hil.cli", "serve", "--rig", rig, "--runs",
-                             str(tmp_path / "runs"), "--listen", endpoint],
+                             str(tmp_path / "runs"), "--listen", endpoint, "--no-pace"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
         with Client(rig, connect=endpoint) as c:
             assert c.wait_alive(timeout=90.0), "the daemon did not come up"
             send = lambda cmd: c.command(cmd, timeout=10.0)  # noqa: E731
+
+            def wait_sample(k: int) -> None:
+                deadline = time.monotonic() + 60.0
+                while c.status(timeout=10.0)["sample"] < k:
+                    assert time.monotonic() < deadline, f"the loop did not reach sample {k}"
+                    time.sleep(0.02)
+
             assert send({"type": "arm", "label": "analysis"})["ok"]
             assert send({"type": "shaper", "name": "zvd"})["ok"]
             step = send({"type": "step", "target_um": 10.0})
-            time.sleep(0.2)
+            wait_sample(step["sample"] + int(0.15 * FS))
             assert send({"type": "shaper", "name": "none"})["ok"]  # the paper's hysteresis test has no shaper
             sine = send({"type": "sine", "amplitude_um": 5.0, "offset_um": 5.0, "frequency_hz": 2.0, "cycles": 2})
-            time.sleep(1.5)
+            wait_sample(sine["sample"] + int(1.1 * FS))
             assert send({"type": "disarm"})["ok"]
     finally:
         proc.send_signal(_signal.SIGTERM)
@@ -510,7 +518,8 @@ def test_a_run_recorded_by_the_daemon_on_the_simulated_cantilever(tmp_path):
     st, sn = res.steps[0], res.sines[0]
     assert (st["start_sample"], st["shaper"], st["target_um"]) == (step["sample"], "zvd", 10.0)
     assert st["overshoot_percent"] < 1.0 and st["settling_time_ms"] < 5.0, st
-    assert sn["start_sample"] == sine["sample"] and sn["cycles_whole"] == 2
+    assert sn["start_sample"] == sine["sample"] and sn["cycles_whole"] == 2, sn
+    assert res.health["fault_count"] == 0, res.health["faults"]
     assert sn["shaper"] == "none" and sn["hysteresis_reference_percent"] < 2.0 < sn["hysteresis_percent"], sn
     assert sn["hysteresis_shaped_percent"] == pytest.approx(sn["hysteresis_reference_percent"], abs=0.05)
     assert res.health["stats_messages"] >= 1 and res.health["lost_samples"] == 0
