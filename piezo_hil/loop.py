@@ -106,6 +106,9 @@ class LoopSink(Protocol):
 
     def on_stats(self, stats: dict[str, Any]) -> None: ...
 
+    def status_fields(self) -> dict[str, Any]:
+        """Extra fields of the status (e.g. the recording's), merged into :meth:`ControlLoop.status`."""
+
 
 class NullSink:
     """A sink that drops everything (no telemetry, no recording)."""
@@ -133,6 +136,9 @@ class NullSink:
 
     def on_stats(self, stats) -> None:
         pass
+
+    def status_fields(self) -> dict[str, Any]:
+        return {}
 
 
 # ------------------------------------------------------------------------------ kernels
@@ -1001,7 +1007,11 @@ class ControlLoop:
         }
 
     def lateness_percentiles_us(self, quantiles=(0.5, 0.99, 0.999)) -> dict[str, float | None]:
-        """Block lateness percentiles (us, upper bin edge, resolution :data:`LATENESS_BIN_US`)."""
+        """Block lateness percentiles (us, upper bin edge, resolution :data:`LATENESS_BIN_US`).
+
+        ``max`` is the worst lateness of any block: exact for a late block (more than one
+        block period), else the upper edge of the highest occupied bin.
+        """
         hist = self._hist
         total = int(hist.sum())
         out: dict[str, float | None] = {}
@@ -1013,6 +1023,12 @@ class ControlLoop:
                 continue
             idx = int(np.searchsorted(cum, math.ceil(q * total)))
             out[name] = (idx + 1) * LATENESS_BIN_US
+        if total == 0:
+            out["max"] = None
+        elif self._worst_late_s > 0.0:
+            out["max"] = self._worst_late_s * 1e6
+        else:
+            out["max"] = (int(np.flatnonzero(hist)[-1]) + 1) * LATENESS_BIN_US
         return out
 
     def stats(self) -> dict[str, Any]:
@@ -1066,4 +1082,14 @@ class ControlLoop:
             "run": dict(self._run) if self._run else None,
             "driver": {"name": getattr(self.driver, "name", type(self.driver).__name__), **self._driver_health},
             "loop": self.stats(),
+            **self._sink_status(),
         }
+
+    def _sink_status(self) -> dict[str, Any]:
+        fields = getattr(self.sink, "status_fields", None)
+        if fields is None:
+            return {}
+        try:
+            return dict(fields())
+        except Exception as err:
+            return {"sink_status_error": f"{type(err).__name__}: {err}"}
