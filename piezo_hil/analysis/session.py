@@ -85,7 +85,9 @@ class AnalysisOptions:
     hysteresis_cycles : int
         Whole cycles of a sine kept for the hysteresis loops (the last ones).
     max_trace_samples : int
-        Largest kept trace of a sine (samples); longer cycles are averaged down.
+        Largest kept trace of a sine (points); longer ones are averaged down by an integer
+        factor before the hysteresis loops are measured (the bins stay those of the raw
+        samples, about 100 samples a bin, so the noise averaging is the same).
     timeline_bins : int
         Largest number of bins of the tracking-error timeline.
     sweep_min_points : int
@@ -102,7 +104,7 @@ class AnalysisOptions:
     step_pre_s: float = 0.001
     band: float = 0.02
     hysteresis_cycles: int = 2
-    max_trace_samples: int = 100_000
+    max_trace_samples: int = 4000
     timeline_bins: int = 2048
     sweep_min_points: int = 3
     nfft_s: float = 0.2
@@ -421,12 +423,19 @@ class _Sine(_Collector):
         if self.avg is not None:
             values = self.avg.values()
             r, sh, u, y = values[:, np.all(np.isfinite(values), axis=0)]
-            for key, x in (("hysteresis_percent", u), ("hysteresis_reference_percent", r),
-                           ("hysteresis_shaped_percent", sh)):
+            # the bins hysteresis_percent would choose for the raw samples (~100 a bin): the
+            # averaged-down trace carries the same information, in fewer points
+            n_bins = int(np.clip(int(self.period / 2) // 100, 8, 64))
+            planes = [("hysteresis_percent", u), ("hysteresis_reference_percent", r)]
+            if not np.array_equal(sh, r):  # without a shaper the shaped plane is the reference plane
+                planes.append(("hysteresis_shaped_percent", sh))
+            for key, x in planes:
                 try:
-                    row[key] = hysteresis_percent(x, y)
+                    row[key] = hysteresis_percent(x, y, n_bins=n_bins)
                 except ModelError as exc:
                     errors.append(f"{key}: {exc}")
+            if len(planes) == 2:
+                row["hysteresis_shaped_percent"] = row["hysteresis_reference_percent"]
             row["hysteresis_trace_decimation"] = self.avg.factor
             if self.keep:
                 self.trace = {"reference_um": r, "shaped_um": sh, "voltage_v": u, "deflection_um": y,
