@@ -66,13 +66,13 @@ def _plot_steps(run: RunAnalysis, path: Path) -> bool:
         if not (math.isfinite(size) and size != 0):
             continue
         u = (tr["deflection_um"] - tr["initial_um"]) / size
-        band = 0.02
+        band = row.get("band_percent", 2.0) / 100.0
         ax.plot(1e3 * tr["t_s"], u, lw=0.9,
                 label=f"#{idx} {row['shaper']}, {tr['initial_um']:.3g}->{tr['target_um']:.3g} um, "
                       f"OS {_num(row['overshoot_percent'])} %, ts {_num(row['settling_time_ms'])} ms")
     if band is None:
         return False
-    ax.axhspan(1 - band, 1 + band, color="0.85", zorder=0, label="2 % band")
+    ax.axhspan(1 - band, 1 + band, color="0.85", zorder=0, label=f"{100 * band:g} % band")
     ax.set(title="step responses (normalised to the step)", xlabel="time from the step (ms)",
            ylabel="(y - y0) / (target - y0)")
     ax.legend(fontsize=7)
@@ -199,7 +199,7 @@ def _run_section(run: RunAnalysis, out: Path, stem: str) -> list[str]:
     if run.steps:
         lines += ["### Steps", ""]
         lines += _md_table(
-            ["#", "t (s)", "shaper", "PI", "from (um)", "target (um)", "overshoot (%)", "settling 2 % (ms)",
+            ["#", "t (s)", "shaper", "PI", "from (um)", "target (um)", "overshoot (%)", "settling (ms)",
              "rise (ms)", "ss error (um)", "residual vib. p-p (um)"],
             [[str(s["index"]), _num(s["start_time_s"], ".3f"), s["shaper"], _num(s["hysteresis_compensation"]),
               _num(s["start_um"]), _num(s["target_um"]), _num(s["overshoot_percent"]), _num(s["settling_time_ms"]),

@@ -232,7 +232,7 @@ class _Step(_Collector):
         target = float(seg.command["target_um"])
         k = seg.start_sample - self.lo  # index of the effect sample
         row = self.row
-        row.update(target_um=target, window_ms=1e3 * (self.hi - seg.start_sample) / fs)
+        row.update(target_um=target, window_ms=1e3 * (self.hi - seg.start_sample) / fs, band_percent=100 * opt.band)
         pre_y, pre_r = self.defl[:k], self.ref[:k]
         y_all = self.defl[k:]
         t_all = np.arange(y_all.shape[0]) / fs
