@@ -522,24 +522,25 @@ def _branches(u: np.ndarray, tol: float) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _binned_curve(u: np.ndarray, y: np.ndarray, edges: np.ndarray, at: np.ndarray) -> np.ndarray:
-    """Per bin, a local straight-line fit of ``y(u)`` evaluated at ``at[b]`` (nan if empty)."""
+    """Per bin, a local straight-line fit of ``y(u)`` evaluated at ``at[b]`` (nan if empty).
+
+    Vectorised with per-bin sums (``np.bincount``), so its cost is one pass over the data
+    whatever the number of bins.
+    """
     nb = edges.shape[0] - 1
-    idx = np.clip(np.searchsorted(edges, u, side="right") - 1, 0, nb - 1)
     inside = (u >= edges[0]) & (u <= edges[-1])
-    out = np.full(nb, np.nan)
-    for b in range(nb):
-        m = inside & (idx == b)
-        cnt = int(np.count_nonzero(m))
-        if cnt == 0:
-            continue
-        ub, yb = u[m], y[m]
-        du = ub - ub.mean()
-        var = float(du @ du)
-        if cnt >= 2 and var > 0:
-            slope = float(du @ (yb - yb.mean())) / var
-            out[b] = yb.mean() + slope * (at[b] - ub.mean())
-        else:
-            out[b] = yb.mean()
+    ui, yi = u[inside], y[inside]
+    idx = np.clip(np.searchsorted(edges, ui, side="right") - 1, 0, nb - 1)
+    cnt = np.bincount(idx, minlength=nb).astype(float)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        um = np.bincount(idx, ui, nb) / cnt
+        ym = np.bincount(idx, yi, nb) / cnt
+        du = ui - um[idx]
+        var = np.bincount(idx, du * du, nb)
+        cov = np.bincount(idx, du * (yi - ym[idx]), nb)
+        fit = (cnt >= 2) & (var > 0)
+        slope = np.where(fit, cov / np.where(fit, var, 1.0), 0.0)
+    out = np.where(cnt > 0, ym + slope * (at - um), np.nan)
     return out
 
 
