@@ -440,6 +440,10 @@ def _plant_kernel_py(u, noise, state, op_state, creep_state, amp, hyst, op_r, op
         if limited:
             n_limited += 1
         v_new = v + dv
+        if -1e-300 < v_new < 1e-300:
+            # the lag towards 0 V ends in a subnormal it cannot leave (lag * v rounds back),
+            # and subnormal arithmetic made every later sample at rest 5 times slower
+            v_new = 0.0
 
         if operators:
             # --- play operators at the end of the (monotone) increment: exact. The loop has no
