@@ -1,0 +1,262 @@
+"""Tests of ``piezo-hil calibrate`` against a real daemon (``piezo-hil serve --no-pace``) on the sim.
+
+One fresh daemon (the shipped config and model, a free loopback port, a unique rig, a temp
+runs folder) serves the module. Calibration must write a model meeting the issue's bounds,
+refuse to write one that fails tighter bounds (and put the previous model back), refuse an
+armed daemon, and exit 2 with a clear message when no daemon answers.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import queue
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from piezo_hil.calibrate import CalibrationPlan, Thresholds, default_model_path, demag_path
+from piezo_hil.cli import main
+from piezo_hil.errors import ModelError
+from piezo_hil.hysteresis import PIModel
+from piezo_hil.modelfile import load_model
+from piezo_hil.paths import config_path
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Daemon:
+    """``python -m piezo_hil.cli serve --no-pace`` on the shipped default config."""
+
+    def __init__(self, runs: Path, port: int, rig: str) -> None:
+        cmd = [sys.executable, "-m", "piezo_hil.cli", "serve", "--rig", rig, "--runs", str(runs), "--no-pace",
+               "--listen", f"tcp/127.0.0.1:{port}"]
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        self.lines: queue.Queue[str] = queue.Queue()
+        threading.Thread(target=lambda: [self.lines.put(x) for x in self.proc.stdout], daemon=True).start()
+        self.endpoint, self.rig = f"tcp/127.0.0.1:{port}", rig
+
+    def wait_serving(self, timeout_s: float = 90.0) -> None:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            try:
+                if "serving" in self.lines.get(timeout=0.2):
+                    return
+            except queue.Empty:
+                if self.proc.poll() is not None:
+                    raise AssertionError(f"daemon exited with {self.proc.returncode}: {self.proc.stderr.read()}")
+        raise AssertionError("the daemon did not start serving")
+
+    def stop(self) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+        try:
+            return self.proc.wait(30)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            raise
+
+
+@pytest.fixture(scope="module")
+def daemon(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("calibrate")
+    port = free_port()
+    d = Daemon(tmp / "runs", port, f"cal{port}")
+    try:
+        d.wait_serving()
+        yield d
+    finally:
+        assert d.stop() == 0, d.proc.stderr.read()
+
+
+def status(d: Daemon) -> dict:
+    from piezo_hil.client import Client
+
+    with Client(d.rig, d.endpoint) as c:
+        return c.status()
+
+
+def calibrate_cli(d: Daemon, capsys, *extra: str) -> tuple[int, dict | None, str]:
+    rc = main(["calibrate", "--rig", d.rig, "--connect", d.endpoint, "--json", *extra])
+    out, err = capsys.readouterr()
+    return rc, (json.loads(out) if out.strip() else None), err
+
+
+def test_calibrate_on_a_fresh_daemon_writes_a_model_meeting_the_bounds(daemon, tmp_path, capsys):
+    before = status(daemon)
+    shipped = str(config_path("model_sim.json"))
+    assert before["model"]["path"] == shipped and before["state"] == "disarmed"
+    out = tmp_path / "model.json"
+    rc, fig, err = calibrate_cli(daemon, capsys, "--out", str(out), "--report", str(tmp_path / "report"))
+    assert rc == 0, err
+    assert fig["passed"] is True and fig["reasons"] == []
+
+    # the issue's bounds, measured on the rig by the analysis of the verification run
+    after_step = fig["steps"][1]
+    assert after_step["shaper"] == "zvd" and after_step["hysteresis_compensation"] is True
+    assert after_step["impulses"] == 3 and after_step["target_um"] == 15.0
+    assert fig["hysteresis"]["after_percent"] < 2.0, fig["hysteresis"]
+    assert after_step["overshoot_percent"] < 1.0, after_step
+    assert after_step["settling_time_ms"] < 5.0, after_step
+    # and the uncompensated figures are the actuator's own (18.6 % loop, ~51 % overshoot, tens of ms)
+    before_step, before_sine = fig["steps"][0], fig["sines"][0]
+    assert before_step["shaper"] == "none" and before_step["hysteresis_compensation"] is False
+    assert before_sine["hysteresis_compensation"] is False
+    assert 15.0 < fig["hysteresis"]["before_percent"] < 22.0
+    assert 40.0 < before_step["overshoot_percent"] < 60.0 and before_step["settling_time_ms"] > 20.0
+
+    # the identification recovers the simulated plant's D(s) (configs/sim_cantilever.toml: 3092 rad/s, 0.029)
+    ident = fig["identification"]
+    assert ident["n_operators"] == 15
+    assert abs(ident["omega_n_rad_s"] - 3092.0) < 0.005 * 3092.0, ident
+    assert abs(ident["zeta"] - 0.029) < 0.05 * 0.029, ident
+
+    # the model file: what was verified, loaded by the daemon, provenance from the recording
+    model = load_model(out)
+    assert model.pi.n_operators == 15
+    assert math.isclose(model.dynamics.omega_n, ident["omega_n_rad_s"], rel_tol=1e-12)
+    prov = model.provenance
+    assert prov["tool"] == "piezo_hil.calibrate" and prov["run"] == Path(fig["runs"]["identification"]).name
+    assert prov["verification"]["step"]["overshoot_percent"] == after_step["overshoot_percent"]
+    assert prov["previous_model"] == shipped
+    now = status(daemon)
+    assert now["model"]["path"] == str(out.resolve()) == fig["daemon_model"]
+    assert now["state"] == "disarmed"
+    assert now["shaper"]["name"] == before["shaper"]["name"]
+    assert now["hysteresis_compensation"] == before["hysteresis_compensation"]
+
+    # `piezo-hil analyze` on the same runs reports the same figures
+    for role, run in fig["runs"].items():
+        assert main(["analyze", run, "--json", "--no-progress"]) == 0
+        analysed = json.loads(capsys.readouterr().out)
+        for row in fig["steps"] + fig["sines"]:
+            if row["role"] != ("before" if role == "identification" else "after"):
+                continue
+            kind = "steps" if "overshoot_percent" in row else "sines"
+            match = [r for r in analysed[kind] if r["start_sample"] == row["start_sample"]]
+            assert len(match) == 1, (role, row)
+            for key in ("overshoot_percent", "settling_time_ms", "hysteresis_percent",
+                        "hysteresis_reference_percent"):
+                if key in row:
+                    assert match[0][key] == row[key], (role, key)
+
+    # the same identification as the demo's (offline, on a fresh simulated cantilever)
+    from piezo_hil.demo import identify_simulated
+
+    demo_model, _ = identify_simulated(20_000.0, seed=1)
+    u = 40.0 * np.sin(2 * np.pi * np.arange(40_000) / 20_000.0)
+    gap = np.max(np.abs(model.pi.run(u) - demo_model.pi.run(u)))
+    assert gap < 0.02, f"calibrated and demo PI models differ by {gap:.4f} um over the 40 V loop"
+    assert abs(model.dynamics.omega_n / demo_model.dynamics.omega_n - 1) < 1e-3
+    assert abs(model.dynamics.zeta / demo_model.dynamics.zeta - 1) < 1e-2
+
+    report = (tmp_path / "report" / "calibration.md").read_text()
+    assert "PASSED" in report and "calibration_steps.png" in report and "calibration_hysteresis.png" in report
+    assert (tmp_path / "report" / "calibration_steps.png").stat().st_size > 1000
+
+
+def test_a_model_failing_verification_is_not_written_and_the_previous_model_returns(daemon, tmp_path, capsys):
+    before = status(daemon)
+    out = tmp_path / "never.json"
+    # the 3-impulse shaper alone lasts one damped period (2.03 ms): 0.5 ms cannot be met
+    rc, fig, err = calibrate_cli(daemon, capsys, "--out", str(out), "--max-settling-ms", "0.5",
+                                 "--max-overshoot", "0.001")
+    assert rc == 1, err
+    assert not out.exists()
+    assert fig["passed"] is False and fig["model"] is None
+    assert any("not below 0.5 ms (--max-settling-ms)" in r for r in fig["reasons"]), fig["reasons"]
+    assert any("not below 0.001 % (--max-overshoot)" in r for r in fig["reasons"]), fig["reasons"]
+    assert not any("hysteresis" in r for r in fig["reasons"])
+    assert "verification failed, no model written" in err and "--max-settling-ms" in err
+    now = status(daemon)
+    assert now["model"]["path"] == before["model"]["path"] == fig["daemon_model"]
+    assert now["model"]["omega_n_rad_s"] == before["model"]["omega_n_rad_s"]
+    assert now["shaper"] == before["shaper"] and now["hysteresis_compensation"] == before["hysteresis_compensation"]
+    assert now["state"] == "disarmed"
+
+
+def test_an_armed_daemon_is_refused_untouched(daemon, capsys):
+    from piezo_hil.client import Client
+
+    with Client(daemon.rig, daemon.endpoint) as c:
+        assert c.command({"type": "arm", "label": "someone"})["ok"]
+        try:
+            armed = c.status()
+            rc, fig, err = calibrate_cli(daemon, capsys, "--out", "/nonexistent/x.json")
+            assert rc == 1 and fig is None
+            assert "the daemon is armed: calibrate needs the rig to itself; disarm it first" in err
+            now = c.status()
+            assert now["state"] == "armed" and now["run"]["path"] == armed["run"]["path"]
+        finally:
+            c.command({"type": "disarm"})
+
+
+def test_no_daemon_is_a_clear_error_exit_2(capsys):
+    port = free_port()
+    rc = main(["calibrate", "--rig", f"nobody{port}", "--connect", f"tcp/127.0.0.1:{port}", "--timeout", "0.5"])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert f"no daemon alive on piezo/nobody{port}/alive within 0.5 s" in err
+
+
+def test_bad_arguments_exit_2(capsys):
+    assert main(["calibrate", "--shaper", "magic", "--timeout", "0.1"]) == 2
+    assert "--shaper 'magic' is not a shaper" in capsys.readouterr().err
+    assert main(["calibrate", "--operators", "1", "--timeout", "0.1"]) == 2
+    assert "n_operators = 1 must be an integer in [2, 200]" in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------------------- pieces
+
+
+def test_demag_path_starts_and_ends_at_rest_with_one_full_cycle():
+    p = demag_path(40.0, 20.0, 40, 5e-4)
+    assert len(p) == 4001 and p[0] == 0.0 and p[-1] == 0.0
+    t = np.arange(len(p)) * 5e-4
+    first = t <= 0.05
+    assert math.isclose(p[first].max(), 40.0, rel_tol=1e-12) and math.isclose(p[first].min(), -40.0, rel_tol=1e-12)
+    envelope = 40.0 * np.clip((2.0 - t) / (2.0 - 0.05), 0.0, 1.0)
+    assert np.all(np.abs(p) <= envelope + 1e-12)
+
+
+def test_demag_path_erases_any_earlier_history_of_play_operators():
+    """From any state reachable inside +-A, the operators end within A / cycles of zero."""
+    r = np.linspace(0.0, 37.0, 15)
+    model = PIModel(r, np.full(15, 0.03))
+    rng = np.random.default_rng(3)
+    path = demag_path(40.0, 20.0, 40, 5e-4)
+    for _ in range(5):
+        history = rng.uniform(-40.0, 40.0, 30)
+        z = model.final_state(history)
+        assert np.max(np.abs(z)) > 1.0  # a real remanence to erase
+        end = model.final_state(path, z)
+        assert np.max(np.abs(end)) <= 40.0 / 40, end
+
+
+def test_plan_and_thresholds_validate():
+    with pytest.raises(ModelError, match=r"amplitude_v = -1.0 must be finite and > 0"):
+        CalibrationPlan(amplitude_v=-1.0)
+    with pytest.raises(ModelError, match=r"step_record_s = 0.2 s must be <= step_hold_s = 0.12 s"):
+        CalibrationPlan(step_record_s=0.2)
+    with pytest.raises(ModelError, match=r"sweep_points = 2 must be 0"):
+        CalibrationPlan(sweep_points=2)
+    with pytest.raises(ModelError, match=r"thresholds.settling_ms = 0.0 must be finite and > 0"):
+        Thresholds(settling_ms=0.0)
+    with pytest.raises(ModelError, match=r"cycles 1 >= 2"):
+        demag_path(1.0, 20.0, 1)
+
+
+def test_default_model_path_is_timestamped_in_configs():
+    p = default_model_path("lab1", when=0.0)
+    assert p == config_path("model_lab1_19700101T000000Z.json")
