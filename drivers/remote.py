@@ -35,8 +35,9 @@ UTF-8 message and ``n`` is 0; ``NOT_OPEN`` (8) the plant holds no such stream
 (it restarted, or another loop opened it); the payload is a message.
 
 Why publish/subscribe rather than a query per block: measured on this machine
-between two processes on loopback, a u/y round trip takes p50 about 170 us, a
-``Querier.get`` per block about 200 us, with similar tails; pub/sub also keeps
+between two processes on loopback, in the same runs, a bare u/y round trip took
+p50 60 to 180 us and a ``Querier.get`` per block 90 to 210 us, with similar
+tails (the driver adds about 20 us, the plant about 10 us); pub/sub also keeps
 a stream of sequence-numbered blocks, which is what loss, duplicate and order
 detection need. The loop waits on a condition variable: spinning on the GIL
 starves Zenoh's callback thread (5 ms switch interval) and is 30 times slower.
