@@ -202,6 +202,24 @@ def _sensor_kernel_py(x, lo, hi, max_invalid, stuck_limit, state, invalid_flag, 
     return code
 
 
+def _carry_play_state(r_old: np.ndarray, z_old: np.ndarray, r_new: np.ndarray) -> np.ndarray:
+    """The actuator-state estimate for a new model's thresholds, from the old model's.
+
+    A play operator's state depends only on its threshold and the voltage history, and is
+    1-Lipschitz in the threshold: equal thresholds (a recalibration over the same range)
+    carry over exactly; other thresholds are interpolated, and beyond the last old one
+    decay with slope 1 towards 0, so the state stays reachable (``|z_i - z_{i-1}| <=
+    r_i - r_{i-1}``) and the next arm starts from the remanence the old model tracked.
+    """
+    r_old, z_old, r_new = (np.asarray(a, dtype=np.float64) for a in (r_old, z_old, r_new))
+    if r_old.shape == r_new.shape and np.array_equal(r_old, r_new):
+        return z_old.copy()
+    z = np.interp(r_new, r_old, z_old)
+    beyond = r_new > r_old[-1]
+    z[beyond] = np.sign(z_old[-1]) * np.maximum(np.abs(z_old[-1]) - (r_new[beyond] - r_old[-1]), 0.0)
+    return z
+
+
 _idle_kernel = njit(cache=True)(_idle_kernel_py)
 _sensor_kernel = njit(cache=True)(_sensor_kernel_py)
 
@@ -402,11 +420,11 @@ class ControlLoop:
 
     # ------------------------------------------------------------------ model and shaper
 
-    def _install_model(self, model: CompensationModel, path: str | None) -> None:
+    def _install_model(self, model: CompensationModel, path: str | None, state: np.ndarray | None = None) -> None:
         lo, hi = float(model.output_range_um[0]), float(model.output_range_um[1])
         self._model = model
         self._model_path = path
-        self._tracker = PIStage(model.pi)
+        self._tracker = PIStage(model.pi, state)
         self._inv_gain = 1.0 / float(model.gain_um_per_v)
         self._refgen = ReferenceGenerator(self._fs, (lo, hi), T.FLAG_REFERENCE_LIMITED)
         self._hold_ref = self._hold_shaped = min(max(self._tracker.output(), lo), hi)
@@ -419,8 +437,8 @@ class ControlLoop:
             shaper_names=tuple(shaper_names()),
         )
 
-    def _design_shaper(self, name: str, omega_n: float | None, zeta: float | None) -> Shaper:
-        dyn = self._model.dynamics
+    def _design_shaper(self, name: str, omega_n: float | None, zeta: float | None, dynamics=None) -> Shaper:
+        dyn = self._model.dynamics if dynamics is None else dynamics
         return shaper(name, float(dyn.omega_n if omega_n is None else omega_n),
                       float(dyn.zeta if zeta is None else zeta))
 
@@ -927,9 +945,12 @@ class ControlLoop:
             if self._armed or self._ramping:
                 raise CommandError(f"refused in state '{self.state}'" + (" while ramping" if self._ramping else "")
                                    + ": disarm first")
-            self._install_model(prepared, cmd.path)
-            self._shaper_stage = ShaperStage(self._design_shaper(self._shaper_stage.shaper.name,
-                                                                 *self._shaper_override), self._fs)
+            # what can fail comes first, so a refused reload changes nothing
+            stage = ShaperStage(self._design_shaper(self._shaper_stage.shaper.name, *self._shaper_override,
+                                                    dynamics=prepared.dynamics), self._fs)
+            state = _carry_play_state(self._model.pi.thresholds, self._tracker.state, prepared.pi.thresholds)
+            self._install_model(prepared, cmd.path, state)
+            self._shaper_stage = stage
             self._shaper_stage.reset(self._hold_ref)
             self._event(k, "reload_model", path=cmd.path)
             return {**ok, "model": self._model_info()}

@@ -8,6 +8,7 @@ armed daemon, and exit 2 with a clear message when no daemon answers.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import queue
@@ -260,3 +261,100 @@ def test_plan_and_thresholds_validate():
 def test_default_model_path_is_timestamped_in_configs():
     p = default_model_path("lab1", when=0.0)
     assert p == config_path("model_lab1_19700101T000000Z.json")
+
+
+# ----------------------------------------------------------------------------- reload_model, as calibrate uses it
+
+
+def _loop(shaper_name: str = "zvd"):
+    from drivers.sim import create as create_sim
+    from piezo_hil.config import config_from_dict
+    from piezo_hil.loop import ControlLoop
+
+    cfg = config_from_dict({"pacing": {"enabled": False}, "compensation": {"shaper": shaper_name}})
+    return ControlLoop(cfg, create_sim({}), load_model(config_path("model_sim.json")))
+
+
+def _send(loop, obj) -> dict:
+    from piezo_hil.commands import parse_command
+
+    return loop.submit(parse_command(json.dumps(obj), loop.command_limits), timeout_s=10)
+
+
+def _wait(loop, k: int) -> None:
+    deadline = time.monotonic() + 10
+    while loop.sample < k:
+        assert time.monotonic() < deadline, f"the loop did not reach sample {k}"
+        time.sleep(0.002)
+
+
+@pytest.fixture
+def running_loop():
+    loops = []
+
+    def start(shaper_name: str = "zvd"):
+        loop = _loop(shaper_name)
+        thread = threading.Thread(target=loop.run, daemon=True)
+        thread.start()
+        loops.append((loop, thread))
+        return loop
+
+    yield start
+    for loop, thread in loops:
+        loop.request_stop("test done")
+        thread.join(30)
+
+
+def test_a_refused_reload_changes_nothing(running_loop, tmp_path):
+    from piezo_hil.dynamics import SecondOrder
+    from piezo_hil.modelfile import save_model
+
+    loop = running_loop("ei")  # the EI family is designed for zeta <= 0.15
+    shipped = load_model(config_path("model_sim.json"))
+    path = save_model(dataclasses.replace(shipped, dynamics=SecondOrder(3092.0, 0.2)), tmp_path / "zeta.json")
+    before = loop.status()
+    reply = _send(loop, {"type": "reload_model", "path": str(path)})
+    assert reply["ok"] is False and "zeta = 0.2 is outside [0, 0.15]" in reply["error"]
+    after = loop.status()
+    assert after["model"] == before["model"] and after["shaper"] == before["shaper"]
+
+
+def test_reload_at_rest_keeps_the_tracked_remanence_and_the_next_arm_is_bumpless(running_loop, tmp_path):
+    from piezo_hil.modelfile import save_model
+
+    loop = running_loop()
+    _send(loop, {"type": "arm"})
+    step = _send(loop, {"type": "step", "target_um": 10.0})
+    _wait(loop, step["sample"] + 2000)
+    _send(loop, {"type": "disarm"})
+    _wait(loop, loop.sample + 1000)
+    z = loop._tracker.state
+    remanence = loop._tracker.output()
+    assert loop.status()["output_v"] == 0.0 and abs(remanence) > 0.5  # at 0 V, not at 0 um
+    # the same thresholds (a recalibration over the same range): the state carries over exactly
+    shipped = load_model(config_path("model_sim.json"))
+    path = save_model(dataclasses.replace(shipped, gain_um_per_v=0.38), tmp_path / "same_r.json")
+    assert _send(loop, {"type": "reload_model", "path": str(path)})["ok"]
+    np.testing.assert_array_equal(loop._tracker.state, z)
+    arm = _send(loop, {"type": "arm"})
+    assert arm["reference_um"] == pytest.approx(remanence, abs=1e-12)
+    _wait(loop, arm["sample"] + 200)
+    assert abs(loop.status()["output_v"]) < 1e-9  # holding the remanent position needs 0 V
+
+
+def test_carried_play_state_matches_the_operators_run_on_the_same_history():
+    from piezo_hil.loop import _carry_play_state
+
+    rng = np.random.default_rng(7)
+    history = np.concatenate([[0.0], rng.uniform(-40.0, 40.0, 25), [0.0]])
+    r_old = np.linspace(0.0, 37.3, 15)
+    r_new = np.array([0.0, 1.0, 4.0, 9.0, 14.0, 22.0, 30.0, 36.0, 39.0, 45.0])
+    z_old = PIModel(r_old, np.full(15, 0.03)).final_state(history)
+    np.testing.assert_array_equal(_carry_play_state(r_old, z_old, r_old), z_old)
+    new = PIModel(r_new, np.full(10, 0.05))
+    truth = new.final_state(history)
+    carried = _carry_play_state(r_old, z_old, r_new)
+    inside = r_new <= r_old[-1]
+    # a 1-Lipschitz function interpolated between samples spaced d apart errs by at most d / 2
+    assert np.max(np.abs(carried[inside] - truth[inside])) <= np.diff(r_old).max() / 2 + 1e-12
+    new.inverse_state(carried)  # reachable: a matched compensator exists
