@@ -843,12 +843,11 @@ def run_calibrate(args: argparse.Namespace) -> int:
                                     f"({client._where()}); is `piezo-hil serve --rig {args.rig}` running there?")
         result = calibrate(client, plan, thresholds, out=args.out, runs_dir=args.runs,
                            keep_traces=args.report is not None, timeout_s=args.timeout, log=say)
-    except DaemonUnreachable as err:
-        say(f"error: {err}")
-        return EXIT_NO_DAEMON
     except PiezoHilError as err:
         say(f"error: {err}")
-        return EXIT_FAILED
+        if args.json:
+            print(json.dumps({"passed": False, "model": None, "error": str(err)}))
+        return EXIT_NO_DAEMON if isinstance(err, DaemonUnreachable) else EXIT_FAILED
     finally:
         client.close()
     fig = result.figures

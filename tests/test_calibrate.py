@@ -195,8 +195,9 @@ def test_an_armed_daemon_is_refused_untouched(daemon, capsys):
         try:
             armed = c.status()
             rc, fig, err = calibrate_cli(daemon, capsys, "--out", "/nonexistent/x.json")
-            assert rc == 1 and fig is None
-            assert "the daemon is armed: calibrate needs the rig to itself; disarm it first" in err
+            assert rc == 1 and fig["passed"] is False and fig["model"] is None
+            assert "the daemon is armed: calibrate needs the rig to itself; disarm it first" in fig["error"]
+            assert "disarm it first" in err
             now = c.status()
             assert now["state"] == "armed" and now["run"]["path"] == armed["run"]["path"]
         finally:
@@ -205,9 +206,10 @@ def test_an_armed_daemon_is_refused_untouched(daemon, capsys):
 
 def test_no_daemon_is_a_clear_error_exit_2(capsys):
     port = free_port()
-    rc = main(["calibrate", "--rig", f"nobody{port}", "--connect", f"tcp/127.0.0.1:{port}", "--timeout", "0.5"])
-    err = capsys.readouterr().err
-    assert rc == 2
+    rc = main(["calibrate", "--rig", f"nobody{port}", "--connect", f"tcp/127.0.0.1:{port}", "--timeout", "0.5",
+               "--json"])
+    out, err = capsys.readouterr()
+    assert rc == 2 and json.loads(out)["passed"] is False
     assert f"no daemon alive on piezo/nobody{port}/alive within 0.5 s" in err
 
 
