@@ -553,6 +553,9 @@ def calibrate(client, plan: CalibrationPlan | None = None, thresholds: Threshold
     log = log or (lambda line: None)
     rig = _Rig(client, timeout_s, log)
     st = rig.status()
+    if st["state"] == "fault":
+        raise CommandError(f"the daemon is in fault ({(st.get('fault') or {}).get('cause', '')}): see what happened, "
+                           "then clear it (piezo-hil send disarm) and calibrate again")
     if st["state"] != "disarmed" or st.get("ramping"):
         raise CommandError(f"the daemon is {st['state']}{' (ramping)' if st.get('ramping') else ''}: calibrate needs "
                            "the rig to itself; disarm it first (piezo-hil send disarm)")
