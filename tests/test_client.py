@@ -309,8 +309,11 @@ def test_cli_against_real_daemon_with_remote_plant(tmp_path, capsys):
     text = (text.replace('model = "model_sim.json"', 'model = "model.json"')
                 .replace('rig = "sim"', f'rig = "{rig}"')
                 .replace('"tcp/127.0.0.1:7448"', f'"{plant_ep}"')
-                .replace("open_timeout_s = 10.0", "open_timeout_s = 120.0"))
-    assert text.count(rig) == 2 and plant_ep in text
+                .replace("open_timeout_s = 10.0", "open_timeout_s = 120.0")
+                # this test is about the client and the remote path, not real time on a shared VM:
+                # a stall beyond the buffer must not fault the loop between two commands
+                .replace('action = "fault"', 'action = "resync"'))
+    assert text.count(rig) == 2 and plant_ep in text and 'action = "resync"' in text
     (tmp_path / "daemon.toml").write_text(text)
     runs = tmp_path / "runs"
     env = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -343,8 +346,10 @@ def test_cli_against_real_daemon_with_remote_plant(tmp_path, capsys):
         assert rc == 1 and "target_um" in json.loads(out)["error"]
         with Client(rig, daemon_ep) as c:
             assert _wait(lambda: c.status()["sample"] > step_sample + 20_000 // 10, 30)  # 100 ms of the step
+            # driver health is polled every watchdog.health_interval_ms: wait for a poll after the step
+            assert _wait(lambda: c.status()["driver"]["details"]["blocks"] > (step_sample + 2000) // 20, 30)
             details = c.status()["driver"]["details"]
-        assert details["plant_alive"] is True and details["lost_blocks"] == 0 and details["blocks"] > 100
+        assert details["plant_alive"] is True and details["lost_blocks"] == 0
         rc, out, _ = _cli(capsys, "send", *base, "disarm")
         assert rc == 0, out
 

@@ -176,20 +176,22 @@ def test_float32_wire(plant):
 
 
 def test_stalled_plant_times_out_with_driver_error(plant):
-    drv = load_driver("remote", {"rig": plant.rig, "connect": [plant.endpoint], "block_timeout_ms": 100.0})
+    # generous timeouts: the blocks that must be answered may meet a VM stall
+    drv = load_driver("remote", {"rig": plant.rig, "connect": [plant.endpoint], "block_timeout_ms": 500.0,
+                                 "retry_timeout_ms": 200.0})
     drv.open(FS, BLOCK)
     try:
         _run(drv, np.zeros(5 * BLOCK))
         assert drv.request("stall", enabled=True) == {"ok": True, "stalled": True}
         drv.write_block(5 * BLOCK, np.zeros(BLOCK))
-        with pytest.raises(DriverError, match=r"remote plant did not answer block 100 within 100 ms \(samples 100..119"):
+        with pytest.raises(DriverError, match=r"remote plant did not answer block 100 within 500 ms \(samples 100..119"):
             drv.read_block(5 * BLOCK, np.empty(BLOCK))
         h = drv.health()
         assert not h.ok and "did not answer block 100" in h.message
         assert h.details["lost_blocks"] == 1 and h.details["plant_alive"] is True
         # until the plant answers again, a block waits retry_timeout_ms only
         drv.write_block(6 * BLOCK, np.zeros(BLOCK))
-        with pytest.raises(DriverError, match=r"did not answer block 120 within 5 ms"):
+        with pytest.raises(DriverError, match=r"did not answer block 120 within 200 ms"):
             drv.read_block(6 * BLOCK, np.empty(BLOCK))
         # the plant answers again: the loop continues (the plant bridges the lost block)
         drv.request("stall", enabled=False)
@@ -200,7 +202,7 @@ def test_stalled_plant_times_out_with_driver_error(plant):
         # answered again: the full timeout is back
         drv.request("stall", enabled=True)
         drv.write_block(9 * BLOCK, np.zeros(BLOCK))
-        with pytest.raises(DriverError, match=r"did not answer block 180 within 100 ms"):
+        with pytest.raises(DriverError, match=r"did not answer block 180 within 500 ms"):
             drv.read_block(9 * BLOCK, np.empty(BLOCK))
     finally:
         drv.close()
@@ -385,7 +387,7 @@ def test_killed_plant_process_makes_read_block_raise():
     rig = f"proc{os.getpid()}b"
     proc = _start_plant(rig, endpoint)
     drv = load_driver("remote", {"rig": rig, "connect": [endpoint], "open_timeout_s": 60.0,
-                                 "block_timeout_ms": 200.0})
+                                 "block_timeout_ms": 1000.0})
     try:
         drv.open(FS, BLOCK)
         _run(drv, np.zeros(20 * BLOCK))
@@ -393,7 +395,7 @@ def test_killed_plant_process_makes_read_block_raise():
         proc.wait(timeout=30)
         drv.write_block(20 * BLOCK, np.zeros(BLOCK))
         # at once if the token's loss was seen, else after the timeout
-        with pytest.raises(DriverError, match=r"remote plant did not answer block 400 (within 200 ms|\(its liveliness "
+        with pytest.raises(DriverError, match=r"remote plant did not answer block 400 (within 1000 ms|\(its liveliness "
                                               r"token piezo/proc\d+b/plant/alive is gone\))"):
             drv.read_block(20 * BLOCK, np.empty(BLOCK))
         assert _wait_for(lambda: not drv.health().details["plant_alive"])
