@@ -283,7 +283,9 @@ class _Rig:
             if time.monotonic() > deadline:
                 raise CommandError(f"{what}: the loop did not reach sample {target} in time "
                                    f"(at {st['sample']}, {self.rate:.0f} samples/s)")
-            time.sleep(min(0.5, max(0.001, 0.9 * left / self.rate)))
+            # unpaced, the rate swings with the machine's load: short naps keep the overshoot small
+            cap = 0.5 if self.rate < 1.5 * self.fs else 0.02
+            time.sleep(min(cap, max(0.001, 0.9 * left / self.rate)))
             st = self.status()
             self._observe(st)
 
