@@ -168,12 +168,18 @@ class DaemonSink:
             self._writer.write_stats(stats, sample=stats.get("sample"))
 
     def on_status(self, status: dict[str, Any]) -> None:
-        writer = self._writer
-        status["recording"] = writer.status() if writer is not None else None
-        status["telemetry_errors"] = self.telemetry_errors
-        status["last_run_error"] = self.last_run_error
         if self._io is not None:
             self._io.put(("status", status))
+
+    def status_fields(self) -> dict[str, Any]:
+        """The recording's and telemetry's part of the status."""
+        writer = self._writer
+        return {
+            "recording": writer.status() if writer is not None else None,
+            "runs_dir": str(self.config.runs_dir),
+            "telemetry_errors": self.telemetry_errors,
+            "last_run_error": self.last_run_error,
+        }
 
 
 def _preview(payload: bytes, limit: int = 200) -> str:
