@@ -68,11 +68,6 @@ __all__ = [
 EXIT_OK, EXIT_FAILED, EXIT_NO_DAEMON = 0, 1, 2
 _MCAP_MAGIC = b"\x89MCAP0\r\n"
 
-#: The paper's figures (Table I, section 4; shared/paper/NOTES.md), shown beside the measured ones.
-PAPER = {"hysteresis_before_percent": 18.6, "hysteresis_after_percent": 0.0, "omega_n_rad_s": 3092.0,
-         "zeta": 0.029, "step_none": (50.8, "> 28.5"), "step_zvd": (0.0, "3.95")}
-
-
 @dataclass(frozen=True)
 class CalibrationPlan:
     """The experiments (defaults: the paper's, as the demo runs them).
@@ -717,8 +712,9 @@ def _report_lines(result: Calibration, out: Path) -> list[str]:
                   f"{', '.join(f'{1e3 * t:.4f}' for t in ident['shaper']['times_s'])} ms."]
         if "sweep" in ident:
             s = ident["sweep"]
-            lines += ["", f"Sweep ({s['points']} sines): resonance peak {s['peak_db']:.2f} dB at {s['peak_hz']:.1f} Hz; "
-                          f"the step's omega_n, zeta put it at {s['resonance_hz_from_step']:.1f} Hz."]
+            lines += ["", f"Sweep ({s['points']} sines): resonance peak {s['peak_db']:.2f} dB at "
+                          f"{s['peak_hz']:.1f} Hz; the step's omega_n, zeta put it at "
+                          f"{s['resonance_hz_from_step']:.1f} Hz."]
     if "hysteresis" in fig:
         th = fig["thresholds"]
         b, a = fig["steps"]
@@ -853,6 +849,9 @@ def run_calibrate(args: argparse.Namespace) -> int:
         if args.json:
             print(json.dumps({"passed": False, "model": None, "error": str(err)}))
         return EXIT_NO_DAEMON if isinstance(err, DaemonUnreachable) else EXIT_FAILED
+    except KeyboardInterrupt:
+        say("interrupted; the daemon was disarmed and its model and settings restored (warnings above if not)")
+        return EXIT_FAILED
     finally:
         client.close()
     fig = result.figures
