@@ -51,7 +51,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .errors import CommandError, ModelError, PiezoHilError, RecordingError
+from .errors import CommandError, ConfigError, ModelError, PiezoHilError, RecordingError
 
 __all__ = [
     "CalibrationPlan",
@@ -620,9 +620,14 @@ def calibrate(client, plan: CalibrationPlan | None = None, thresholds: Threshold
                             "step": {k: after_step[k] for k in ("shaper", "target_um", "overshoot_percent",
                                                                 "settling_time_ms")}}
             final = dataclasses.replace(model, provenance={**model.provenance, "verification": verification})
-            final_path = save_model(final, Path(out) if out is not None else default_model_path(str(st["rig"])))
-            load_model(final_path)  # what was written reads back
-            result.model = final
+            target = Path(out) if out is not None else default_model_path(str(st["rig"]))
+            try:
+                written = save_model(final, target)
+            except OSError as err:
+                raise ConfigError(f"the model passed verification but cannot be written to {target} "
+                                  f"({err.strerror or err}); the previous model is restored") from None
+            load_model(written)  # what was written reads back
+            final_path, result.model = written, final
     finally:
         fig = result.figures
         fig["thresholds"] = dataclasses.asdict(thresholds)

@@ -187,6 +187,17 @@ def test_a_model_failing_verification_is_not_written_and_the_previous_model_retu
     assert now["state"] == "disarmed"
 
 
+def test_a_model_that_cannot_be_written_is_not_left_loaded(daemon, tmp_path, capsys):
+    before = status(daemon)
+    (tmp_path / "file").write_text("not a folder")
+    out = tmp_path / "file" / "model.json"
+    rc, fig, err = calibrate_cli(daemon, capsys, "--out", str(out))
+    assert rc == 1 and fig["passed"] is False
+    assert f"the model passed verification but cannot be written to {out}" in fig["error"]
+    now = status(daemon)
+    assert now["model"]["path"] == before["model"]["path"] and now["state"] == "disarmed"
+
+
 def test_an_armed_daemon_is_refused_untouched(daemon, capsys):
     from piezo_hil.client import Client
 
