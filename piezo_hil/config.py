@@ -137,10 +137,15 @@ class PacingConfig(_Section):
     spin_us : float
         The clock sleeps until this long before a block's release time, then spins (us);
         0 sleeps only.
+    switch_interval_us : float
+        Python's thread switch interval while the loop runs (``sys.setswitchinterval``; the
+        interpreter's default is 5000 us): how long the loop may wait for the GIL held by
+        another thread (recording, replies) after it wakes up.
     """
 
     enabled: bool = True
     spin_us: float = Field(50.0, ge=0, le=10_000)
+    switch_interval_us: float = Field(500.0, ge=50, le=100_000)
 
 
 class WatchdogConfig(_Section):

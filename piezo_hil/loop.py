@@ -561,6 +561,9 @@ class ControlLoop:
         stop_at = None if max_samples is None else self._sample + int(max_samples)
         gc.collect()
         gc.freeze()  # start-up objects leave the collector's scans: shorter pauses in the loop
+        switch_interval = sys.getswitchinterval()
+        # another thread holding the GIL delays the loop's wake-up by up to this long
+        sys.setswitchinterval(self.config.pacing.switch_interval_us * 1e-6)
         mono = time.monotonic
         now = mono()
         self._started_at = now
@@ -633,6 +636,7 @@ class ControlLoop:
                         self._safe_sink("on_stats", self.stats())
         finally:
             self._running = False
+            sys.setswitchinterval(switch_interval)
             self._close_run("shutdown")
             self._drain_inbox("the daemon is shutting down")
             gc.unfreeze()
