@@ -561,6 +561,9 @@ def _discretize(params: CantileverParams, dt: float) -> tuple[np.ndarray, np.nda
     return a, np.ascontiguousarray(g0), np.ascontiguousarray(g1), lag
 
 
+_NOISE_POOL = 4096  # sensor-noise samples drawn per generator call
+
+
 class CantileverPlant:
     """The simulated cantilever as a stage: state arrays plus one kernel call per block.
 
@@ -621,8 +624,34 @@ class CantileverPlant:
         self._sensor = np.array([se.resolution_um, se.noise_sigma_um, se.range_min_um, se.range_max_um])
         self._state = np.zeros(_STATE_SIZE)
         self._creep_state = np.zeros(m)
+        self._pool = np.empty(_NOISE_POOL)
+        self._pool_pos = _NOISE_POOL
         self._alloc(int(capacity))
         self.reset()
+
+    def _draw_noise(self, buf: np.ndarray) -> np.ndarray:
+        """The next ``len(buf)`` standard normals of the generator's stream (``buf`` or a view of the pool).
+
+        Drawn 4096 at a time: one generator call per small block cost as much as the plant
+        kernel itself, and released the GIL each time. The stream is the same as drawing
+        block by block.
+        """
+        n = buf.shape[0]
+        pool, pos = self._pool, self._pool_pos
+        size = pool.shape[0]
+        if pos + n <= size:
+            self._pool_pos = pos + n
+            return pool[pos:pos + n]
+        rest = size - pos
+        buf[:rest] = pool[pos:]
+        if n - rest >= size:
+            self._rng.standard_normal(out=buf[rest:])
+            self._pool_pos = size
+        else:
+            self._rng.standard_normal(out=pool)
+            buf[rest:] = pool[:n - rest]
+            self._pool_pos = n - rest
+        return buf
 
     def _alloc(self, n: int) -> None:
         self._noise = np.zeros(n)
@@ -676,6 +705,7 @@ class CantileverPlant:
         self._op_state[:] = 0.0
         self._creep_state[:] = 0.0
         self._rng = np.random.default_rng(self._seed)
+        self._pool_pos = self._pool.shape[0]  # drawn from the new generator from now on
         self._n_limited = 0
         self._n_out = 0
 
@@ -700,7 +730,7 @@ class CantileverPlant:
             self._alloc(n)
         noise = self._noise[:n]
         if self._sensor[1] > 0.0:
-            self._rng.standard_normal(out=noise)
+            noise = self._draw_noise(noise)
         t_out = self._true_buf[:n] if true_out is None else true_out
         v_out = self._volt_buf[:n] if voltage_out is None else voltage_out
         if t_out.shape[0] != n or v_out.shape[0] != n:
