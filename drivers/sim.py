@@ -22,6 +22,7 @@ each affected sample (sensor faults) or block (errors) is hit with ``probability
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any, Literal
 
@@ -223,7 +224,7 @@ class SimDriver:
         n = voltage_v.shape[0]
         if not 1 <= n <= self._block_size:
             raise DriverError(f"sim.write_block: {n} samples, must be in [1, block_size={self._block_size}]")
-        if not np.isfinite(voltage_v.sum()):
+        if not math.isfinite(np.add.reduce(voltage_v)):  # one C call: half the cost of ndarray.sum here
             bad = int(np.flatnonzero(~np.isfinite(voltage_v))[0])
             raise DriverError(f"sim.write_block: voltage_v[{bad}] = {float(voltage_v[bad])!r} at sample {k + bad} "
                               "is not finite")
