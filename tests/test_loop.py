@@ -417,13 +417,14 @@ def test_overrun_beyond_the_buffer_is_counted_and_handled_by_policy(action):
 
 def test_real_time_pacing_never_runs_ahead_of_the_clock():
     loop, sink = make_loop({"pacing": {"enabled": True}})
-    t0 = time.monotonic()
     with running(loop):
+        sink.wait_for_sample(10 * N, timeout_s=30)  # past the start-up (kernels may compile)
         time.sleep(0.3)
         st = loop.stats()
-    elapsed = time.monotonic() - t0
     assert st["pacing"] == "software"
-    assert loop.sample <= elapsed * FS + 2 * N, "a paced loop cannot produce samples faster than real time"
+    # the clock starts after the first block, which runs at once
+    assert st["sample"] <= st["elapsed_s"] * FS + 2 * N, "a paced loop cannot produce samples faster than real time"
+    assert st["sample"] >= 10 * N
     assert st["lateness_us"]["p50"] is not None and st["worst_lateness_us"] >= 0.0
 
 
