@@ -359,15 +359,17 @@ def _identification_run(rig: _Rig, plan: CalibrationPlan, st: dict[str, Any]) ->
     rig.motion(demag_cmd, plan.rest_s, "demagnetisation")
     step = rig.motion({"type": "step", "target_um": um(plan.step_v)}, plan.step_hold_s, "identification step")
     rig.motion({"type": "step", "target_um": 0.0}, plan.step_hold_s, "step back to 0 V")
-    sweep = []
+    sweep, sweep_run = [], None
     if plan.sweep_points:
+        # a run of its own: the analysis makes one harmonic response of it, without the 40 V sine
+        sweep_run = rig.send({"type": "run_start", "label": "calibrate-sweep"})["run"]
         for f in np.geomspace(plan.sweep_min_hz, plan.sweep_max_hz, plan.sweep_points):
             cycles = float(max(6.0, math.ceil(0.06 * f)))
             sweep.append(rig.motion({"type": "sine", "amplitude_um": um(plan.sweep_v), "frequency_hz": float(f),
                                      "offset_um": 0.0, "cycles": cycles}, 0.0, f"sweep sine {f:.1f} Hz"))
     rig.send({"type": "disarm"})
     return {"run": arm["run"], "sine": int(sine["sample"]), "step": int(step["sample"]), "gain_um_per_v": gain,
-            "sweep": [int(r["sample"]) for r in sweep]}
+            "sweep": [int(r["sample"]) for r in sweep], "sweep_run": sweep_run}
 
 
 def _record_settings(rig: _Rig, shaper: str, hysteresis: bool) -> None:
@@ -588,13 +590,19 @@ def calibrate(client, plan: CalibrationPlan | None = None, thresholds: Threshold
             **extra,
             "shaper": {"name": design.name, "amplitudes": list(design.amplitudes), "times_s": list(design.times)},
         }
-        if ident["sweep"] and a_ident.harmonic:
-            h = a_ident.harmonic[0]
+        if ident["sweep_run"] is not None:
+            sweep_path = _local_run(ident["sweep_run"], None if runs_dir is None else Path(runs_dir))
+            a_sweep = analyze_run(sweep_path, opt)
+            result.analyses["sweep"] = a_sweep
             w, z = model.dynamics.omega_n, model.dynamics.zeta
-            fig["identification"]["sweep"] = {
-                "peak_hz": h["peak"]["frequency_hz"], "peak_db": h["peak"]["magnitude_db"],
-                "points": len(h["frequency_hz"]),
-                "resonance_hz_from_step": w * math.sqrt(max(0.0, 1 - 2 * z * z)) / (2 * math.pi)}
+            fig["identification"]["sweep"] = {"run": str(sweep_path), "points": 0, "peak_hz": None, "peak_db": None,
+                                              "resonance_hz_from_step": w * math.sqrt(max(0.0, 1 - 2 * z * z))
+                                              / (2 * math.pi)}
+            if a_sweep.harmonic:
+                h = a_sweep.harmonic[0]
+                fig["identification"]["sweep"].update(peak_hz=h["peak"]["frequency_hz"],
+                                                      peak_db=h["peak"]["magnitude_db"],
+                                                      points=len(h["frequency_hz"]))
         candidate = save_model(model, workdir / "candidate.json")
         rig.send({"type": "reload_model", "path": str(candidate)})
         loaded = candidate

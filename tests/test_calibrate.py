@@ -172,8 +172,11 @@ def test_a_model_failing_verification_is_not_written_and_the_previous_model_retu
     out = tmp_path / "never.json"
     # the 3-impulse shaper alone lasts one damped period (2.03 ms): 0.5 ms cannot be met
     rc, fig, err = calibrate_cli(daemon, capsys, "--out", str(out), "--max-settling-ms", "0.5",
-                                 "--max-overshoot", "0.001")
+                                 "--max-overshoot", "0.001", "--sweep", "12")
     assert rc == 1, err
+    sweep = fig["identification"]["sweep"]  # a coarse grid (ratio 1.52): the peak within a grid step
+    assert sweep["points"] == 12 and abs(math.log(sweep["peak_hz"] / sweep["resonance_hz_from_step"])) < 0.42, sweep
+    assert "calibrate-sweep" in sweep["run"]
     assert not out.exists()
     assert fig["passed"] is False and fig["model"] is None
     assert any("not below 0.5 ms (--max-settling-ms)" in r for r in fig["reasons"]), fig["reasons"]
