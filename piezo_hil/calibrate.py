@@ -620,6 +620,8 @@ def calibrate(client, plan: CalibrationPlan | None = None, thresholds: Threshold
                         {"role": "after", "impulses": len(design.amplitudes), **after_step}]
         fig["sines"] = [{"role": "before", **before_sine}, {"role": "after", **after_sine}]
         fig["runs"] = {"identification": str(ident_path), "verification": str(ver_path)}
+        if "sweep" in fig["identification"]:
+            fig["runs"]["sweep"] = fig["identification"]["sweep"]["run"]
         result.reasons = _judge(after, thresholds)
         result.passed = not result.reasons
         if result.passed:
