@@ -391,7 +391,8 @@ class ControlLoop:
         self._deferred: list[PendingCommand] = []
         self._queue_size = cc.queue_size
         self._max_per_block = cc.max_per_block
-        self._counters = {"received": 0, "applied": 0, "refused": 0, "shed": 0, "timeouts": 0}
+        # received / invalid / shed: submitting threads, under the inbox lock; the rest: the loop thread
+        self._counters = {"received": 0, "invalid": 0, "applied": 0, "refused": 0, "shed": 0, "timeouts": 0}
         self._shed_reasons: collections.Counter[str] = collections.Counter()
         # timing and statistics
         self._t_anchor = 0.0
@@ -502,10 +503,10 @@ class ControlLoop:
         return pending
 
     def record_refused(self, command: dict[str, Any], reply: dict[str, Any]) -> None:
-        """Count a command refused before reaching the loop, and record it at the next boundary."""
+        """Count a command refused before reaching the loop (``invalid``), and record it at the next boundary."""
         with self._inbox_lock:
             self._counters["received"] += 1
-            self._counters["refused"] += 1
+            self._counters["invalid"] += 1
             if len(self._inbox) < self._queue_size:
                 self._inbox.append(PendingCommand(command, reply=reply))
             else:

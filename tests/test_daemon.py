@@ -199,7 +199,8 @@ def test_daemon_serves_drives_records_and_telemetry_agrees_with_the_run(served):
     for field in ("state", "shaper", "hysteresis_compensation", "model"):
         assert after[field] == before[field], field
     assert after["reference"]["value_um"] == before["reference"]["value_um"] == 10.0
-    assert after["loop"]["commands"]["refused"] - before["loop"]["commands"]["refused"] == len(bad)
+    refused = lambda s: s["loop"]["commands"]["invalid"] + s["loop"]["commands"]["refused"]  # noqa: E731
+    assert refused(after) - refused(before) == len(bad)
 
     sine = client.send({"type": "sine", "amplitude_um": 5.0, "frequency_hz": 20.0, "offset_um": 5.0, "cycles": 2})
     assert sine["ok"] and sine["end_sample"] - sine["sample"] == 2000
