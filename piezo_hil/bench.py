@@ -357,12 +357,15 @@ def _free_port() -> int:
 class _Daemon:
     """``piezo-hil serve`` in a subprocess: own port, rig and runs folder; SIGTERM at the end."""
 
-    def __init__(self, workdir: Path, rig: str, *, no_pace: bool = False, connect: str | None = None) -> None:
+    def __init__(self, workdir: Path, rig: str, *, no_pace: bool = False, connect: str | None = None,
+                 config: Path | None = None) -> None:
         self.rig = rig
         self.endpoint = f"tcp/127.0.0.1:{_free_port()}"
         self.runs = workdir / f"runs-{rig}"
         cmd = [sys.executable, "-m", "piezo_hil.cli", "serve", "--rig", rig, "--runs", str(self.runs),
                "--listen", self.endpoint]
+        if config is not None:
+            cmd += ["--config", str(config)]
         if no_pace:
             cmd.append("--no-pace")
         if connect:
@@ -400,9 +403,12 @@ def _client(d: _Daemon):
     from .client import Client
 
     c = Client(d.rig, d.endpoint)
-    if not c.wait_alive(90.0):
-        c.close()
-        raise RuntimeError(f"daemon {d.rig} did not come alive:\n{d.log_tail()}")
+    deadline = time.monotonic() + 90.0
+    while not c.alive(0.5):
+        if d.proc.poll() is not None or time.monotonic() > deadline:
+            c.close()
+            raise RuntimeError(f"daemon {d.rig} did not come alive (exit status {d.proc.poll()}):\n{d.log_tail()}")
+        time.sleep(0.05)
     return c
 
 
@@ -688,7 +694,7 @@ def _generate_run(workdir: Path, seconds_of_samples: float, tag: str) -> dict[st
                 now = time.monotonic()
                 if now - t0 > 0.2 and k > k0:
                     rate = (k - k0) / (now - t0)
-                if hold:
+                if hold:  # samples at 20 kHz
                     time.sleep(min(hold * fs / 20_000.0, max(0, target - k)) * 1.05 / rate)
             stop = _command(c, {"type": "disarm"})
             t1 = time.monotonic()
@@ -749,14 +755,85 @@ def _run_of(workdir: Path, seconds: float) -> dict[str, Any]:
     return _RUNS[key]
 
 
-def bench_throughput(workdir: Path, seconds_of_samples: float = 540.0) -> dict[str, Any]:
-    """Daemon samples/s with telemetry and recording, and the bare in-process loop's."""
-    run = _run_of(workdir, seconds_of_samples)
-    _log("throughput: bare loop in-process (no telemetry, no recording)")
-    bare = _bare_throughput(3_000_000)
-    return {"throughput_samples_per_s": run["samples_per_s"], "throughput_bare_samples_per_s": bare,
-            "throughput": {"run_samples": run["samples"], "wall_s": run["wall_s"], "commands": run["commands"],
-                           "telemetry_received_fraction": run["telemetry_received"]}}
+def _block_config(workdir: Path, block_size: int) -> Path:
+    """The shipped config with another ``block_size`` (model path made absolute)."""
+    from .config import DEFAULT_CONFIG
+
+    cfg = _config()
+    text = Path(DEFAULT_CONFIG).read_text()
+    lines = []
+    for line in text.splitlines():
+        key = line.split("=", 1)[0].strip()
+        if key == "block_size":
+            line = f"block_size = {int(block_size)}"
+        elif key == "model":
+            line = f"model = {json.dumps(str(Path(cfg.model).resolve()))}"
+        lines.append(line)
+    path = workdir / f"daemon_block{block_size}.toml"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def _rate(c, seconds: float) -> tuple[float, int]:
+    """Samples/s of a daemon over ``seconds`` (two status replies), and the samples."""
+    k1, t1 = c.status()["sample"], time.monotonic()
+    time.sleep(seconds)
+    k2, t2 = c.status()["sample"], time.monotonic()
+    return (k2 - k1) / (t2 - t1), k2 - k1
+
+
+def bench_throughput(workdir: Path, window_s: float = 5.0, block_sizes: tuple[int, ...] = (200,)) -> dict[str, Any]:
+    """``piezo-hil serve --no-pace`` samples/s, armed and recording, while a long sine runs.
+
+    Measured over ``window_s`` with telemetry published and no subscriber, then with one
+    subscriber in this process (which shares the machine's cores with the daemon); the
+    baseline is the same loop in-process without telemetry and recording. ``block_sizes``:
+    the same measurement with other ``block_size`` configs, which shows the per-block cost.
+    """
+    cfg = _config()
+    n = int(cfg.block_size)
+    sine = {"type": "sine", "amplitude_um": 5.0, "frequency_hz": 20.0, "offset_um": 0.0,
+            "cycles": math.floor(cfg.commands.max_trajectory_samples * 20.0 / cfg.sample_rate_hz)}
+    out: dict[str, Any] = {}
+    for size in (n, *block_sizes):
+        rig = f"bench-tp{size}-{os.getpid()}"
+        config = None if size == n else _block_config(workdir, size)
+        _log(f"throughput: daemon --no-pace, {size}-sample blocks, {window_s:g} s")
+        with _Daemon(workdir, rig, no_pace=True, config=config) as d:
+            c = _client(d)
+            try:
+                _command(c, {"type": "arm", "label": "bench-throughput"})
+                _command(c, sine)
+                time.sleep(0.3)
+                rate, _ = _rate(c, window_s)
+                if size != n:
+                    out.setdefault("throughput_block_samples_per_s", {})[str(size)] = rate
+                    continue
+                counter = _TelemetryCounter()
+                sub = c.subscribe_telemetry(counter, raw=True)
+                time.sleep(0.3)
+                b0 = counter.blocks
+                rate_sub, samples = _rate(c, window_s)
+                received = (counter.blocks - b0) / max(1, samples // n)
+                sub.close()
+                _command(c, {"type": "disarm"})
+            finally:
+                c.close()
+        out.update({"throughput_samples_per_s": rate, "throughput_subscriber_samples_per_s": rate_sub,
+                    "throughput_subscriber_received_fraction": received})
+    _log("throughput: the same loop in-process, no telemetry, no recording")
+    out["throughput_bare_samples_per_s"] = _bare_throughput(3_000_000)
+    return out
+
+
+def _experiment_rate(workdir: Path) -> dict[str, Any] | None:
+    """The rate of the longest run generated in ``workdir`` (steps and sines, many commands)."""
+    gen = [r for (wd, _), r in _RUNS.items() if wd == str(workdir)]
+    if not gen:
+        return None
+    g = max(gen, key=lambda r: r["samples"])
+    return {"samples_per_s": g["samples_per_s"], "commands_per_s": g["commands"] / g["wall_s"],
+            "samples": g["samples"], "telemetry_received_fraction": g["telemetry_received"]}
 
 
 # ====================================================================== 4. latency
@@ -885,12 +962,19 @@ else:
     imp = time.perf_counter() - t
     out = {"s": 0.0, "samples": 0}
 out["import_s"] = imp
+with open("/proc/self/status") as f:  # the peak of this process's own memory (after exec)
+    out["vm_hwm_kb"] = next((int(l.split()[1]) for l in f if l.startswith("VmHWM:")), None)
 print(json.dumps(out))
 """
 
 
 def _child_measure(mode: str, path: str) -> dict[str, Any]:
-    """Run an analysis child; its peak RSS (MB) from ``wait4`` of that child alone."""
+    """Run an analysis child; its peak RSS (MB).
+
+    The child reports ``VmHWM`` of its own address space; ``ru_maxrss`` from ``wait4`` is
+    the fallback, but a forked child starts it at the parent's RSS, so it cannot show a
+    child smaller than the bench process.
+    """
     p = subprocess.Popen([sys.executable, "-c", _ANALYZE, mode, path], stdout=subprocess.PIPE, text=True)
     out = p.stdout.read()
     _, status, usage = os.wait4(p.pid, 0)
@@ -899,7 +983,8 @@ def _child_measure(mode: str, path: str) -> dict[str, Any]:
     if p.returncode != 0:
         raise RuntimeError(f"analysis child ({mode} {path}) failed with {p.returncode}")
     res = json.loads(out.strip().splitlines()[-1])
-    res["peak_rss_mb"] = usage.ru_maxrss / 1024.0  # Linux: kB
+    hwm = res.get("vm_hwm_kb")
+    res["peak_rss_mb"] = (hwm if hwm else usage.ru_maxrss) / 1024.0  # kB on Linux
     return res
 
 
@@ -916,13 +1001,20 @@ def bench_analysis(workdir: Path, long_s: float = 540.0) -> dict[str, Any]:
                      "analysis_s": a["s"], "peak_rss_mb": a["peak_rss_mb"], "steps": a["steps"], "sines": a["sines"],
                      "read_only_s": r["s"], "read_only_peak_rss_mb": r["peak_rss_mb"]}
     base = _child_measure("import", runs["short"]["path"])
-    long = out["long"]
+    long, short = out["long"], out["short"]
     per_hour = 3600.0 / long["seconds_of_samples"]
+    proportional = long["analysis_s"] * per_hour
+    extrapolated = abs(long["seconds_of_samples"] - 3600.0) > 1.0
+    # a line through both runs (fixed cost + cost per second of run), evaluated at one hour
+    dt = long["seconds_of_samples"] - short["seconds_of_samples"]
+    slope = (long["analysis_s"] - short["analysis_s"]) / dt if dt > 0 else -1.0
+    fitted = long["analysis_s"] + slope * (3600.0 - long["seconds_of_samples"]) if slope > 0 else proportional
     return {
-        "analysis_s_per_hour": long["analysis_s"] * per_hour,
+        "analysis_s_per_hour": fitted if extrapolated else long["analysis_s"],
         "analysis": {
             **out,
-            "extrapolated": abs(long["seconds_of_samples"] - 3600.0) > 1.0,
+            "extrapolated": extrapolated,
+            "s_per_hour_proportional": proportional,
             "read_only_s_per_hour": long["read_only_s"] * per_hour,
             "import_only_peak_rss_mb": base["peak_rss_mb"],
             "rss_growth": long["peak_rss_mb"] / out["short"]["peak_rss_mb"] - 1.0,
@@ -1065,6 +1157,16 @@ def _rows(r: dict[str, Any]) -> list[list[str]]:
         rows.append(["throughput samples/s (telemetry+MCAP)", _f(v, ",.0f"), f">= {T['throughput_samples_per_s']:,.0f}",
                      f"bare loop {_f(b, ',.0f')}", _f(_ratio(v, b), ".2f"),
                      _verdict(v >= T["throughput_samples_per_s"])])
+        vs = r.get("throughput_subscriber_samples_per_s")
+        rows.append(["  same, 1 telemetry subscriber", _f(vs, ",.0f"), "-",
+                     f"received {_f(r.get('throughput_subscriber_received_fraction'), '.0%')}", _f(_ratio(vs, b), ".2f"),
+                     "-"])
+        for size, vb in (r.get("throughput_block_samples_per_s") or {}).items():
+            rows.append([f"  same, {size}-sample blocks", _f(vb, ",.0f"), "-", "-", _f(_ratio(vb, b), ".2f"), "-"])
+        ex = r.get("throughput_experiment")
+        if ex:
+            rows.append([f"  same, experiment run ({ex['commands_per_s']:.0f} commands/s)", _f(ex["samples_per_s"], ",.0f"),
+                         "-", "-", _f(_ratio(ex["samples_per_s"], b), ".2f"), "-"])
     cl = r.get("command_latency_ms")
     if cl:
         zr, ce = r["zenoh_roundtrip_ms"], r["command_effect_ms"]
@@ -1137,7 +1239,7 @@ def run_bench(args: argparse.Namespace) -> int:
     jobs: dict[str, Callable[[], dict[str, Any]]] = {
         "stages": lambda: bench_stages(workdir),
         "loop": lambda: bench_loop(workdir, args.seconds),
-        "throughput": lambda: bench_throughput(workdir, long_s),
+        "throughput": lambda: bench_throughput(workdir),
         "latency": lambda: bench_latency(workdir, args.commands),
         "recording": lambda: bench_recording(workdir, long_s),
         "analysis": lambda: bench_analysis(workdir, long_s),
@@ -1154,6 +1256,10 @@ def run_bench(args: argparse.Namespace) -> int:
                     failed.append(part)
                     result.setdefault("errors", {})[part] = f"{type(err).__name__}: {err}"
                     _log(f"part {part} failed: {type(err).__name__}: {err}")
+        if "throughput" in parts and "throughput_samples_per_s" in result:
+            exp = _experiment_rate(workdir)
+            if exp is not None:
+                result["throughput_experiment"] = exp
     finally:
         if args.keep:
             _log(f"kept {workdir}")
