@@ -8,16 +8,17 @@ The paper's procedure, run by the daemon (any driver) and recorded like any othe
    (only its reference range bounds it). A demagnetisation (a decaying 20 Hz oscillation
    from the full amplitude to 0 V) puts the actuator in its virgin state, then the 40 V,
    1 Hz sine (2 cycles) for the PI model; another demagnetisation, then a 40 V step held
-   120 ms for omega_n and zeta; optionally a sweep of small sines (``--sweep``).
+   120 ms for omega_n and zeta; optionally a sweep of small sines (``--sweep``), cut into a
+   run of its own (``calibrate-sweep``) so its harmonic response is the sweep's alone.
 2. That run is read back (:class:`~piezo_hil.runfile.RunFile`, its segments from the
    recorded commands: :func:`~piezo_hil.analysis.session.run_segments`) and the
    recorded voltage and deflection go to :func:`~piezo_hil.identify.identify_model`,
    the identification the demo runs offline. The inverse and the shaper are built to
    check that they exist.
 3. *Verification run* (``calibrate-verify``) with the candidate loaded by ``reload_model``,
-   hysteresis compensation on: a demagnetisation in um through the new inverse (the
-   reload restarts the daemon's model of the actuator state from rest; the first full
-   swing wipes both memories, so from then on the inverse state matches the actuator),
+   hysteresis compensation on: a demagnetisation in um through the new inverse (its first
+   full swing wipes the memory of the actuator and of the daemon's estimate of its state
+   alike, so they agree whatever came before, and the decay leaves both at rest),
    a 15 um step with the 3-impulse shaper (ZVD), another demagnetisation, a compensated
    15 um, 1 Hz sine (2 cycles, no shaper). Both runs are analysed with
    :func:`~piezo_hil.analysis.session.analyze_run`: the figures are those
