@@ -419,6 +419,28 @@ def _command(c, cmd: dict[str, Any]) -> dict[str, Any]:
     return reply
 
 
+_ARM_FAULTS: list[str] = []
+
+
+def _arm(c, label: str, tries: int = 3) -> dict[str, Any]:
+    """Arm and check, a few blocks later, that the loop is still armed.
+
+    Opening the run file runs on the loop thread; when it takes longer than the overrun
+    buffer the loop faults at once. Each such fault is kept in ``_ARM_FAULTS`` (reported as
+    ``arm_faults``) and the arm retried, so the part can still measure.
+    """
+    for _ in range(tries):
+        reply = _command(c, {"type": "arm", "label": label})
+        time.sleep(0.05)
+        st = c.status()
+        if st["state"] == "armed":
+            return reply
+        cause = (st.get("fault") or {}).get("cause", st["state"])
+        _ARM_FAULTS.append(f"{label}: {cause}")
+        _log(f"arm faulted: {cause}; arming again")
+    raise RuntimeError(f"the daemon faulted after each of {tries} arms: {_ARM_FAULTS[-tries:]}")
+
+
 class _TelemetryCounter:
     """Counts telemetry blocks and gaps; keeps (first_sample, arrival time) when asked."""
 
@@ -624,7 +646,7 @@ def bench_loop(workdir: Path, seconds: float = 60.0) -> dict[str, Any]:
         try:
             counter = _TelemetryCounter()
             sub = c.subscribe_telemetry(counter, raw=True)
-            _command(c, {"type": "arm", "label": "bench-loop"})
+            _arm(c, "bench-loop")
             sine_s = min(seconds, 55.0)
             _command(c, {"type": "sine", "amplitude_um": 5.0, "frequency_hz": 10.0, "offset_um": 0.0,
                          "cycles": max(1.0, math.floor(sine_s * 10.0))})
@@ -680,7 +702,7 @@ def _generate_run(workdir: Path, seconds_of_samples: float, tag: str) -> dict[st
         try:
             counter = _TelemetryCounter()
             sub = c.subscribe_telemetry(counter, raw=True)
-            arm = _command(c, {"type": "arm", "label": f"bench-{tag}"})
+            arm = _arm(c, f"bench-{tag}")
             k0, t0 = arm["sample"], time.monotonic()
             target = k0 + int(seconds_of_samples * fs)
             rate, k, i, commands = 1e6, k0, 0, 0
@@ -802,7 +824,7 @@ def bench_throughput(workdir: Path, window_s: float = 5.0, block_sizes: tuple[in
         with _Daemon(workdir, rig, no_pace=True, config=config) as d:
             c = _client(d)
             try:
-                _command(c, {"type": "arm", "label": "bench-throughput"})
+                _arm(c, "bench-throughput")
                 _command(c, sine)
                 time.sleep(0.3)
                 rate, _ = _rate(c, window_s)
@@ -867,7 +889,7 @@ def bench_latency(workdir: Path, commands: int = 400) -> dict[str, Any]:
         try:
             counter = _TelemetryCounter(keep_times=True)
             sub = c.subscribe_telemetry(counter, raw=True)
-            _command(c, {"type": "arm", "label": "bench-latency"})
+            _arm(c, "bench-latency")
             time.sleep(0.3)
             for i in range(commands):
                 t0 = time.monotonic()
@@ -1142,8 +1164,9 @@ def _rows(r: dict[str, Any]) -> list[list[str]]:
     lp = r.get("loop")
     if lp:
         la, ba = lp["lateness_us"], lp["bare_lateness_us"]
-        rows.append([f"loop lost samples ({lp['seconds']:g} s)", str(lp["lost_samples"]), "0",
-                     f"bare {lp['bare_lost_samples']}", "-", _verdict(lp["lost_samples"] == 0)])
+        rows.append([f"loop lost samples ({lp['seconds']:g} s window / since start)",
+                     f"{lp['lost_samples']} / {lp['lost_samples_since_start']}", "0",
+                     f"bare {lp['bare_lost_samples']}", "-", _verdict(lp["lost_samples_since_start"] == 0)])
         for q in ("p50", "p99", "p999", "max"):
             ok = None
             target = "-"
@@ -1152,6 +1175,9 @@ def _rows(r: dict[str, Any]) -> list[list[str]]:
                 target = f"<= bare + {T['loop_p99_margin_us']:g}"
             rows.append([f"loop lateness {q} us", _f(la[q], ".0f"), target, f"bare {_f(ba[q], '.0f')}",
                          _f(_ratio(la[q], ba[q]), ".2f"), _verdict(ok)])
+    if r.get("arm_faults"):
+        rows.append(["overrun faults right after arm (all parts)", str(len(r["arm_faults"])), "0", "-", "-",
+                     _verdict(False)])
     if "throughput_samples_per_s" in r:
         v, b = r["throughput_samples_per_s"], r.get("throughput_bare_samples_per_s")
         rows.append(["throughput samples/s (telemetry+MCAP)", _f(v, ",.0f"), f">= {T['throughput_samples_per_s']:,.0f}",
@@ -1256,6 +1282,8 @@ def run_bench(args: argparse.Namespace) -> int:
                     failed.append(part)
                     result.setdefault("errors", {})[part] = f"{type(err).__name__}: {err}"
                     _log(f"part {part} failed: {type(err).__name__}: {err}")
+        if _ARM_FAULTS:
+            result["arm_faults"] = list(_ARM_FAULTS)
         if "throughput" in parts and "throughput_samples_per_s" in result:
             exp = _experiment_rate(workdir)
             if exp is not None:
@@ -1266,6 +1294,7 @@ def run_bench(args: argparse.Namespace) -> int:
         else:
             shutil.rmtree(workdir, ignore_errors=True)
         _RUNS.clear()
+        _ARM_FAULTS.clear()
     result["targets"] = TARGETS
     table = format_table(result)
     if args.json:
