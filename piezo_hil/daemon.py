@@ -66,6 +66,7 @@ class DaemonSink:
         self._telemetry = None
         self._io: queue.SimpleQueue | None = None
         self._closers: list[threading.Thread] = []
+        self._create_lock = threading.Lock()
         self.telemetry_errors = 0
         self.last_run_error: str | None = None
 
@@ -94,8 +95,8 @@ class DaemonSink:
 
     # -- runs -----------------------------------------------------------------------------
 
-    def open_run(self, label: str, first_sample: int, models: dict[str, Any]) -> str:
-        """Open a run file in ``runs_dir`` (checked writable first).
+    def prepare_run(self, label: str, models: dict[str, Any]) -> RunWriter:
+        """Create the next run file in ``runs_dir`` (checked writable first); any thread.
 
         Raises
         ------
@@ -104,15 +105,33 @@ class DaemonSink:
         """
         runs_dir = Path(self.config.runs_dir)
         check_writable(runs_dir)
-        path = run_path(runs_dir, self.config.rig, label)
-        n = 1
-        while path.exists():  # two runs started within the same millisecond
-            n += 1
-            path = run_path(runs_dir, self.config.rig, f"{label}-{n}")
-        self._writer = RunWriter(path, rig=self.config.rig, label=label, sample_rate_hz=self._fs,
-                                 config=self.config.to_dict(), models=models)
+        with self._create_lock:
+            path = run_path(runs_dir, self.config.rig, label)
+            n = 1
+            while path.exists():  # two runs started within the same millisecond
+                n += 1
+                path = run_path(runs_dir, self.config.rig, f"{label}-{n}")
+            return RunWriter(path, rig=self.config.rig, label=label, sample_rate_hz=self._fs,
+                             config=self.config.to_dict(), models=models)
+
+    def open_run(self, label: str, first_sample: int, models: dict[str, Any], prepared: RunWriter | None = None) -> str:
+        """Record from ``first_sample`` into ``prepared`` (or a file created now)."""
+        writer = prepared if prepared is not None else self.prepare_run(label, models)
+        self._writer = writer
         self.last_run_error = None
-        return str(path)
+        return str(writer.path)
+
+    def discard_run(self, prepared: RunWriter) -> None:
+        """Close and delete a prepared run file that received no sample."""
+        def discard() -> None:
+            try:
+                prepared.close()
+            except RecordingError:
+                pass
+            if prepared.samples_written == 0:
+                Path(prepared.path).unlink(missing_ok=True)
+
+        threading.Thread(target=discard, name="piezo-hil-run-discard", daemon=True).start()
 
     def close_run(self, last_sample: int, reason: str, stats: dict[str, Any]) -> None:
         writer, self._writer = self._writer, None

@@ -91,7 +91,14 @@ class LoopSink(Protocol):
     def on_block(self, first_sample: int, reference_um: np.ndarray, shaped_um: np.ndarray,
                  voltage_v: np.ndarray, deflection_um: np.ndarray, flags: np.ndarray) -> None: ...
 
-    def open_run(self, label: str, first_sample: int, models: dict[str, Any]) -> str: ...
+    def prepare_run(self, label: str, models: dict[str, Any]) -> Any:
+        """Create the next run file off the loop thread (file system work); returns a token
+        for :meth:`open_run` / :meth:`discard_run`, or raises :class:`RecordingError`."""
+
+    def open_run(self, label: str, first_sample: int, models: dict[str, Any], prepared: Any = None) -> str: ...
+
+    def discard_run(self, prepared: Any) -> None:
+        """Drop a prepared run that will not be used (its command was refused or withdrawn)."""
 
     def close_run(self, last_sample: int, reason: str, stats: dict[str, Any]) -> None: ...
 
@@ -116,8 +123,14 @@ class NullSink:
     def on_block(self, first_sample, reference_um, shaped_um, voltage_v, deflection_um, flags) -> None:
         pass
 
-    def open_run(self, label: str, first_sample: int, models: dict[str, Any]) -> str:
+    def prepare_run(self, label: str, models: dict[str, Any]) -> Any:
+        return None
+
+    def open_run(self, label: str, first_sample: int, models: dict[str, Any], prepared: Any = None) -> str:
         return ""
+
+    def discard_run(self, prepared: Any) -> None:
+        pass
 
     def close_run(self, last_sample: int, reason: str, stats: dict[str, Any]) -> None:
         pass
@@ -291,6 +304,15 @@ class PendingCommand:
 
 
 _STATUS_RECORD_KEYS = ("ok", "sample", "state")
+
+
+class _PreparedRun:
+    """A run file the sink created for a command, before the loop applies the command."""
+
+    __slots__ = ("token", "label", "model", "used")
+
+    def __init__(self, token: Any, label: str, model: CompensationModel) -> None:
+        self.token, self.label, self.model, self.used = token, label, model, False
 
 
 def _shaper_info(s: Shaper, stage: ShaperStage | None = None) -> dict[str, Any]:
@@ -499,6 +521,7 @@ class ControlLoop:
             else:
                 self._inbox.append(pending)
         if shed is not None:
+            self._discard_unused(shed)
             shed._notify()
         return pending
 
@@ -533,7 +556,22 @@ class ControlLoop:
             model = load_model(command.path)
             model.pi.inverse()
             return model
+        if isinstance(command, (Arm, RunStart, RunStop)):
+            if self._armed == isinstance(command, Arm):
+                return None  # nothing to open (if the state changes first, the loop opens the file itself)
+            label = command.label if isinstance(command, (Arm, RunStart)) else self._session_label
+            return self._prepare_run(label)
         return None
+
+    def _prepare_run(self, label: str) -> Any:
+        """The next run file, created on the caller's thread (the loop thread must not wait for
+        the file system: creating a file and checking the folder can take tens of ms)."""
+        prepare = getattr(self.sink, "prepare_run", None)
+        if prepare is None:
+            return None
+        model = self._model
+        token = prepare(label, {"compensation": model_to_dict(model)})
+        return None if token is None else _PreparedRun(token, label, model)
 
     def request_stop(self, reason: str = "stop requested") -> None:
         """Ask the loop to ramp to 0 V, close the run and return from :meth:`run` (signal-safe)."""
@@ -828,11 +866,24 @@ class ControlLoop:
             self._sink_errors += 1
             print(f"piezo-hil: closing run {run.get('path')} failed: {err}", file=sys.stderr)
 
-    def _open_run(self, label: str, k: int) -> str:
+    def _open_run(self, label: str, k: int, prepared: _PreparedRun | None = None) -> str:
         models = {"compensation": model_to_dict(self._model)}
-        path = self.sink.open_run(label, k, models)
+        token = None
+        if prepared is not None and prepared.label == label and prepared.model is self._model:
+            token, prepared.used = prepared.token, True
+        path = self.sink.open_run(label, k, models, token) if token is not None else self.sink.open_run(label, k, models)
         self._run = {"path": str(path), "label": label, "first_sample": k}
         return str(path)
+
+    def _discard_unused(self, item: PendingCommand) -> None:
+        prepared = item.prepared
+        if isinstance(prepared, _PreparedRun) and not prepared.used:
+            prepared.used = True
+            try:
+                self.sink.discard_run(prepared.token)
+            except Exception as err:
+                self._sink_errors += 1
+                print(f"piezo-hil: discarding a prepared run failed: {err!r}", file=sys.stderr)
 
     def _event(self, k: int, kind: str, **fields: Any) -> None:
         self._safe_sink("on_event", {"event": kind, "sample": k, **fields})
@@ -857,6 +908,7 @@ class ControlLoop:
         for item in items + self._deferred:
             if item.reply is None and item._claim():
                 item._finish(error_reply(f"shed: {why}", shed="stopping"))
+            self._discard_unused(item)
         self._deferred = []
 
     def _apply_commands(self, k: int) -> None:
@@ -870,6 +922,7 @@ class ControlLoop:
             item = self._inbox.popleft()
             if item._cancelled:  # the caller gave up waiting
                 self._counters["timeouts"] += 1
+                self._discard_unused(item)
                 continue
             if item.reply is not None:  # refused before reaching us: only recorded
                 self._safe_sink("on_command", {"command": item.command, "reply": item.reply, "sample": k})
@@ -880,6 +933,12 @@ class ControlLoop:
             self._apply_one(item, k)
 
     def _apply_one(self, item: PendingCommand, k: int) -> None:
+        try:
+            self._apply_claimed(item, k)
+        finally:
+            self._discard_unused(item)
+
+    def _apply_claimed(self, item: PendingCommand, k: int) -> None:
         if not item._claim():
             self._counters["timeouts"] += 1
             return
@@ -915,7 +974,7 @@ class ControlLoop:
             self._refgen.start(prepared, k)
             return {**ok, "reference": prepared.description, "end_sample": k + prepared.n_samples}
         if isinstance(cmd, Arm):
-            return {**ok, **self._arm(cmd.label, k)}
+            return {**ok, **self._arm(cmd.label, k, prepared)}
         if isinstance(cmd, Disarm):
             return {**ok, **self._disarm(k)}
         if isinstance(cmd, ShaperCommand):
@@ -941,7 +1000,7 @@ class ControlLoop:
             closed = self._run["path"] if self._run else None
             self._close_run(cmd.type)
             try:
-                path = self._open_run(label, k)
+                path = self._open_run(label, k, prepared)
             except RecordingError as err:
                 self._fault_now(k, "recording", f"cannot open the next run: {err}", k)
                 raise CommandError(f"cannot open the next run ({err}); the output ramps to 0 V") from None
@@ -961,7 +1020,7 @@ class ControlLoop:
             return {**ok, "model": self._model_info()}
         raise CommandError(f"unsupported command type {cmd.type!r}")
 
-    def _arm(self, label: str, k: int) -> dict[str, Any]:
+    def _arm(self, label: str, k: int, prepared: _PreparedRun | None = None) -> dict[str, Any]:
         if self._armed:
             return {"state": "armed", "run": self._run["path"] if self._run else None, "note": "already armed"}
         if self._io_error is not None:
@@ -986,7 +1045,7 @@ class ControlLoop:
         lo, hi = self._refgen.range_um
         start = min(max(self._tracker.output(), lo), hi) if self._hyst else min(max(0.0, lo), hi)
         pi = PIStage.inverse_of(self._model.pi, z) if self._hyst else None
-        path = self._open_run(label, k)  # RecordingError: refused, nothing changed
+        path = self._open_run(label, k, prepared)  # RecordingError: refused, nothing changed
         self._session_label = label
         self._pi = pi
         self._refgen.start(hold_program(start), k)

@@ -176,7 +176,7 @@ def test_daemon_serves_drives_records_and_telemetry_agrees_with_the_run(served):
     arm = client.send({"type": "arm", "label": "e2e"})
     assert arm["ok"] and arm["state"] == "armed" and arm["sample"] >= first["sample"], arm
     step = client.send({"type": "step", "target_um": 10.0})
-    assert step["ok"] and step["sample"] >= arm["sample"]
+    assert step["ok"] and step["sample"] >= arm["sample"], step
     time.sleep(0.2)
 
     # bad commands: each gets an error naming the problem, and nothing changes
@@ -211,7 +211,7 @@ def test_daemon_serves_drives_records_and_telemetry_agrees_with_the_run(served):
     client.send({"type": "step", "target_um": -6.0})
     time.sleep(0.2)
     disarm = client.send({"type": "disarm"})
-    assert disarm["ok"] and disarm["ramp_end_sample"] > disarm["sample"]
+    assert disarm["ok"] and disarm.get("ramp_end_sample", -1) > disarm["sample"], (disarm, client.send({"type": "status"}))
     end = disarm["ramp_end_sample"]
     client.wait_for(lambda: any(s["state"] == "disarmed" and not s["ramping"] and s["sample"] > end
                                 for s in client.statuses), what="the ramp to 0 V")

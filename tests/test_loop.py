@@ -462,3 +462,47 @@ def test_status_reports_state_shaper_model_and_stats():
     assert st["loop"]["lost_samples"] == 0 and st["driver"]["name"] == "sim"
     rec = [c for c in sink.commands if c["command"]["type"] == "status"][0]
     assert set(rec["reply"]) == {"ok", "sample", "state"}, "status replies are recorded abbreviated"
+
+
+class PreparingSink(MemorySink):
+    """A sink that creates runs ahead of the loop, as the daemon's does."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.prepared: list[dict] = []
+        self.discarded: list[dict] = []
+        self.threads: list[str] = []
+
+    def prepare_run(self, label, models):
+        self.threads.append(threading.current_thread().name)
+        token = {"label": label, "n": len(self.prepared) + 1}
+        self.prepared.append(token)
+        return token
+
+    def open_run(self, label, first_sample, models, prepared=None):
+        assert prepared is not None, "the loop must use the prepared run"
+        self.runs.append({"label": label, "first": first_sample, "last": None, "models": models})
+        return f"mem://{label}/{prepared['n']}"
+
+    def discard_run(self, prepared):
+        self.discarded.append(prepared)
+
+
+def test_runs_are_prepared_off_the_loop_thread_and_discarded_when_unused():
+    driver = create_sim({})
+    loop, sink = make_loop(driver=driver, sink=PreparingSink())
+    with running(loop):
+        arm = send(loop, {"type": "arm", "label": "a"})
+        assert arm.get("run") == "mem://a/1", arm
+        assert send(loop, {"type": "arm"})["note"] == "already armed"  # nothing prepared
+        cut = send(loop, {"type": "run_start", "label": "b"})
+        assert cut["run"] == "mem://b/2"
+        d = send(loop, {"type": "disarm"})
+        sink.wait_for_sample(d["ramp_end_sample"] + 100)
+        driver.inject("sensor_dropout", start_sample=loop.sample + 20_000, duration_samples=100_000)
+        sink.wait_for_sample(loop.sample + 21_000)
+        refused = send(loop, {"type": "arm", "label": "c"})
+        assert not refused["ok"] and "sensor" in refused["error"]
+    assert [p["label"] for p in sink.prepared] == ["a", "b", "c"]
+    assert sink.discarded == [sink.prepared[2]], "the refused arm's run is discarded"
+    assert all(name != "loop" for name in sink.threads) and "MainThread" in sink.threads
