@@ -49,6 +49,10 @@ def write_config(tmp: Path, rig: str, extra: str = "") -> Path:
     save_model(model, tmp / "model.json")
     text = config_path("daemon_sim.toml").read_text()
     text = text.replace('model = "model_sim.json"', 'model = "model.json"').replace('rig = "sim"', f'rig = "{rig}"')
+    # this shared machine stalls for tens of ms under load: tolerate it (the overrun and
+    # watchdog faults have their own deterministic tests in test_loop.py)
+    text = text.replace("buffer_ms = 20.0", "buffer_ms = 500.0").replace("io_timeout_ms = 100.0", "io_timeout_ms = 2000.0")
+    assert "buffer_ms = 500.0" in text and "io_timeout_ms = 2000.0" in text
     cfg = tmp / "daemon.toml"
     cfg.write_text(text + extra)
     return cfg
