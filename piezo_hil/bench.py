@@ -686,11 +686,18 @@ def bench_loop(workdir: Path, seconds: float = 60.0) -> dict[str, Any]:
 # ====================================================================== 3. throughput (+ run generation)
 
 
-def _generate_run(workdir: Path, seconds_of_samples: float, tag: str) -> dict[str, Any]:
+def _scaled(cmd: dict[str, Any], hold: int, scale: float) -> tuple[dict[str, Any], int]:
+    if cmd["type"] == "sine":
+        cmd = {**cmd, "cycles": cmd["cycles"] * scale}
+    return cmd, int(round(hold * scale))
+
+
+def _generate_run(workdir: Path, seconds_of_samples: float, tag: str, scale: float = 1.0) -> dict[str, Any]:
     """Run the experiment program on ``piezo-hil serve --no-pace`` until ``seconds_of_samples``.
 
-    Returns the run file's path, its samples, the loop's rate while armed and the
-    telemetry blocks a subscriber received.
+    ``scale`` stretches every step's hold and every sine's cycles. Returns the run file's
+    path, its samples, the loop's rate while armed and the telemetry blocks a subscriber
+    received.
     """
     from .runfile import RunFile
 
@@ -708,7 +715,7 @@ def _generate_run(workdir: Path, seconds_of_samples: float, tag: str) -> dict[st
             rate, k, i, commands = 1e6, k0, 0, 0
             blocks0 = counter.blocks
             while k < target:
-                cmd, hold = _PROGRAM[i % len(_PROGRAM)]
+                cmd, hold = _scaled(*_PROGRAM[i % len(_PROGRAM)], scale)
                 i += 1
                 reply = _command(c, cmd)
                 commands += 1
@@ -766,14 +773,14 @@ def _bare_throughput(samples: int) -> float:
     return float(marks.get("rate", math.nan))
 
 
-_RUNS: dict[tuple[str, float], dict[str, Any]] = {}
+_RUNS: dict[tuple[str, float, float], dict[str, Any]] = {}
 
 
-def _run_of(workdir: Path, seconds: float) -> dict[str, Any]:
-    key = (str(workdir), float(seconds))
+def _run_of(workdir: Path, seconds: float, scale: float = 1.0) -> dict[str, Any]:
+    key = (str(workdir), float(seconds), float(scale))
     if key not in _RUNS:
-        _log(f"generating a {seconds:g} s run with piezo-hil serve --no-pace")
-        _RUNS[key] = _generate_run(workdir, seconds, f"gen{int(seconds)}")
+        _log(f"generating a {seconds:g} s run with piezo-hil serve --no-pace (segments x{scale:g} long)")
+        _RUNS[key] = _generate_run(workdir, seconds, f"gen{int(seconds)}", scale)
     return _RUNS[key]
 
 
@@ -850,7 +857,7 @@ def bench_throughput(workdir: Path, window_s: float = 5.0, block_sizes: tuple[in
 
 def _experiment_rate(workdir: Path) -> dict[str, Any] | None:
     """The rate of the longest run generated in ``workdir`` (steps and sines, many commands)."""
-    gen = [r for (wd, _), r in _RUNS.items() if wd == str(workdir)]
+    gen = [r for (wd, _, _), r in _RUNS.items() if wd == str(workdir)]
     if not gen:
         return None
     g = max(gen, key=lambda r: r["samples"])
@@ -948,7 +955,7 @@ def bench_recording(workdir: Path, seconds_of_samples: float = 540.0) -> dict[st
     from .recording import default_message_samples
     from .telemetry import block_size_bytes
 
-    run = _run_of(workdir, seconds_of_samples)
+    run = _run_of(workdir, seconds_of_samples, 3.0)
     fs = float(_config().sample_rate_hz)
     m = default_message_samples(fs)
     return {
@@ -1011,35 +1018,34 @@ def _child_measure(mode: str, path: str) -> dict[str, Any]:
 
 
 def bench_analysis(workdir: Path, long_s: float = 540.0) -> dict[str, Any]:
-    """Analysis time per hour of run and peak memory for runs of ``long_s / 3`` and ``long_s``."""
-    short_s = long_s / 3.0
-    runs = {"short": _run_of(workdir, short_s), "long": _run_of(workdir, long_s)}
+    """Analysis time per hour of run, and peak memory against the run's length.
+
+    Two runs of the same experiment program and so the same number of segments (result
+    rows): ``long_s / 3`` seconds, and ``long_s`` seconds with every segment 3 times longer.
+    Memory that does not grow with the samples is equal for both. The time per hour is the
+    long run's, scaled in proportion to an hour (per-segment costs scaled too).
+    """
+    runs = {"short": _run_of(workdir, long_s / 3.0, 1.0), "long": _run_of(workdir, long_s, 3.0)}
     out: dict[str, Any] = {}
     for name, run in runs.items():
         _log(f"analysis: {run['seconds_of_samples']:.0f} s run")
         a = _child_measure("analyze", run["path"])
         r = _child_measure("read", run["path"])
         out[name] = {"seconds_of_samples": run["seconds_of_samples"], "samples": run["samples"],
-                     "analysis_s": a["s"], "peak_rss_mb": a["peak_rss_mb"], "steps": a["steps"], "sines": a["sines"],
-                     "read_only_s": r["s"], "read_only_peak_rss_mb": r["peak_rss_mb"]}
+                     "commands": run["commands"], "analysis_s": a["s"], "peak_rss_mb": a["peak_rss_mb"],
+                     "steps": a["steps"], "sines": a["sines"], "read_only_s": r["s"],
+                     "read_only_peak_rss_mb": r["peak_rss_mb"]}
     base = _child_measure("import", runs["short"]["path"])
     long, short = out["long"], out["short"]
     per_hour = 3600.0 / long["seconds_of_samples"]
-    proportional = long["analysis_s"] * per_hour
-    extrapolated = abs(long["seconds_of_samples"] - 3600.0) > 1.0
-    # a line through both runs (fixed cost + cost per second of run), evaluated at one hour
-    dt = long["seconds_of_samples"] - short["seconds_of_samples"]
-    slope = (long["analysis_s"] - short["analysis_s"]) / dt if dt > 0 else -1.0
-    fitted = long["analysis_s"] + slope * (3600.0 - long["seconds_of_samples"]) if slope > 0 else proportional
     return {
-        "analysis_s_per_hour": fitted if extrapolated else long["analysis_s"],
+        "analysis_s_per_hour": long["analysis_s"] * per_hour,
         "analysis": {
             **out,
-            "extrapolated": extrapolated,
-            "s_per_hour_proportional": proportional,
+            "extrapolated": abs(long["seconds_of_samples"] - 3600.0) > 1.0,
             "read_only_s_per_hour": long["read_only_s"] * per_hour,
             "import_only_peak_rss_mb": base["peak_rss_mb"],
-            "rss_growth": long["peak_rss_mb"] / out["short"]["peak_rss_mb"] - 1.0,
+            "rss_growth": long["peak_rss_mb"] / short["peak_rss_mb"] - 1.0,
         },
     }
 
@@ -1213,7 +1219,7 @@ def _rows(r: dict[str, Any]) -> list[list[str]]:
                      f"< {T['analysis_s_per_hour']:g}", f"read only {_f(an['read_only_s_per_hour'], '.1f')}",
                      _f(_ratio(v, an["read_only_s_per_hour"]), ".1f"), _verdict(v < T["analysis_s_per_hour"])])
         rows.append([f"analysis peak RSS MB ({an['short']['seconds_of_samples']:.0f} s / "
-                     f"{an['long']['seconds_of_samples']:.0f} s run)",
+                     f"{an['long']['seconds_of_samples']:.0f} s run, same segments)",
                      f"{an['short']['peak_rss_mb']:.0f} / {an['long']['peak_rss_mb']:.0f}",
                      f"growth <= {T['analysis_rss_growth']:.0%}", f"imports {an['import_only_peak_rss_mb']:.0f}",
                      f"{an['rss_growth']:+.1%}", _verdict(an["rss_growth"] <= T["analysis_rss_growth"])])
