@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 __all__ = ["main", "COMMANDS"]
@@ -27,7 +28,11 @@ COMMANDS: dict[str, tuple[str, str]] = {
 
 
 def _parser(selected: str | None) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="piezo-hil", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="piezo-hil",
+        description="piezo-hil: PI-inverse and input-shaping compensation of a piezocantilever, "
+        "as a fixed-rate lab daemon with Zenoh telemetry and MCAP recording.",
+    )
     parser.add_argument("--version", action="version", version=_version())
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (module, help_text) in COMMANDS.items():
@@ -55,7 +60,11 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     module = importlib.import_module(COMMANDS[args.command][0])
-    return int(getattr(module, f"run_{args.command}")(args) or 0)
+    try:
+        return int(getattr(module, f"run_{args.command}")(args) or 0)
+    except BrokenPipeError:  # `piezo-hil status | head`: the reader left, not an error
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
 
 
 if __name__ == "__main__":  # pragma: no cover
