@@ -67,9 +67,9 @@ def write_plots(out_dir: Path, ident: dict, tracking: list[dict], steps: list[di
         if name == "frequency_hz":
             continue
         am.semilogx(f, resp["magnitude_db"], label=name)
-        ap.semilogx(f, resp["phase_deg"], label=name)
+        ap.semilogx(f, np.degrees(np.unwrap(np.radians(resp["phase_deg"]))), label=name)
     am.set(title="harmonic response, reference -> deflection (Fig. 12)", ylabel="magnitude (dB)")
-    ap.set(xlabel="frequency (Hz)", ylabel="phase (deg)")
+    ap.set(xlabel="frequency (Hz)", ylabel="phase (deg, unwrapped)")
     am.legend()
     am.grid(True, which="both", lw=0.3)
     ap.grid(True, which="both", lw=0.3)
