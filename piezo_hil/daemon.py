@@ -224,6 +224,8 @@ class Daemon:
         self.sink = DaemonSink(config)
         self.loop = ControlLoop(config, driver, model, self.sink, model_path=model_path)
         self._io: queue.SimpleQueue = queue.SimpleQueue()
+        self._outstanding: dict[int, tuple[Any, PendingCommand, float]] = {}
+        self._outstanding_lock = threading.Lock()
         self._io_thread: threading.Thread | None = None
         self._session = None
         self._token = None
@@ -275,7 +277,7 @@ class Daemon:
             key(rig, "telemetry"), encoding=zenoh.Encoding.APPLICATION_CDR,
             congestion_control=zenoh.CongestionControl.DROP)
         self.sink.attach(telemetry_pub, self._io)
-        self._io_thread = threading.Thread(target=self._io_main, args=(status_pub, json_enc),
+        self._io_thread = threading.Thread(target=self._io_main, args=(status_pub,),
                                            name="piezo-hil-io", daemon=True)
         self._io_thread.start()
         queryable = session.declare_queryable(key(rig, "cmd"), self._on_query)
@@ -337,32 +339,63 @@ class Daemon:
             except CommandError as err:
                 reply = error_reply(str(err))
                 self.loop.record_refused({"raw": _preview(payload)}, reply)
-                self._io.put(("reply", query, reply))
+                self._answer(query, reply)
                 return
             pending = self.loop.submit_nowait(cmd, on_done=self._on_done)
             deadline = time.monotonic() + self.config.commands.reply_timeout_s
-            self._io.put(("track", query, pending, deadline))
+            with self._outstanding_lock:
+                if not pending.done():
+                    self._outstanding[id(pending)] = (query, pending, deadline)
+                    return
+            self._answer(query, pending.reply)  # refused or shed at once
         except Exception as err:  # never let a query die without a reply
-            self._io.put(("reply", query, error_reply(f"internal error: {type(err).__name__}: {err}")))
+            self._answer(query, error_reply(f"internal error: {type(err).__name__}: {err}"))
 
     def _on_done(self, pending: PendingCommand) -> None:
-        self._io.put(("done", pending))
+        """The loop has the reply (loop thread): answer now if the loop is waiting for its next
+        block anyway, else let the I/O thread do it so the block is not delayed."""
+        with self._outstanding_lock:
+            entry = self._outstanding.pop(id(pending), None)
+        if entry is None:
+            return  # answered by _on_query (done at once) or by a timeout
+        if self.loop.waiting:
+            self._answer(entry[0], pending.reply)
+        else:
+            self._io.put(("reply", entry[0], pending.reply))
 
-    def _io_main(self, status_pub, json_enc) -> None:
-        """Reply to queries and publish status, off the loop's thread."""
-        tracked: dict[int, tuple[Any, PendingCommand, float]] = {}
+    def _answer(self, query, reply: dict[str, Any]) -> None:
+        """Send one JSON reply and finalise the query (any thread)."""
+        import zenoh
 
-        def answer(query, reply) -> None:
+        try:
+            query.reply(query.key_expr, json_dumps(reply, "reply"), encoding=zenoh.Encoding.APPLICATION_JSON,
+                        express=True)
+        except Exception as err:
+            print(f"piezo-hil serve: reply failed: {err}", file=sys.stderr)
+        finally:
             try:
-                query.reply(query.key_expr, json_dumps(reply, "reply"), encoding=json_enc)
-            except Exception as err:
-                print(f"piezo-hil serve: reply failed: {err}", file=sys.stderr)
-            finally:
-                try:
-                    query.drop()
-                except Exception:
-                    pass
+                query.drop()
+            except Exception:
+                pass
 
+    def _expire(self, shutting_down: bool = False) -> None:
+        """Answer the commands the loop did not handle in time (I/O thread)."""
+        now = time.monotonic()
+        timeout_s = self.config.commands.reply_timeout_s
+        with self._outstanding_lock:
+            expired = [(k, v) for k, v in self._outstanding.items() if shutting_down or now > v[2]]
+            for k, _ in expired:
+                del self._outstanding[k]
+        for _, (query, pending, _) in expired:
+            if shutting_down:
+                reply = pending.cancel("shed: the daemon is shutting down")
+            else:
+                reply = pending.cancel(f"timeout: the loop did not handle the command within {timeout_s} s; "
+                                       "nothing was changed")
+            self._answer(query, reply)
+
+    def _io_main(self, status_pub) -> None:
+        """Replies the loop thread should not send, status publications, timeouts."""
         while True:
             try:
                 item = self._io.get(timeout=0.05)
@@ -373,32 +406,15 @@ class Daemon:
                 if kind == "stop":
                     break
                 if kind == "reply":
-                    answer(item[1], item[2])
-                elif kind == "track":
-                    _, query, pending, deadline = item
-                    if pending.done():
-                        answer(query, pending.reply)
-                    else:
-                        tracked[id(pending)] = (query, pending, deadline)
-                elif kind == "done":
-                    entry = tracked.pop(id(item[1]), None)
-                    if entry is not None:
-                        answer(entry[0], entry[1].reply)
+                    self._answer(item[1], item[2])
                 elif kind == "status":
                     try:
                         status_pub.put(json_dumps(item[1], "status"))
                     except Exception as err:
                         print(f"piezo-hil serve: status publication failed: {err}", file=sys.stderr)
-            if tracked:
-                now = time.monotonic()
-                for ident, (query, pending, deadline) in list(tracked.items()):
-                    if now > deadline:
-                        del tracked[ident]
-                        timeout_s = self.config.commands.reply_timeout_s
-                        answer(query, pending.cancel(
-                            f"timeout: the loop did not handle the command within {timeout_s} s; nothing was changed"))
-        for query, pending, _ in tracked.values():
-            answer(query, pending.cancel("shed: the daemon is shutting down"))
+            if self._outstanding:
+                self._expire()
+        self._expire(shutting_down=True)
 
 
 # ------------------------------------------------------------------------------ CLI

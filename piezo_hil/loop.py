@@ -410,9 +410,14 @@ class ControlLoop:
         cc = config.commands
         self._inbox: collections.deque[PendingCommand] = collections.deque()
         self._inbox_lock = threading.Lock()
+        self._wake = threading.Event()  # set when a command arrives: the sleeping loop applies it at once
+        self.waiting = False
+        """True while the loop applies commands between blocks, with time to spare (reply callbacks
+        may then do their I/O on the loop thread)."""
         self._deferred: list[PendingCommand] = []
         self._queue_size = cc.queue_size
         self._max_per_block = cc.max_per_block
+        self._budget = cc.max_per_block
         # received / invalid / shed: submitting threads, under the inbox lock; the rest: the loop thread
         self._counters = {"received": 0, "invalid": 0, "applied": 0, "refused": 0, "shed": 0, "timeouts": 0}
         self._shed_reasons: collections.Counter[str] = collections.Counter()
@@ -520,6 +525,7 @@ class ControlLoop:
                                   f"command queue full ({self._queue_size} waiting, commands.queue_size); retry later")
             else:
                 self._inbox.append(pending)
+                self._wake.set()
         if shed is not None:
             self._discard_unused(shed)
             shed._notify()
@@ -532,6 +538,7 @@ class ControlLoop:
             self._counters["invalid"] += 1
             if len(self._inbox) < self._queue_size:
                 self._inbox.append(PendingCommand(command, reply=reply))
+                self._wake.set()
             else:
                 self._shed_reasons["unrecorded_refusal"] += 1
 
@@ -625,14 +632,13 @@ class ControlLoop:
                     if not self._ramping or mono() > give_up:
                         break
                 # ---- pacing and lateness
+                self._budget = self._max_per_block  # commands applied for this block, waiting included
                 if self._blocks == 1:  # the first block loads the driver's kernels: the clock starts after it
                     self._t_anchor, self._k_anchor = mono(), k
                 expected = self._t_anchor + (k - self._k_anchor + n) * self._dt
                 now = mono()
                 if self._pace == "software" and now < expected:
-                    wait = expected - now - self._spin_s
-                    if wait > 0:
-                        time.sleep(wait)
+                    self._wait_until(expected - self._spin_s, k)
                     while mono() < expected:
                         pass
                     now = mono()
@@ -679,7 +685,29 @@ class ControlLoop:
             self._close_run("shutdown")
             self._drain_inbox("the daemon is shutting down")
             gc.unfreeze()
+            sys.setswitchinterval(switch_interval)
             self.driver.close()
+
+    def _wait_until(self, t: float, k: int) -> None:
+        """Sleep until monotonic time ``t``; a command arriving meanwhile is applied at once.
+
+        The next block (sample ``k``) is not computed yet, so applying a command now has
+        the same effect as at the block boundary, and the reply leaves up to a block earlier.
+        """
+        wake = self._wake
+        while True:
+            wait = t - time.monotonic()
+            if wait <= 0.0 or not wake.wait(wait):
+                return
+            wake.clear()
+            if self._inbox and not self._stop_requested:
+                self.waiting = True
+                try:
+                    self._apply_commands(k)
+                except Exception as err:
+                    self._internal_error(err)
+                finally:
+                    self.waiting = False
 
     def _warm_up(self) -> None:
         """Call every kernel of the block path once, so the first real block is not a compile."""
@@ -916,9 +944,8 @@ class ControlLoop:
             deferred, self._deferred = self._deferred, []
             for item in deferred:
                 self._apply_one(item, k)
-        for _ in range(self._max_per_block):
-            if not self._inbox:
-                break
+        while self._budget > 0 and self._inbox:
+            self._budget -= 1
             item = self._inbox.popleft()
             if item._cancelled:  # the caller gave up waiting
                 self._counters["timeouts"] += 1

@@ -506,3 +506,12 @@ def test_runs_are_prepared_off_the_loop_thread_and_discarded_when_unused():
     assert [p["label"] for p in sink.prepared] == ["a", "b", "c"]
     assert sink.discarded == [sink.prepared[2]], "the refused arm's run is discarded"
     assert all(name != "loop" for name in sink.threads) and "MainThread" in sink.threads
+
+
+def test_at_most_max_per_block_commands_are_applied_per_block():
+    loop, sink = make_loop({"commands": {"max_per_block": 2}})
+    status = parse_command(b'{"type": "status"}', loop.command_limits)
+    pending = [loop.submit_nowait(status) for _ in range(5)]
+    with running(loop):
+        samples = [p.wait(10)["sample"] for p in pending]
+    assert samples == [0, 0, N, N, 2 * N]
