@@ -190,6 +190,9 @@ class CommandsConfig(_Section):
         Longest trajectory after resampling to the loop rate (samples).
     reply_timeout_s : float
         How long a query waits for the loop before replying with an error.
+    max_rate_hz : float
+        Commands accepted per second (token bucket, bursts up to ``queue_size``); the excess
+        is shed before parsing, so a flood costs the loop (which shares the interpreter) little.
     """
 
     queue_size: int = Field(64, ge=1, le=100_000)
@@ -197,6 +200,7 @@ class CommandsConfig(_Section):
     max_payload_bytes: int = Field(1 << 20, ge=64)
     max_trajectory_samples: int = Field(1_200_000, ge=2)
     reply_timeout_s: float = Field(2.0, gt=0, le=600)
+    max_rate_hz: float = Field(500.0, gt=0)
 
 
 class StatusConfig(_Section):

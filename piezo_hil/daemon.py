@@ -226,6 +226,8 @@ class Daemon:
         self._io: queue.SimpleQueue = queue.SimpleQueue()
         self._outstanding: dict[int, tuple[Any, PendingCommand, float]] = {}
         self._outstanding_lock = threading.Lock()
+        self._tokens = float(config.commands.queue_size)
+        self._token_time = time.monotonic()
         self._io_thread: threading.Thread | None = None
         self._session = None
         self._token = None
@@ -331,8 +333,25 @@ class Daemon:
 
     # -- commands (Zenoh threads) ----------------------------------------------------------
 
+    def _take_token(self) -> bool:
+        """Token bucket of ``commands.max_rate_hz`` (burst ``queue_size``)."""
+        with self._outstanding_lock:
+            now = time.monotonic()
+            cc = self.config.commands
+            self._tokens = min(float(cc.queue_size), self._tokens + (now - self._token_time) * cc.max_rate_hz)
+            self._token_time = now
+            if self._tokens < 1.0:
+                return False
+            self._tokens -= 1.0
+            return True
+
     def _on_query(self, query) -> None:
         try:
+            if not self._take_token():
+                rate = self.config.commands.max_rate_hz
+                self._answer(query, self.loop.shed("rate_limit", f"more than commands.max_rate_hz = {rate:g} "
+                                                   "commands per second; retry later"))
+                return
             payload = query.payload.to_bytes() if query.payload is not None else b""
             try:
                 cmd = parse_command(payload, self.loop.command_limits)

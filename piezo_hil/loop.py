@@ -542,6 +542,14 @@ class ControlLoop:
             else:
                 self._shed_reasons["unrecorded_refusal"] += 1
 
+    def shed(self, reason: str, text: str) -> dict[str, Any]:
+        """Count a command shed before it was even parsed (e.g. by a rate limit); returns its reply."""
+        with self._inbox_lock:
+            self._counters["received"] += 1
+            self._counters["shed"] += 1
+            self._shed_reasons[reason] += 1
+        return error_reply(f"shed: {text}", shed=reason)
+
     def _shed(self, pending: PendingCommand, reason: str, text: str) -> PendingCommand:
         self._counters["shed"] += 1
         self._shed_reasons[reason] += 1

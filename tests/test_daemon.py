@@ -271,6 +271,29 @@ def test_status_is_published_a_few_times_a_second(served):
     assert s["loop"]["pacing"] == "software" and s["loop"]["lost_samples"] >= 0
 
 
+def test_a_flood_of_commands_is_answered_or_shed_with_a_counted_reason(served):
+    _, client, _, _ = served
+    before = client.send({"type": "status"})["loop"]["commands"]
+    replies: list[dict] = []
+    lock = threading.Lock()
+
+    def on_reply(r):
+        with lock:
+            replies.append(json.loads(r.ok.payload.to_bytes()))
+
+    n = 400
+    for i in range(n):
+        client.session.get(f"piezo/{client.rig}/cmd", on_reply, payload=json.dumps({"type": "status"}))
+    client.wait_for(lambda: len(replies) >= n, what="a reply to every command")
+    after = client.send({"type": "status"})["loop"]["commands"]
+    ok = [r for r in replies if r["ok"]]
+    shed = [r for r in replies if not r["ok"]]
+    assert len(ok) + len(shed) == n and len(ok) >= 64  # the burst allowance is queue_size
+    assert all(r["shed"] in ("rate_limit", "queue_full") and r["error"].startswith("shed: ") for r in shed)
+    assert after["shed"] - before["shed"] == len(shed) and after["applied"] - before["applied"] >= len(ok)
+    assert client.send({"type": "status"})["state"] == "disarmed"
+
+
 # ----------------------------------------------------------------------------- shutdown
 
 
