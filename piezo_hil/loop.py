@@ -360,8 +360,7 @@ class ControlLoop:
         self._dt = 1.0 / fs
         self._block_s = n / fs
         self._ramp_n = config.ramp_samples
-        self._self_clocked = bool(getattr(driver, "self_clocked", False))
-        self._pace = "driver" if self._self_clocked else ("software" if config.pacing.enabled else "none")
+        self._set_pacing()
         # buffers
         self._ref = np.zeros(n)
         self._shaped = np.zeros(n)
@@ -609,6 +608,7 @@ class ControlLoop:
         """
         self._warm_up()
         self.driver.open(self._fs, self._n)
+        self._set_pacing()  # a driver may learn at open whether it has its own clock
         self._running = True
         if on_started is not None:
             on_started()
@@ -695,6 +695,10 @@ class ControlLoop:
             gc.unfreeze()
             sys.setswitchinterval(switch_interval)
             self.driver.close()
+
+    def _set_pacing(self) -> None:
+        self._self_clocked = bool(getattr(self.driver, "self_clocked", False))
+        self._pace = "driver" if self._self_clocked else ("software" if self.config.pacing.enabled else "none")
 
     def _wait_until(self, t: float, k: int) -> None:
         """Sleep until monotonic time ``t``; a command arriving meanwhile is applied at once.

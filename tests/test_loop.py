@@ -515,3 +515,38 @@ def test_at_most_max_per_block_commands_are_applied_per_block():
     with running(loop):
         samples = [p.wait(10)["sample"] for p in pending]
     assert samples == [0, 0, N, N, 2 * N]
+
+
+class ClockedDriver(StallingDriver):
+    """The sim behind a sample clock of its own: read_block returns when the block's last
+    sample has been acquired (as a DAQ board's does)."""
+
+    def __init__(self) -> None:
+        super().__init__(0.0, -1)
+        self.name = "clocked-sim"
+        self.self_clocked = False  # learnt at open, as the remote driver does
+
+    def open(self, fs, n):
+        super().open(fs, n)
+        self.self_clocked = True
+        self.fs, self.t0, self.k0 = fs, None, 0
+
+    def read_block(self, k, out):
+        if self.t0 is None:
+            self.t0, self.k0 = time.monotonic(), k
+        due = self.t0 + (k - self.k0 + len(out)) / self.fs
+        while time.monotonic() < due:
+            time.sleep(max(0.0, min(due - time.monotonic(), 0.0005)))
+        super().read_block(k, out)
+
+
+def test_a_self_clocked_driver_paces_the_loop():
+    loop, sink = make_loop({"pacing": {"enabled": False}}, driver=ClockedDriver())
+    with running(loop):
+        sink.wait_for_sample(10 * N, timeout_s=30)
+        send(loop, {"type": "arm"})
+        time.sleep(0.3)
+        st = loop.stats()
+    assert st["pacing"] == "driver", "the driver's clock, whatever pacing.enabled says"
+    assert st["sample"] <= st["elapsed_s"] * FS + 3 * N, "the loop cannot outrun the driver's clock"
+    assert st["lateness_us"]["p50"] is not None
