@@ -23,8 +23,9 @@ Examples
 --------
 Serve the simulated cantilever, then drive it from another terminal::
 
-    piezo-hil serve --listen tcp/127.0.0.1:7447
-    piezo-hil send --connect tcp/127.0.0.1:7447 '{"type": "arm"}'
+    piezo-hil serve                      # listens on tcp/127.0.0.1:7447 (configs/daemon_sim.toml)
+    piezo-hil send arm                   # from another terminal
+    piezo-hil send step target_um=10
 """
 
 from __future__ import annotations
