@@ -1158,12 +1158,14 @@ def _rows(r: dict[str, Any]) -> list[list[str]]:
         ov = r["stage_call_overhead_us"]
         c = f", C {_f(st['c_chain'], '.1f')}" if st.get("c_chain") is not None else ""
         rows.append(["chain ns/sample (one block)", _f(st["chain"], ".1f"), f"< {T['chain_ns']:g}",
-                     f"Python {_f(st['python_chain'], '.0f')}{c}", _f(_ratio(st["python_chain"], st["chain"]), ".0f") + "x",
+                     f"Python {_f(st['python_chain'], '.0f')}{c}",
+                     _f(_ratio(st["python_chain"], st["chain"]), ".0f") + "x",
                      _verdict(st["chain"] < T["chain_ns"])])
         rows.append(["chain ns/sample (20-sample blocks)", _f(st["chain_block20"], ".1f"), "-",
                      f"call {_f(ov['per_stage_call'], '.2f')} us x3/block", "-", "-"])
         rows.append(["plant ns/sample (one block)", _f(st["plant"], ".1f"), f"< {T['plant_ns']:g}",
-                     f"Python {_f(st['python_plant'], '.0f')}", _f(_ratio(st["python_plant"], st["plant"]), ".0f") + "x",
+                     f"Python {_f(st['python_plant'], '.0f')}",
+                     _f(_ratio(st["python_plant"], st["plant"]), ".0f") + "x",
                      _verdict(st["plant"] < T["plant_ns"])])
         rows.append(["plant ns/sample (20-sample blocks)", _f(st["plant_block20"], ".1f"), "-",
                      f"call {_f(ov['plant_block'], '.2f')} us/block", "-", "-"])
@@ -1191,14 +1193,14 @@ def _rows(r: dict[str, Any]) -> list[list[str]]:
                      _verdict(v >= T["throughput_samples_per_s"])])
         vs = r.get("throughput_subscriber_samples_per_s")
         rows.append(["  same, 1 telemetry subscriber", _f(vs, ",.0f"), "-",
-                     f"received {_f(r.get('throughput_subscriber_received_fraction'), '.0%')}", _f(_ratio(vs, b), ".2f"),
-                     "-"])
+                     f"received {_f(r.get('throughput_subscriber_received_fraction'), '.0%')}",
+                     _f(_ratio(vs, b), ".2f"), "-"])
         for size, vb in (r.get("throughput_block_samples_per_s") or {}).items():
             rows.append([f"  same, {size}-sample blocks", _f(vb, ",.0f"), "-", "-", _f(_ratio(vb, b), ".2f"), "-"])
         ex = r.get("throughput_experiment")
         if ex:
-            rows.append([f"  same, experiment run ({ex['commands_per_s']:.0f} commands/s)", _f(ex["samples_per_s"], ",.0f"),
-                         "-", "-", _f(_ratio(ex["samples_per_s"], b), ".2f"), "-"])
+            rows.append([f"  same, experiment run ({ex['commands_per_s']:.0f} commands/s)",
+                         _f(ex["samples_per_s"], ",.0f"), "-", "-", _f(_ratio(ex["samples_per_s"], b), ".2f"), "-"])
     cl = r.get("command_latency_ms")
     if cl:
         zr, ce = r["zenoh_roundtrip_ms"], r["command_effect_ms"]
