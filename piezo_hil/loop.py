@@ -693,7 +693,6 @@ class ControlLoop:
             self._close_run("shutdown")
             self._drain_inbox("the daemon is shutting down")
             gc.unfreeze()
-            sys.setswitchinterval(switch_interval)
             self.driver.close()
 
     def _set_pacing(self) -> None:
@@ -913,6 +912,9 @@ class ControlLoop:
             token, prepared.used = prepared.token, True
         path = self.sink.open_run(label, k, models, token) if token is not None else self.sink.open_run(label, k, models)
         self._run = {"path": str(path), "label": label, "first_sample": k}
+        # The settings in force when the run opens, so a run cut by run_start is analysable alone.
+        self._event(k, "run_open", label=label, shaper=_shaper_info(self._shaper_stage.shaper, self._shaper_stage),
+                    hysteresis_compensation=self._hyst)
         return str(path)
 
     def _discard_unused(self, item: PendingCommand) -> None:

@@ -257,6 +257,10 @@ def test_daemon_serves_drives_records_and_telemetry_agrees_with_the_run(served):
     replies = [c["reply"] for c in one.commands()]
     assert sum(1 for r in replies if r["ok"] is False) >= len(bad), "refused commands are recorded too"
     assert {e["event"] for e in two.events()} >= {"hysteresis_compensation", "disarm", "ramp_end", "run_end"}
+    # a run cut by run_start records the settings it inherited (the shaper changed in run one)
+    (opened,) = [e for e in two.events() if e["event"] == "run_open"]
+    assert opened["sample"] == cut["sample"] and opened["shaper"]["name"] == "zv", opened
+    assert opened["hysteresis_compensation"] is True
     assert one.stats() and one.stats()[-1]["lost_samples"] == 0
 
 
