@@ -277,6 +277,16 @@ COMMAND_TYPES: tuple[str, ...] = (
 _ADAPTER: TypeAdapter = TypeAdapter(Command)
 
 
+_MAX_ERRORS = 5
+_MAX_FIELDS = 16
+
+
+def _shown(value: Any, limit: int = 80) -> str:
+    """``repr(value)``, cut to ``limit`` characters: a reply names a bad value, it does not echo a payload."""
+    text = repr(value)
+    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
+
+
 def _message(err: ValidationError) -> str:
     parts = []
     for e in err.errors(include_url=False):
@@ -294,13 +304,16 @@ def _message(err: ValidationError) -> str:
         elif kind == "missing":
             parts.append(f"{where}: required field missing")
         elif kind == "extra_forbidden":
-            parts.append(f"{where}: unknown field (got {e.get('input')!r})")
+            parts.append(f"{where}: unknown field (got {_shown(e.get('input'))})")
         elif kind == "value_error":
             parts.append(msg)
         elif kind == "model_type" or kind == "model_attributes_type":
             parts.append(f"a command must be a JSON object, got {type(e.get('input')).__name__}")
         else:
-            parts.append(f"{where}: {msg} (got {e.get('input')!r})" if where else f"{msg} (got {e.get('input')!r})")
+            got = _shown(e.get("input"))
+            parts.append(f"{where}: {msg} (got {got})" if where else f"{msg} (got {got})")
+    if len(parts) > _MAX_ERRORS:  # e.g. every point of a long trajectory: name a few, count the rest
+        parts = parts[:_MAX_ERRORS] + [f"and {len(parts) - _MAX_ERRORS} more errors"]
     return "; ".join(parts) or str(err)
 
 
@@ -348,12 +361,31 @@ def parse_command(payload: bytes | str, limits: CommandLimits | None = None) -> 
         raise CommandError("payload: JSON nested too deeply") from None
     if not isinstance(data, dict):
         raise CommandError(f"payload: a command must be a JSON object, got {type(data).__name__}")
+    _refuse_large(data)
     try:
         return _ADAPTER.validate_python(data, context=limits)
     except ValidationError as err:
         kind = data.get("type")
         prefix = f"{kind}: " if isinstance(kind, str) and kind in COMMAND_TYPES else ""
         raise CommandError(prefix + _message(err)) from None
+
+
+def _refuse_large(data: dict[str, Any]) -> None:
+    """Fail fast on objects pydantic would report element by element.
+
+    Validation holds the interpreter lock, which the loop shares: 120,000 bad trajectory
+    points cost 0.6 s of error objects. A plain Python scan stops at the first bad
+    element and lets the loop's thread in at every switch interval.
+    """
+    if len(data) > _MAX_FIELDS:
+        raise CommandError(f"payload: {len(data)} fields; a command has at most {_MAX_FIELDS}")
+    kind = data.get("type")
+    prefix = f"{kind}: " if isinstance(kind, str) and kind in COMMAND_TYPES else ""
+    for name, value in data.items():
+        if isinstance(value, list) and len(value) > _MAX_ERRORS:
+            for i, v in enumerate(value):
+                if type(v) is not float and type(v) is not int or not math.isfinite(v):
+                    raise CommandError(f"{prefix}{name}[{i}] = {_shown(v)}: every element must be a finite number")
 
 
 def _refuse_constant(name: str) -> float:
