@@ -442,10 +442,15 @@ def _arm(c, label: str, tries: int = 3) -> dict[str, Any]:
 
 
 class _TelemetryCounter:
-    """Counts telemetry blocks and gaps; keeps (first_sample, arrival time) when asked."""
+    """Counts telemetry blocks, their samples and gaps; keeps (first_sample, arrival time) when asked.
+
+    An unpaced daemon publishes several loop blocks per telemetry block, so what was received
+    is counted in samples.
+    """
 
     def __init__(self, keep_times: bool = False) -> None:
         self.blocks = 0
+        self.samples = 0
         self.gaps = 0
         self.next: int | None = None
         self.times: dict[int, float] | None = {} if keep_times else None
@@ -459,6 +464,7 @@ class _TelemetryCounter:
             self.gaps += 1
         self.next = k + n
         self.blocks += 1
+        self.samples += n
         if self.times is not None:
             self.times[k] = t
 
@@ -696,13 +702,13 @@ def _generate_run(workdir: Path, seconds_of_samples: float, tag: str, scale: flo
     """Run the experiment program on ``piezo-hil serve --no-pace`` until ``seconds_of_samples``.
 
     ``scale`` stretches every step's hold and every sine's cycles. Returns the run file's
-    path, its samples, the loop's rate while armed and the telemetry blocks a subscriber
-    received.
+    path, its samples, the loop's rate while armed and the fraction of its samples a
+    telemetry subscriber received.
     """
     from .runfile import RunFile
 
     cfg = _config()
-    fs, n = float(cfg.sample_rate_hz), int(cfg.block_size)
+    fs = float(cfg.sample_rate_hz)
     rig = f"bench-{tag}-{os.getpid()}"
     with _Daemon(workdir, rig, no_pace=True) as d:
         c = _client(d)
@@ -713,7 +719,7 @@ def _generate_run(workdir: Path, seconds_of_samples: float, tag: str, scale: flo
             k0, t0 = arm["sample"], time.monotonic()
             target = k0 + int(seconds_of_samples * fs)
             rate, k, i, commands = 1e6, k0, 0, 0
-            blocks0 = counter.blocks
+            samples0 = counter.samples
             while k < target:
                 cmd, hold = _scaled(*_PROGRAM[i % len(_PROGRAM)], scale)
                 i += 1
@@ -727,7 +733,7 @@ def _generate_run(workdir: Path, seconds_of_samples: float, tag: str, scale: flo
                     time.sleep(min(hold * fs / 20_000.0, max(0, target - k)) * 1.05 / rate)
             stop = _command(c, {"type": "disarm"})
             t1 = time.monotonic()
-            blocks = counter.blocks - blocks0
+            received = counter.samples - samples0
             sub.close()
         finally:
             c.close()
@@ -736,7 +742,7 @@ def _generate_run(workdir: Path, seconds_of_samples: float, tag: str, scale: flo
     armed_samples = stop["sample"] - k0
     return {"path": str(path), "samples": count, "seconds_of_samples": count / fs, "commands": commands,
             "wall_s": t1 - t0, "samples_per_s": armed_samples / (t1 - t0),
-            "telemetry_received": blocks / max(1, armed_samples // n), "bytes": path.stat().st_size}
+            "telemetry_received": received / max(1, armed_samples), "bytes": path.stat().st_size}
 
 
 def _bare_throughput(samples: int) -> float:
@@ -841,9 +847,9 @@ def bench_throughput(workdir: Path, window_s: float = 5.0, block_sizes: tuple[in
                 counter = _TelemetryCounter()
                 sub = c.subscribe_telemetry(counter, raw=True)
                 time.sleep(0.3)
-                b0 = counter.blocks
+                s0 = counter.samples
                 rate_sub, samples = _rate(c, window_s)
-                received = (counter.blocks - b0) / max(1, samples // n)
+                received = (counter.samples - s0) / max(1, samples)
                 sub.close()
                 _command(c, {"type": "disarm"})
             finally:

@@ -47,6 +47,7 @@ import numpy as np
 from numba import njit
 
 from . import telemetry as T
+from .batch import BlockBatch, batch_blocks
 from .commands import (
     Arm,
     CommandLimits,
@@ -361,14 +362,12 @@ class ControlLoop:
         self._block_s = n / fs
         self._ramp_n = config.ramp_samples
         self._set_pacing()
-        # buffers
-        self._ref = np.zeros(n)
-        self._shaped = np.zeros(n)
+        # buffers: the signals the sink sees are rows of a batch (one row per block when paced)
+        self._batch = BlockBatch(n, batch_blocks(n, paced=False))
+        self._batch.set_limit(batch_blocks(n, self._pace != "none"))
+        self._cur = self._batch.rows[0]  # the rows of the block computed last
         self._vcmd = np.zeros(n)
-        self._volt = np.zeros(n)
-        self._defl = np.zeros(n)
         self._track = np.zeros(n)
-        self._flags = np.zeros(n, np.uint8)
         lim = config.limits
         self._limiter = LimiterStage(lim.v_min, lim.v_max, lim.slew_v_per_s, fs,
                                      clamped_flag=T.FLAG_VOLTAGE_CLAMPED, slew_flag=T.FLAG_SLEW_LIMITED)
@@ -690,6 +689,7 @@ class ControlLoop:
         finally:
             self._running = False
             sys.setswitchinterval(switch_interval)
+            self._flush()
             self._close_run("shutdown")
             self._drain_inbox("the daemon is shutting down")
             gc.unfreeze()
@@ -698,6 +698,9 @@ class ControlLoop:
     def _set_pacing(self) -> None:
         self._self_clocked = bool(getattr(self.driver, "self_clocked", False))
         self._pace = "driver" if self._self_clocked else ("software" if self.config.pacing.enabled else "none")
+        batch = getattr(self, "_batch", None)
+        if batch is not None:  # a paced loop hands every block on at once; an unpaced one gathers them
+            batch.set_limit(batch_blocks(self._n, self._pace != "none"))
 
     def _wait_until(self, t: float, k: int) -> None:
         """Sleep until monotonic time ``t``; a command arriving meanwhile is applied at once.
@@ -737,7 +740,11 @@ class ControlLoop:
     def _block(self, k: int, late_flag: int) -> None:
         if self._inbox or self._deferred:
             self._apply_commands(k)
-        ref, shaped, vcmd, volt, flags = self._ref, self._shaped, self._vcmd, self._volt, self._flags
+        batch = self._batch
+        slot = batch.blocks
+        self._cur = rows = batch.rows[slot]
+        ref, shaped, volt, defl, flags = rows
+        vcmd = self._vcmd
         if self._armed:
             self._refgen.generate(k, ref, flags, T.FLAG_ARMED | late_flag)
             self._shaper_stage.process(ref, shaped)
@@ -768,7 +775,6 @@ class ControlLoop:
             return
         self._written = k + self._n
         self._tracker.process(volt, self._track)
-        defl = self._defl
         try:
             driver.read_block(k, defl)
         except Exception as err:
@@ -796,18 +802,38 @@ class ControlLoop:
             if io > self._io_timeout_s:
                 self._fault_now(k, "watchdog", f"driver I/O took {io * 1e3:.1f} ms at sample {k}, more than "
                                 f"watchdog.io_timeout_ms = {self.config.watchdog.io_timeout_ms}", k + self._n)
+        if batch.blocks != slot:  # a fault above handed the batch on: this block's rows moved
+            self._move_block(rows, batch.rows[batch.blocks])
+            slot = batch.blocks
+        if slot == 0:
+            batch.first_sample = k
+        batch.blocks = slot + 1
+        self._sample = k + self._n
+        if slot + 1 >= batch.limit:
+            self._flush()
+        if self._ramping and self._sample >= self._ramp_start + self._ramp_n:
+            self._end_ramp(self._sample)
+
+    def _move_block(self, src: tuple, dst: tuple) -> None:
+        for a, b in zip(src, dst):
+            b[:] = a
+        self._cur = dst
+
+    def _flush(self) -> None:
+        """Hand the batch's samples to the sink (before anything else reaches it)."""
+        batch = self._batch
+        if batch.blocks == 0:
+            return
+        k, (ref, shaped, volt, defl, flags) = batch.take()
         try:
             self.sink.on_block(k, ref, shaped, volt, defl, flags)
         except RecordingError as err:
             self._sink_errors += 1
-            self._run_failed(k, err, k + self._n)
+            self._run_failed(k, err, max(self._written, self._sample))
         except Exception as err:
             self._sink_errors += 1
             if self._sink_errors <= 3:
                 print(f"piezo-hil: sink error at sample {k}: {err!r}", file=sys.stderr)
-        self._sample = k + self._n
-        if self._ramping and self._sample >= self._ramp_start + self._ramp_n:
-            self._end_ramp(self._sample)
 
     # ------------------------------------------------------------------ timing faults
 
@@ -868,7 +894,7 @@ class ControlLoop:
         self._armed = False
         self._pi = None
         self._hold_ref = self._refgen.last_um
-        self._hold_shaped = float(self._shaped[-1])
+        self._hold_shaped = float(self._cur[1][-1])
         self._ramp_v0 = self._limiter.last_v
         self._ramp_start = start
         self._ramping = True
@@ -896,6 +922,8 @@ class ControlLoop:
         self._close_run("recording error")
 
     def _close_run(self, reason: str) -> None:
+        if self._batch.blocks:
+            self._flush()
         if self._run is None:
             return
         run, self._run = self._run, None
@@ -906,6 +934,8 @@ class ControlLoop:
             print(f"piezo-hil: closing run {run.get('path')} failed: {err}", file=sys.stderr)
 
     def _open_run(self, label: str, k: int, prepared: _PreparedRun | None = None) -> str:
+        if self._batch.blocks:  # the samples before the run go to no run
+            self._flush()
         models = {"compensation": model_to_dict(self._model)}
         token = None
         if prepared is not None and prepared.label == label and prepared.model is self._model:
@@ -931,6 +961,8 @@ class ControlLoop:
         self._safe_sink("on_event", {"event": kind, "sample": k, **fields})
 
     def _safe_sink(self, method: str, payload: dict) -> None:
+        if self._batch.blocks:  # the samples before it come first
+            self._flush()
         try:
             getattr(self.sink, method)(payload)
         except RecordingError as err:
@@ -954,6 +986,8 @@ class ControlLoop:
         self._deferred = []
 
     def _apply_commands(self, k: int) -> None:
+        if self._batch.blocks:  # a command's sample starts a telemetry block; a run cut is exact
+            self._flush()
         if self._deferred and not self._ramping:
             deferred, self._deferred = self._deferred, []
             for item in deferred:
