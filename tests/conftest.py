@@ -79,12 +79,16 @@ def _toml_value(v: Any) -> str:
     raise TypeError(f"cannot write {type(v).__name__} to TOML")
 
 
+def _toml_key(k: str) -> str:
+    return k if k and all(c.isalnum() or c in "_-" for c in k) else json.dumps(k)
+
+
 def to_toml(data: dict[str, Any], _prefix: str = "") -> str:
     """TOML text of nested dicts of scalars and lists (enough for daemon configs)."""
-    lines = [f"{k} = {_toml_value(v)}" for k, v in data.items() if not isinstance(v, dict)]
+    lines = [f"{_toml_key(k)} = {_toml_value(v)}" for k, v in data.items() if not isinstance(v, dict)]
     for k, v in data.items():
         if isinstance(v, dict):
-            name = f"{_prefix}{k}"
+            name = f"{_prefix}{_toml_key(k)}"
             lines.append(f"\n[{name}]")
             lines.append(to_toml(v, name + "."))
     return "\n".join(line for line in lines if line != "")
