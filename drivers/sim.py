@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
+from numba import njit
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from piezo_hil.driver import DriverHealth
@@ -48,6 +49,20 @@ DEFAULT_CONFIG = "sim_cantilever.toml"
 MAX_BLOCK_SIZE = 1 << 20
 FAULT_KINDS = ("sensor_dropout", "sensor_out_of_range", "sensor_stuck", "read_error", "write_error")
 _SECTIONS = tuple(CantileverParams.model_fields)
+_F8 = np.dtype(np.float64)
+
+
+def _first_nonfinite_py(x):
+    """Index of the first nan or inf sample of ``x``, or -1 if every sample is finite."""
+    for i in range(x.shape[0]):
+        if not math.isfinite(x[i]):
+            return i
+    return -1
+
+
+# One small numba call: about 0.2 us per 20-sample block, against 0.7 to 1 us for the
+# cheapest numpy reduction (np.add.reduce), a ufunc call's overhead.
+_first_nonfinite = njit(cache=True)(_first_nonfinite_py)
 
 
 class FaultSpec(BaseModel):
@@ -217,15 +232,16 @@ class SimDriver:
         if self._next is not None and k != self._next:
             raise DriverError(f"sim.write_block: first_sample={first_sample} does not follow the previous "
                               f"block (expected {self._next})")
-        if not isinstance(voltage_v, np.ndarray) or voltage_v.ndim != 1 or voltage_v.dtype != np.float64:
+        if not isinstance(voltage_v, np.ndarray) or voltage_v.ndim != 1 or (voltage_v.dtype is not _F8
+                                                                              and voltage_v.dtype != _F8):
             raise DriverError("sim.write_block: voltage_v must be a 1-D float64 ndarray (got "
                               f"{type(voltage_v).__name__} {getattr(voltage_v, 'dtype', '')} "
                               f"shape {getattr(voltage_v, 'shape', '')})")
         n = voltage_v.shape[0]
         if not 1 <= n <= self._block_size:
             raise DriverError(f"sim.write_block: {n} samples, must be in [1, block_size={self._block_size}]")
-        if not math.isfinite(np.add.reduce(voltage_v)):  # one C call: half the cost of ndarray.sum here
-            bad = int(np.flatnonzero(~np.isfinite(voltage_v))[0])
+        bad = _first_nonfinite(voltage_v)
+        if bad >= 0:
             raise DriverError(f"sim.write_block: voltage_v[{bad}] = {float(voltage_v[bad])!r} at sample {k + bad} "
                               "is not finite")
         if self._faults:
@@ -233,7 +249,10 @@ class SimDriver:
             self._faults = [f for f in self._faults
                             if f.duration_samples is None or (f.start_sample or 0) + f.duration_samples > k]
             self._raise_if_fault("write_error", k, n)
-        plant.step_block(voltage_v, self._meas[:n], self._true[:n], self._volt[:n])
+        if n == self._block_size:  # the usual full block: no views to make
+            plant.step_block(voltage_v, self._meas, self._true, self._volt)
+        else:
+            plant.step_block(voltage_v, self._meas[:n], self._true[:n], self._volt[:n])
         if self._faults:
             self._apply_sensor_faults(k, n)
         self._last_value = self._meas[n - 1]
@@ -260,7 +279,7 @@ class SimDriver:
             raise DriverError(f"sim.read_block: out has shape {out.shape}, expected ({n},)")
         if self._faults:
             self._raise_if_fault("read_error", k, n)
-        out[:] = self._meas[:n]
+        out[:] = self._meas if n == self._block_size else self._meas[:n]
 
     def health(self) -> DriverHealth:
         """``ok`` while open; details count samples, limited commands, NaN readings, faults."""

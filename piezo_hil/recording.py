@@ -133,6 +133,7 @@ JSON_SCHEMAS: dict[str, tuple[str, dict[str, Any]]] = {
 
 _COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
 _MSG, _FLUSH, _CLOSE = 0, 1, 2
+_DRAIN_PAUSE_S = 0.005  # well under the time to fill the queue (2 s of samples; 13 ms at 3 M samples/s)
 _MAX_MESSAGE_SAMPLES = 1 << 20
 
 
@@ -671,11 +672,21 @@ class RunWriter:
 
     def _run(self) -> None:
         assert self._queue is not None
+        q = self._queue
         while True:
-            item = self._queue.get()
-            self._handle(item)
-            if item[0] == _CLOSE:
-                return
+            item = q.get()
+            while True:
+                self._handle(item)
+                if item[0] == _CLOSE:
+                    return
+                try:
+                    item = q.get_nowait()
+                except queue.Empty:
+                    break
+            # Waking this thread costs the producer (the loop) a futex wake and a GIL hand-off
+            # per message, more than the message's own work: after a drain, the messages of
+            # the next few ms are left to queue up without a waiter, then taken together.
+            time.sleep(_DRAIN_PAUSE_S)
 
     def _handle(self, item: tuple) -> None:
         """Perform one queued operation (writer thread, or caller when synchronous)."""

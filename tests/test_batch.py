@@ -60,14 +60,15 @@ def wait_until(loop, sample: int, timeout_s: float = 30.0) -> None:
 class OrderSink:
     """Checks, on every call, that the samples handed on so far end exactly at the record's sample."""
 
-    def __init__(self, fail_after_samples: int | None = None) -> None:
+    def __init__(self) -> None:
         self.end: int | None = None
         self.last_first: int | None = None
         self.lengths: list[int] = []
         self.records: list[tuple[str, int]] = []
         self.violations: list[str] = []
         self.runs: list[dict] = []
-        self.fail_after = fail_after_samples
+        self.fail_next = False  # the next block handed on while a run is open raises RecordingError
+        self.failed_block: tuple[int, int] | None = None
         self.samples = 0
         self.voltage: list[np.ndarray] = []
 
@@ -88,8 +89,9 @@ class OrderSink:
         self.lengths.append(n)
         self.voltage.append(volt.copy())
         self.samples += n
-        if self.fail_after is not None and self.runs and self.runs[-1]["last"] is None and self.samples > self.fail_after:
-            self.fail_after = None
+        if self.fail_next and self.runs and self.runs[-1]["last"] is None:
+            self.fail_next = False
+            self.failed_block = (k, n)
             raise RecordingError("disk full (test)")
 
     def open_run(self, label, first_sample, models, prepared=None):
@@ -159,12 +161,13 @@ def test_paced_loop_hands_on_every_block_alone():
 
 
 def test_a_recording_error_on_a_batch_faults_and_ramps_from_the_next_sample_out():
-    sink = OrderSink(fail_after_samples=3 * BATCH_SAMPLES)
-    driver = create_sim({})
-    loop, _ = make_loop(driver=driver, config={"safety": {"ramp_ms": 10.0}}, sink=sink)
+    sink = OrderSink()
+    loop, _ = make_loop(config={"safety": {"ramp_ms": 10.0}}, sink=sink)
     with running(loop):
         send(loop, {"type": "arm"})
-        send(loop, {"type": "step", "target_um": 10.0})
+        step = send(loop, {"type": "step", "target_um": 10.0})
+        wait_until(loop, step["sample"] + 2 * BATCH_SAMPLES)
+        sink.fail_next = True
         deadline = time.monotonic() + 30.0
         while loop.state != "fault" and time.monotonic() < deadline:
             time.sleep(0.002)
@@ -173,8 +176,12 @@ def test_a_recording_error_on_a_batch_faults_and_ramps_from_the_next_sample_out(
     assert sink.violations == []
     assert fault["kind"] == "recording" and "disk full" in fault["cause"]
     assert sink.runs[-1]["reason"] == "recording error"
+    first, n = sink.failed_block
+    assert fault["sample"] == first and n >= N
     v = np.concatenate(sink.voltage)
-    assert abs(v[:fault["sample"]]).max() > 10.0 and v[-1] == 0.0
-    # the ramp (200 samples at 20 kHz) starts after the samples already output, whole
-    ramp = np.flatnonzero(v != 0.0)[-1] + 1
-    assert fault["sample"] < ramp <= fault["sample"] + BATCH_SAMPLES + 200
+    # the shaped step (a few ms) has settled; the 10 um hold lasts to the failed batch's end
+    assert np.all(abs(v[step["sample"] + 200:first + n]) > 25.0), "the step holds until the failed batch's end"
+    # every sample of the failed batch went out: the 10 ms ramp (200 samples) starts after it
+    ramp = np.flatnonzero(v[first + n:] == 0.0)[0]
+    assert ramp == 199 and v[-1] == 0.0, "ramp sample j commands v0 (1 - (j + 1) / 200)"
+    assert np.all(np.diff(abs(v[first + n - 1:first + n + 200])) < 0), "a monotonic ramp to 0 V"
