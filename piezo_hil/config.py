@@ -33,6 +33,7 @@ __all__ = [
     "CommandsConfig",
     "StatusConfig",
     "ZenohConfig",
+    "SecurityConfig",
     "DEFAULT_CONFIG",
     "load_config",
     "config_from_dict",
@@ -223,6 +224,48 @@ class ZenohConfig(_Section):
     options: dict[str, Any] = Field(default_factory=dict)
 
 
+class SecurityConfig(_Section):
+    """Who may talk to the daemon over Zenoh (off by default); see :mod:`piezo_hil.security`.
+
+    Attributes
+    ----------
+    enabled : bool
+        Require Zenoh user/password authentication of every session connecting to the
+        daemon, and apply access control: commands from ``operators`` only.
+    dictionary_file : Path
+        Zenoh usrpwd dictionary: the accepted ``user:password`` lines (relative to the
+        config file's folder).
+    operators : list of str
+        Users allowed to send commands (query ``cmd``).
+    observers_read : bool
+        Every authenticated user may read telemetry, status and the liveliness token
+        (True), or only the operators.
+    user, password_file : str, Path, optional
+        The daemon's own credentials, presented when it connects to a router or peer
+        that requires authentication (``password_file``: first line, relative to the
+        config file's folder).
+    """
+
+    enabled: bool = False
+    dictionary_file: Path | None = None
+    operators: list[str] = Field(default_factory=list)
+    observers_read: bool = True
+    user: str | None = Field(None, min_length=1)
+    password_file: Path | None = None
+
+    @model_validator(mode="after")
+    def _complete(self) -> SecurityConfig:
+        bad = [u for u in self.operators if not u or ":" in u]
+        if bad:
+            raise ValueError(f"operators: {bad} are not user names (non-empty, no ':')")
+        if (self.user is None) != (self.password_file is None):
+            raise ValueError("user and password_file go together (the daemon's own credentials)")
+        if self.enabled and (self.dictionary_file is None or not self.operators):
+            raise ValueError("enabled = true needs dictionary_file (the accepted user:password lines) "
+                             "and at least one of them in operators")
+        return self
+
+
 class DaemonConfig(_Section):
     """Everything ``piezo-hil serve`` needs, validated at load.
 
@@ -256,6 +299,7 @@ class DaemonConfig(_Section):
     commands: CommandsConfig = CommandsConfig()
     status: StatusConfig = StatusConfig()
     zenoh: ZenohConfig = ZenohConfig()
+    security: SecurityConfig = SecurityConfig()
 
     @model_validator(mode="after")
     def _consistent(self) -> DaemonConfig:
@@ -360,6 +404,12 @@ def config_from_dict(
     model = merged.get("model")
     if isinstance(model, str) and model and base_dir is not None and not Path(model).is_absolute():
         merged["model"] = str((base_dir / model).resolve())
+    security = merged.get("security")
+    if isinstance(security, dict) and base_dir is not None:
+        for name in ("dictionary_file", "password_file"):
+            value = security.get(name)
+            if isinstance(value, str) and value and not Path(value).is_absolute():
+                security[name] = str((base_dir / value).resolve())
     try:
         return DaemonConfig.model_validate(merged)
     except ValidationError as err:

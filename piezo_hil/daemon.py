@@ -47,6 +47,7 @@ from .errors import CommandError, ConfigError, PiezoHilError, RecordingError
 from .loop import ControlLoop, PendingCommand
 from .modelfile import CompensationModel, load_model
 from .recording import RunWriter, check_writable, json_dumps, run_path
+from .security import session_options
 from .telemetry import encode_block
 from .zenoh_session import key, open_session
 
@@ -222,6 +223,7 @@ class Daemon:
     def __init__(self, config: DaemonConfig, driver: Driver, model: CompensationModel,
                  model_path: str | None = None) -> None:
         self.config = config
+        self._zenoh_options = session_options(config)  # ConfigError (security files) before anything starts
         self.sink = DaemonSink(config)
         self.loop = ControlLoop(config, driver, model, self.sink, model_path=model_path)
         self._io: queue.SimpleQueue = queue.SimpleQueue()
@@ -267,7 +269,7 @@ class Daemon:
 
         z = self.config.zenoh
         try:
-            session = open_session(z.listen or None, z.connect or None, z.mode, z.options or None)
+            session = open_session(z.listen or None, z.connect or None, z.mode, self._zenoh_options or None)
         except Exception as err:
             print(f"piezo-hil serve: cannot open the Zenoh session (listen {z.listen}, connect {z.connect}): {err}",
                   file=sys.stderr)

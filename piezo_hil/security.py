@@ -1,0 +1,225 @@
+"""Access control of the daemon's Zenoh interface, built from ``[security]`` in the daemon config.
+
+Zenoh does the enforcing; this module only writes its configuration:
+
+- authentication, ``transport/auth/usrpwd``: a session that connects to the daemon must
+  present a user name and password listed in ``security.dictionary_file`` (one
+  ``user:password`` per line, Zenoh's own format). Zenoh checks them when the transport
+  opens, so a session without valid credentials does not connect at all: it sees no
+  telemetry, no status, no liveliness token, and its commands reach nothing;
+- authorisation, ``access_control``: everything is denied by default; users listed in
+  ``security.operators`` may query ``piezo/<rig>/cmd`` (and get its replies), and every
+  authenticated user (with ``security.observers_read``, the default) or only the
+  operators may subscribe to ``telemetry`` and ``status`` and see the ``alive`` token.
+  A denied command query is dropped by Zenoh before the daemon sees it: the client gets
+  no reply.
+
+The access rules match the user name that *authenticated to the daemon*: they apply to
+sessions that connect to the daemon's ``listen`` endpoints. Behind a zenohd router the
+daemon sees only the router, so there the router's own configuration must hold the rules
+(:func:`access_control` builds the same block for it).
+
+Clients pass their credentials with :func:`client_options` (``Client(user=..., password=...)``,
+``piezo-hil send --user NAME --password-file FILE``, or the environment variables
+:data:`USER_ENV`, :data:`PASSWORD_FILE_ENV`, :data:`PASSWORD_ENV`).
+
+Examples
+--------
+>>> rules = access_control("lab1", ["alice"])
+>>> rules["default_permission"], [p["subjects"] for p in rules["policies"]]
+('deny', [['authenticated'], ['operators']])
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from .errors import ConfigError
+
+__all__ = [
+    "USER_ENV",
+    "PASSWORD_FILE_ENV",
+    "PASSWORD_ENV",
+    "read_dictionary",
+    "read_password",
+    "access_control",
+    "session_options",
+    "client_options",
+    "client_credentials",
+]
+
+USER_ENV = "PIEZO_HIL_USER"
+"""Environment variable: the client's Zenoh user name."""
+PASSWORD_FILE_ENV = "PIEZO_HIL_PASSWORD_FILE"
+"""Environment variable: a file holding the client's password (first line)."""
+PASSWORD_ENV = "PIEZO_HIL_PASSWORD"
+"""Environment variable: the client's password itself (prefer the file: the environment leaks)."""
+
+_OBSERVE_IN = ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"]
+_OBSERVE_OUT = ["put", "liveliness_token"]
+
+
+def read_dictionary(path: str | os.PathLike) -> dict[str, str]:
+    """The ``user:password`` lines of a Zenoh usrpwd dictionary file (blank lines skipped).
+
+    Raises
+    ------
+    ConfigError
+        If the file cannot be read, a line has no ``:`` or an empty user or password,
+        a user appears twice, or there is no user at all.
+    """
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except OSError as err:
+        raise ConfigError(f"security.dictionary_file {p}: cannot read ({err.strerror or err})") from None
+    users: dict[str, str] = {}
+    for n, line in enumerate(text.splitlines(), 1):
+        line = line.strip()
+        if not line:
+            continue
+        user, sep, password = line.partition(":")
+        if not sep or not user or not password:
+            raise ConfigError(f"security.dictionary_file {p}, line {n}: expected user:password")
+        if user in users:
+            raise ConfigError(f"security.dictionary_file {p}, line {n}: user {user!r} listed twice")
+        users[user] = password
+    if not users:
+        raise ConfigError(f"security.dictionary_file {p}: no user:password line")
+    return users
+
+
+def read_password(path: str | os.PathLike, what: str = "password file") -> str:
+    """The first line of a password file, without its line ending.
+
+    Raises
+    ------
+    ConfigError
+        If the file cannot be read or its first line is empty.
+    """
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except OSError as err:
+        raise ConfigError(f"{what} {p}: cannot read ({err.strerror or err})") from None
+    password = text.splitlines()[0].strip() if text.strip() else ""
+    if not password:
+        raise ConfigError(f"{what} {p}: the first line (the password) is empty")
+    return password
+
+
+def access_control(rig: str, operators: Sequence[str], observers_read: bool = True) -> dict[str, Any]:
+    """Zenoh's ``access_control`` block for one rig (deny by default).
+
+    Parameters
+    ----------
+    rig : str
+        Keys ``piezo/<rig>/...``.
+    operators : sequence of str
+        User names allowed to query ``cmd``; they may also observe.
+    observers_read : bool
+        Every authenticated session may read telemetry, status and the token (True), or
+        only the operators (False).
+    """
+    if not operators:
+        raise ConfigError("security.operators: at least one user must be allowed to send commands")
+    prefix = f"piezo/{rig}"
+    rules = [
+        {"id": "observe-in", "permission": "allow", "flows": ["ingress"], "messages": _OBSERVE_IN,
+         "key_exprs": [f"{prefix}/**"]},
+        {"id": "observe-out", "permission": "allow", "flows": ["egress"], "messages": _OBSERVE_OUT,
+         "key_exprs": [f"{prefix}/telemetry", f"{prefix}/status", f"{prefix}/alive"]},
+        {"id": "command-in", "permission": "allow", "flows": ["ingress"], "messages": ["query"],
+         "key_exprs": [f"{prefix}/cmd"]},
+        {"id": "command-out", "permission": "allow", "flows": ["egress"], "messages": ["reply", "declare_queryable"],
+         "key_exprs": [f"{prefix}/cmd"]},
+    ]
+    subjects = [{"id": "operators", "usernames": list(operators)}]
+    observers = ["operators"]
+    if observers_read:
+        subjects.insert(0, {"id": "authenticated"})  # usrpwd admits no one else
+        observers = ["authenticated"]
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": subjects,
+        "policies": [{"rules": ["observe-in", "observe-out"], "subjects": observers},
+                     {"rules": ["command-in", "command-out"], "subjects": ["operators"]}],
+    }
+
+
+def session_options(config) -> dict[str, Any]:
+    """Zenoh ``path -> value`` settings of the daemon's session: ``zenoh.options`` plus security.
+
+    Parameters
+    ----------
+    config : DaemonConfig
+        With ``security.enabled`` the dictionary file is read (every operator must be in
+        it) and, if ``security.user`` is set, the daemon's own password file, presented
+        when the daemon connects to a router or peer that requires authentication.
+
+    Raises
+    ------
+    ConfigError
+        Unreadable or malformed files, an operator missing from the dictionary, or
+        ``zenoh.options`` setting the same paths.
+    """
+    options = dict(config.zenoh.options)
+    sec = config.security
+    if not sec.enabled:
+        return options
+    for path in ("transport/auth/usrpwd", "access_control"):
+        if any(k == path or k.startswith(path + "/") for k in options):
+            raise ConfigError(f"zenoh.options: {path} is set by [security]; remove it from zenoh.options")
+    users = read_dictionary(sec.dictionary_file)
+    missing = [u for u in sec.operators if u not in users]
+    if missing:
+        raise ConfigError(f"security.operators: {missing} not in security.dictionary_file {sec.dictionary_file} "
+                          f"(users there: {sorted(users)})")
+    auth: dict[str, Any] = {"dictionary_file": str(Path(sec.dictionary_file).resolve())}
+    if sec.user is not None:
+        auth["user"] = sec.user
+        auth["password"] = read_password(sec.password_file, "security.password_file")
+    options["transport/auth/usrpwd"] = auth
+    options["access_control"] = access_control(config.rig, sec.operators, sec.observers_read)
+    return options
+
+
+def client_options(user: str, password: str) -> dict[str, Any]:
+    """Zenoh settings that make a client session authenticate as ``user``."""
+    if not user or ":" in user:
+        raise ConfigError(f"user {user!r}: must be non-empty and contain no ':'")
+    if not password:
+        raise ConfigError(f"user {user!r}: empty password")
+    return {"transport/auth/usrpwd": {"user": user, "password": password}}
+
+
+def client_credentials(user: str | None = None, password_file: str | os.PathLike | None = None,
+                       environ: Mapping[str, str] | None = None) -> tuple[str, str] | None:
+    """The client's ``(user, password)`` from arguments, else the environment; None without a user.
+
+    ``user`` falls back to :data:`USER_ENV`; the password comes from ``password_file``,
+    else the file named by :data:`PASSWORD_FILE_ENV`, else :data:`PASSWORD_ENV`.
+
+    Raises
+    ------
+    ConfigError
+        A user without a password (or a password without a user), or an unreadable file.
+    """
+    env = os.environ if environ is None else environ
+    user = user or env.get(USER_ENV) or None
+    pw_file = password_file or env.get(PASSWORD_FILE_ENV) or None
+    if user is None:
+        if password_file is not None:
+            raise ConfigError(f"--password-file without --user (or {USER_ENV})")
+        return None
+    if pw_file is not None:
+        return user, read_password(pw_file)
+    password = env.get(PASSWORD_ENV)
+    if not password:
+        raise ConfigError(f"user {user!r} has no password: give --password-file, {PASSWORD_FILE_ENV} or {PASSWORD_ENV}")
+    return user, password
