@@ -32,7 +32,7 @@ import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from .errors import CommandError
+from .errors import CommandError, PiezoHilError
 from .zenoh_session import key, open_session
 
 __all__ = [
@@ -89,17 +89,26 @@ class Client:
     mode : {"peer", "client"}
         Zenoh session mode.
     zenoh_options : dict, optional
-        Extra Zenoh config ``path -> value`` (e.g. ``transport/auth/usrpwd`` when the
-        daemon requires authentication).
+        Extra Zenoh config ``path -> value``.
+    user, password : str, optional
+        Credentials for a daemon with ``[security]`` enabled (Zenoh user/password
+        authentication, :mod:`piezo_hil.security`).
     """
 
     def __init__(self, rig: str = "sim", connect: str | Sequence[str] | None = DEFAULT_ENDPOINT,
                  listen: str | Sequence[str] | None = None, *, mode: str = "peer",
-                 zenoh_options: dict[str, Any] | None = None) -> None:
+                 zenoh_options: dict[str, Any] | None = None, user: str | None = None,
+                 password: str | None = None) -> None:
         self.rig = rig
         self.connect = [connect] if isinstance(connect, str) else list(connect or [])
         self.listen = [listen] if isinstance(listen, str) else list(listen or [])
-        self._session = open_session(self.listen or None, self.connect or None, mode, zenoh_options)
+        self.user = user
+        options = dict(zenoh_options or {})
+        if user is not None or password is not None:
+            from .security import client_options
+
+            options.update(client_options(user or "", password or ""))
+        self._session = open_session(self.listen or None, self.connect or None, mode, options or None)
 
     def __enter__(self) -> "Client":
         return self
@@ -151,10 +160,20 @@ class Client:
             if "timeout" in text.lower():
                 break
             return _as_reply(reply.err.payload.to_bytes(), error=True)
-        raise DaemonUnreachable(
-            f"no daemon answered on {k} within {timeout:g} s ({self._where()}); "
-            f"is `piezo-hil serve --rig {self.rig}` running and reachable there?"
-        )
+        raise DaemonUnreachable(f"no daemon answered on {k} within {timeout:g} s ({self._where()}); {self._hint()}")
+
+    def _hint(self) -> str:
+        try:
+            connected = bool(list(self._session.info.peers_zid()) or list(self._session.info.routers_zid()))
+        except Exception:
+            connected = True
+        if not connected:
+            auth = "" if self.user else "; a daemon with [security] enabled refuses sessions without --user/--password-file"
+            return f"no Zenoh peer is connected: is `piezo-hil serve --rig {self.rig}` running there{auth}?"
+        if self.user:
+            return (f"connected, but the command got no reply: is the rig {self.rig!r} right, and is user "
+                    f"{self.user!r} among the daemon's security.operators?")
+        return f"is `piezo-hil serve --rig {self.rig}` running and reachable there?"
 
     def status(self, timeout: float = 5.0) -> dict[str, Any]:
         """The daemon's current status (the reply to ``{"type": "status"}``).
@@ -262,11 +281,23 @@ def _connection_args(parser: argparse.ArgumentParser) -> None:
                         help=f"Zenoh endpoint of the daemon, repeatable (default {DEFAULT_ENDPOINT})")
     parser.add_argument("--listen", action="append", metavar="ENDPOINT", help="Zenoh endpoint to listen on")
     parser.add_argument("--timeout", type=float, default=5.0, metavar="S", help="seconds to wait (default 5)")
+    parser.add_argument("--user", metavar="NAME",
+                        help="user name for a daemon with access control (default: $PIEZO_HIL_USER)")
+    parser.add_argument("--password-file", metavar="FILE",
+                        help="file whose first line is the password (default: $PIEZO_HIL_PASSWORD_FILE, "
+                             "else $PIEZO_HIL_PASSWORD)")
 
 
 def _client(args: argparse.Namespace) -> Client:
+    from .security import client_credentials
+
     connect = args.connect if args.connect else ([] if args.listen else [DEFAULT_ENDPOINT])
-    return Client(args.rig, connect, args.listen)
+    try:
+        creds = client_credentials(getattr(args, "user", None), getattr(args, "password_file", None))
+    except PiezoHilError as exc:  # a usage error, like a bad command line
+        raise CommandError(str(exc)) from None
+    user, password = creds if creds is not None else (None, None)
+    return Client(args.rig, connect, args.listen, user=user, password=password)
 
 
 def configure_send(parser: argparse.ArgumentParser) -> None:
@@ -307,10 +338,11 @@ def run_send(args: argparse.Namespace) -> int:
     """Send the command; print the reply; 0 ok, 1 refused, 2 no daemon answered."""
     try:
         cmd = _command_from_args(args)
+        client = _client(args)
     except CommandError as exc:
         print(f"piezo-hil send: {exc}", file=sys.stderr)
         return EXIT_NO_DAEMON
-    with _client(args) as c:
+    with client as c:
         try:
             reply = c.command(cmd, args.timeout)
         except DaemonUnreachable as exc:
@@ -331,7 +363,12 @@ def configure_status(parser: argparse.ArgumentParser) -> None:
 
 def run_status(args: argparse.Namespace) -> int:
     """Print the status once, or watch it."""
-    with _client(args) as c:
+    try:
+        client = _client(args)
+    except CommandError as exc:
+        print(f"piezo-hil status: {exc}", file=sys.stderr)
+        return EXIT_NO_DAEMON
+    with client as c:
         if not args.watch:
             try:
                 reply = c.status(args.timeout)
