@@ -1,11 +1,15 @@
 """The fixed-rate control loop: blocks of samples through the stages, paced, supervised.
 
 Per block of ``block_size`` samples starting at sample ``k`` (all buffers preallocated,
-one numba call per stage, no pydantic, no allocation):
+the stages in one numba call (:mod:`piezo_hil.chain`), no pydantic, no allocation):
 
     commands due at k  ->  reference generator -> shaper -> PI inverse (or 1/gain)
     -> limiter (range, slew)  ->  driver.write_block(k) -> driver.read_block(k)
     -> sensor check  ->  sink.on_block(k, ...)  (telemetry, recording)
+
+A paced loop hands every block to the sink at once; an unpaced one gathers up to
+:data:`~piezo_hil.batch.BATCH_SAMPLES` samples per ``on_block`` call, handed on earlier
+before anything else reaches the sink (:mod:`piezo_hil.batch`).
 
 When not armed (disarmed, faulted, or ramping down) the chain is replaced by the ramp
 to 0 V, still through the limiter, so the slew limit holds on every path.
@@ -48,6 +52,7 @@ from numba import njit
 
 from . import telemetry as T
 from .batch import BlockBatch, batch_blocks
+from .chain import compensate_block, output_block, undo_block, undo_buffer
 from .commands import (
     Arm,
     CommandLimits,
@@ -451,6 +456,7 @@ class ControlLoop:
         self._model = model
         self._model_path = path
         self._tracker = PIStage(model.pi, state)
+        self._undo = undo_buffer(self._tracker)
         self._inv_gain = 1.0 / float(model.gain_um_per_v)
         self._refgen = ReferenceGenerator(self._fs, (lo, hi), T.FLAG_REFERENCE_LIMITED)
         self._hold_ref = self._hold_shaped = min(max(self._tracker.output(), lo), hi)
@@ -729,13 +735,13 @@ class ControlLoop:
         x, out, out2, out3 = np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n)
         flags = np.zeros(n, np.uint8)
         gen = ReferenceGenerator(self._fs, self._refgen.range_um, T.FLAG_REFERENCE_LIMITED)
-        gen.generate(0, x, flags, 0)
-        ShaperStage(self._shaper_stage.shaper, self._fs).process(x, out)
-        PIStage(self._model.pi).process(x, out)
-        LimiterStage(-1.0, 1.0, 1.0, self._fs).process(x, out, flags)
+        limiter, tracker = LimiterStage(-1.0, 1.0, 1.0, self._fs), PIStage(self._model.pi)
+        undo = undo_buffer(tracker)
+        compensate_block(gen, ShaperStage(self._shaper_stage.shaper, self._fs), PIStage(self._model.pi),
+                         self._inv_gain, limiter, tracker, 0, 0, x, out, out2, out3, np.zeros(n), flags, undo)
         _idle_kernel(0.0, 0, self._ramp_n, 0.0, 0.0, 0, T.FLAG_RAMPING, x, out, out2, flags)
+        output_block(limiter, tracker, x, out, out2, flags, undo)
         _sensor_kernel(out3, -1.0, 1.0, 1.0, 0.0, np.zeros(4), T.FLAG_SENSOR_INVALID, flags)
-        np.multiply(x, self._inv_gain, out=out)
 
     def _block(self, k: int, late_flag: int) -> None:
         if self._inbox or self._deferred:
@@ -744,27 +750,25 @@ class ControlLoop:
         slot = batch.blocks
         self._cur = rows = batch.rows[slot]
         ref, shaped, volt, defl, flags = rows
-        vcmd = self._vcmd
+        vcmd, undo = self._vcmd, self._undo
+        # the stages in one numba call (piezo_hil.chain); the tracker advances with the limiter,
+        # and both are taken back if the driver refuses the block
         if self._armed:
-            self._refgen.generate(k, ref, flags, T.FLAG_ARMED | late_flag)
-            self._shaper_stage.process(ref, shaped)
-            if self._pi is not None:
-                self._pi.process(shaped, vcmd)
-            else:
-                np.multiply(shaped, self._inv_gain, out=vcmd)
+            compensate_block(self._refgen, self._shaper_stage, self._pi, self._inv_gain, self._limiter,
+                             self._tracker, k, T.FLAG_ARMED | late_flag, ref, shaped, vcmd, volt, self._track,
+                             flags, undo)
         else:
             base = late_flag | (T.FLAG_FAULT if self.state == "fault" else 0)
             _idle_kernel(self._ramp_v0, k - self._ramp_start, self._ramp_n, self._hold_ref, self._hold_shaped,
                          base, T.FLAG_RAMPING, ref, shaped, vcmd, flags)
-        v_before = self._limiter.last_v
-        self._limiter.process(vcmd, volt, flags)
+            output_block(self._limiter, self._tracker, vcmd, volt, self._track, flags, undo)
         driver = self.driver
         t_io = time.monotonic()
         try:
             driver.write_block(k, volt)
         except Exception as err:
             # nothing went out: the block is redone at the same index, its samples are lost
-            self._limiter.reset(v_before)
+            undo_block(self._limiter, self._tracker, undo)
             self._lost += self._n
             self._driver_errors += 1
             self._t_anchor += self._block_s  # the clock moved on without samples
@@ -774,7 +778,6 @@ class ControlLoop:
                 time.sleep(self._block_s)  # no hot loop on a driver that keeps failing
             return
         self._written = k + self._n
-        self._tracker.process(volt, self._track)
         try:
             driver.read_block(k, defl)
         except Exception as err:
@@ -880,6 +883,10 @@ class ControlLoop:
         self._faults_total += 1
         if self.state == "fault":
             return  # already ramping down or waiting: the first cause stands
+        if self._batch.blocks:  # before the state changes, so the fault reaches the sink right after it
+            self._flush()
+            if self.state == "fault":  # handing the batch on failed: that fault came first
+                return
         fault = {"kind": kind, "cause": cause, "sample": k, "state": self.state, "time": time.time(),
                  "voltage_v": self._limiter.last_v}
         self._publish_now = True

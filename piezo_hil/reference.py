@@ -237,7 +237,8 @@ class ReferenceGenerator:
     [5.0, 5.0, 5.0, 5.0]
     """
 
-    __slots__ = ("_fs", "_lo", "_hi", "_flag", "_program", "_kind", "_params", "_table", "_start", "last_um")
+    __slots__ = ("_fs", "_lo", "_hi", "_flag", "_program", "_kind", "_params", "_table", "_start", "last_um",
+                 "kernel_args")
 
     def __init__(self, sample_rate_hz: float, range_um: tuple[float, float], limited_flag: int = 1 << 3) -> None:
         lo, hi = float(range_um[0]), float(range_um[1])
@@ -273,6 +274,8 @@ class ReferenceGenerator:
         self._params = program.params
         self._table = program.table
         self._start = int(start_sample)
+        # for a caller fusing kernels (piezo_hil.chain): reference_kernel's arguments but j0 and base_flags
+        self.kernel_args = (self._kind, self._params, self._table, self._lo, self._hi, self._flag)
 
     def finished(self, sample: int) -> bool:
         """True once the active program holds its final value at ``sample``."""

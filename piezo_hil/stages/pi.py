@@ -73,7 +73,7 @@ class PIStage:
         non-finite values.
     """
 
-    __slots__ = ("_model", "_r", "_h", "_z")
+    __slots__ = ("_model", "_r", "_h", "_z", "kernel_args")
 
     def __init__(self, model: PIModel, state=None) -> None:
         if not isinstance(model, PIModel):
@@ -84,6 +84,9 @@ class PIStage:
         self._r = np.array(model.thresholds, dtype=np.float64)
         self._h = np.array(model.weights, dtype=np.float64)
         self._z = np.zeros(model.n_operators)
+        self.kernel_args = (self._r, self._h, self._z)
+        """``(thresholds, weights, state)`` of :func:`pi_kernel`, for a caller fusing kernels
+        (:mod:`piezo_hil.chain`): the stage's own arrays, updated in place, never replaced."""
         self.reset(state)
 
     @classmethod

@@ -118,6 +118,9 @@ class ShaperStage:
         self._ring = np.zeros(int(history), dtype=np.float64)
         self._pos = np.zeros(1, dtype=np.int64)
         self._kernel = shaper_kernel
+        self.kernel_args = (self._delays, self._weights, self._ring, self._pos)
+        """``(delays, weights, ring, pos_arr)`` of :func:`shaper_kernel`, for a caller fusing
+        kernels (:mod:`piezo_hil.chain`): the stage's own arrays, updated in place, never replaced."""
 
     # ----------------------------------------------------------------- hot path
 

@@ -1,0 +1,103 @@
+"""The fused chain equals the stages called one after the other, sample for sample."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from piezo_hil import telemetry as T
+from piezo_hil.chain import (
+    _chain_kernel_py,
+    _output_kernel_py,
+    chain_kernel,
+    compensate_block,
+    output_block,
+    output_kernel,
+    undo_block,
+    undo_buffer,
+)
+from piezo_hil.hysteresis import PIModel
+from piezo_hil.reference import ReferenceGenerator, sine_program
+from piezo_hil.shaping import shaper
+from piezo_hil.stages import LimiterStage, PIStage, ShaperStage
+
+FS = 20_000.0
+N = 20
+MODEL = PIModel(np.array([0.0, 5.0, 10.0, 15.0, 20.0, 25.0]), np.array([0.24, 0.05, 0.04, 0.03, 0.02, 0.01]))
+
+
+def stages(v_max: float = 45.0, slew: float = 400_000.0):
+    ref = ReferenceGenerator(FS, (-15.0, 12.0), T.FLAG_REFERENCE_LIMITED)
+    ref.start(sine_program(14.0, 150.0, 0.0, 3.0, FS), 40)  # clipped at 12 um: reference_limited flags
+    return (ref, ShaperStage(shaper("zvd", 3092.0, 0.029), FS), PIStage.inverse_of(MODEL),
+            LimiterStage(-v_max, v_max, slew, FS, clamped_flag=T.FLAG_VOLTAGE_CLAMPED, slew_flag=T.FLAG_SLEW_LIMITED),
+            PIStage(MODEL))
+
+
+def separate(ref_gen, shp, pi, inv_gain, lim, tracker, k, base, out):
+    """The loop's old per-stage calls."""
+    ref, shaped, vcmd, volt, track, flags = out
+    ref_gen.generate(k, ref, flags, base)
+    shp.process(ref, shaped)
+    if pi is not None:
+        pi.process(shaped, vcmd)
+    else:
+        np.multiply(shaped, inv_gain, out=vcmd)
+    lim.process(vcmd, volt, flags)
+    tracker.process(volt, track)
+
+
+def buffers():
+    return [np.zeros(N) for _ in range(5)] + [np.zeros(N, np.uint8)]
+
+
+@pytest.mark.parametrize("compensate", [True, False], ids=["pi_inverse", "gain"])
+def test_compensate_block_equals_the_stages_one_after_the_other(compensate):
+    a, b = stages(v_max=20.0, slew=25_000.0), stages(v_max=20.0, slew=25_000.0)  # clamps and slew limits act
+    undo = undo_buffer(a[4])
+    seen_flags = 0
+    for k in range(40, 40 + 60 * N, N):
+        fused, ref = buffers(), buffers()
+        compensate_block(a[0], a[1], a[2] if compensate else None, 1 / 0.375, a[3], a[4], k, T.FLAG_ARMED,
+                         *fused, undo)
+        separate(b[0], b[1], b[2] if compensate else None, 1 / 0.375, b[3], b[4], k, T.FLAG_ARMED, ref)
+        for x, y in zip(fused, ref):
+            np.testing.assert_array_equal(x, y)
+        seen_flags |= int(np.bitwise_or.reduce(fused[5]))
+    assert a[0].last_um == b[0].last_um and a[3].last_v == b[3].last_v
+    np.testing.assert_array_equal(a[4].state, b[4].state)
+    for bit in (T.FLAG_ARMED, T.FLAG_REFERENCE_LIMITED, T.FLAG_SLEW_LIMITED, T.FLAG_VOLTAGE_CLAMPED):
+        assert seen_flags & bit, f"flag {T.FLAG_NAMES[bit]} was exercised"
+
+
+def test_numba_kernels_equal_their_python_functions():
+    results = []
+    for chain, output in ((chain_kernel, output_kernel), (_chain_kernel_py, _output_kernel_py)):
+        ref_gen, shp, pi, lim, tracker = stages()
+        undo = undo_buffer(tracker)
+        out = []
+        for i, k in enumerate(range(40, 40 + 30 * N, N)):
+            ref, shaped, vcmd, volt, track, flags = buffers()
+            chain(*ref_gen.kernel_args, k - ref_gen.start_sample, T.FLAG_ARMED, *shp.kernel_args, i % 2 == 0,
+                  *pi.kernel_args, 2.5, *lim.kernel_args, *tracker.kernel_args, ref, shaped, vcmd, volt, track,
+                  flags, undo)
+            vcmd2, volt2, track2, flags2 = np.full(N, -3.0), np.zeros(N), np.zeros(N), np.zeros(N, np.uint8)
+            output(vcmd2, *lim.kernel_args, *tracker.kernel_args, volt2, track2, flags2, undo)
+            out.append(np.concatenate([ref, shaped, vcmd, volt, track, flags, volt2, track2, flags2, undo]))
+        results.append(np.concatenate(out))
+    np.testing.assert_array_equal(results[0], results[1])
+
+
+def test_undo_puts_limiter_and_tracker_back_as_before_the_block():
+    _, _, _, lim, tracker = stages()
+    undo = undo_buffer(tracker)
+    vcmd, volt, track, flags = np.linspace(0.0, 20.0, N), np.zeros(N), np.zeros(N), np.zeros(N, np.uint8)
+    output_block(lim, tracker, vcmd, volt, track, flags, undo)
+    v1, z1 = lim.last_v, tracker.state
+    output_block(lim, tracker, vcmd + 10.0, volt, track, flags, undo)
+    assert lim.last_v != v1 and not np.array_equal(tracker.state, z1)
+    undo_block(lim, tracker, undo)
+    assert lim.last_v == v1
+    np.testing.assert_array_equal(tracker.state, z1)
+    # the tracker's output is the direct model's response to the limited voltage
+    np.testing.assert_allclose(track[-1], MODEL.run(np.concatenate([np.linspace(0.0, 20.0, N), volt]))[-1])
