@@ -511,6 +511,31 @@ def _plant_kernel_py(u, noise, state, op_state, creep_state, amp, hyst, op_r, op
 # results differ from the Python kernel by rounding only.
 plant_kernel = njit(cache=True, fastmath={"reassoc"})(_plant_kernel_py)
 
+# packed layout: the parameters amp (6), hyst (7), sensor (4), dyn_a (4, row-major), dyn_g0 (2),
+# dyn_g1 (2), op_r (N), op_w (N), creep_frac (m), creep_rate (m); the states state (6),
+# op_state (N), creep_state (m)
+_PACKED_FIXED = 25
+
+
+def _plant_packed_kernel_py(u, noise, states, params, n_op, m_creep, out, true_out, volt_out):
+    """:func:`plant_kernel` on its arrays packed into two, ``states`` and ``params``.
+
+    Each array argument of a numba call costs about 65 ns to pass: the 18 of
+    :func:`plant_kernel` cost more than a 20-sample block's arithmetic. The views taken
+    here cost nothing. ``n_op`` operators, ``m_creep`` creep elements; layout in
+    :class:`CantileverPlant` (``_pack``).
+    """
+    o = _PACKED_FIXED
+    return plant_kernel(u, noise, states[0:6], states[6:6 + n_op], states[6 + n_op:6 + n_op + m_creep],
+                        params[0:6], params[6:13], params[o:o + n_op], params[o + n_op:o + 2 * n_op],
+                        params[o + 2 * n_op:o + 2 * n_op + m_creep],
+                        params[o + 2 * n_op + m_creep:o + 2 * n_op + 2 * m_creep],
+                        params[17:21].reshape((2, 2)), params[21:23], params[23:25], params[13:17],
+                        out, true_out, volt_out)
+
+
+plant_packed_kernel = njit(cache=True)(_plant_packed_kernel_py)
+
 
 # --------------------------------------------------------------------------- stage object
 
@@ -624,10 +649,30 @@ class CantileverPlant:
         self._sensor = np.array([se.resolution_um, se.noise_sigma_um, se.range_min_um, se.range_max_um])
         self._state = np.zeros(_STATE_SIZE)
         self._creep_state = np.zeros(m)
+        self._pack()
+        self._noisy = bool(self._sensor[1] > 0.0)
         self._pool = np.empty(_NOISE_POOL)
         self._pool_pos = _NOISE_POOL
         self._alloc(int(capacity))
         self.reset()
+
+    def _pack(self) -> None:
+        """Put the kernel's arrays into two (``plant_packed_kernel``); the attributes become views."""
+        params = (self._amp, self._hyst, self._sensor, self._a.ravel(), self._g0, self._g1, self._op_r, self._op_w,
+                  self._creep_frac, self._creep_rate)
+        states = (self._state, self._op_state, self._creep_state)
+        self._packed_params = np.concatenate(params)
+        self._packed_states = np.concatenate(states)
+        views = []
+        for packed, parts in ((self._packed_params, params), (self._packed_states, states)):
+            o = 0
+            for a in parts:
+                views.append(packed[o:o + a.size])
+                o += a.size
+        (self._amp, self._hyst, self._sensor, a, self._g0, self._g1, self._op_r, self._op_w, self._creep_frac,
+         self._creep_rate, self._state, self._op_state, self._creep_state) = views
+        self._a = a.reshape(2, 2)
+        self._n_op, self._m_creep = int(self._op_r.shape[0]), int(self._creep_state.shape[0])
 
     def _draw_noise(self, buf: np.ndarray) -> np.ndarray:
         """The next ``len(buf)`` standard normals of the generator's stream (``buf`` or a view of the pool).
@@ -728,16 +773,21 @@ class CantileverPlant:
             raise ValueError(f"out: length {out.shape[0]} must equal len(u) = {n}")
         if n > self._noise.shape[0]:
             self._alloc(n)
-        noise = self._noise[:n]
-        if self._sensor[1] > 0.0:
-            noise = self._draw_noise(noise)
+        if self._noisy:
+            pos = self._pool_pos
+            if pos + n <= _NOISE_POOL:  # the usual case of _draw_noise, without the call
+                noise = self._pool[pos:pos + n]
+                self._pool_pos = pos + n
+            else:
+                noise = self._draw_noise(self._noise[:n])
+        else:
+            noise = self._noise[:n]
         t_out = self._true_buf[:n] if true_out is None else true_out
         v_out = self._volt_buf[:n] if voltage_out is None else voltage_out
         if t_out.shape[0] != n or v_out.shape[0] != n:
             raise ValueError(f"true_out/voltage_out: lengths must equal len(u) = {n}")
-        n_lim, n_out = plant_kernel(u, noise, self._state, self._op_state, self._creep_state, self._amp,
-                                    self._hyst, self._op_r, self._op_w, self._creep_frac, self._creep_rate,
-                                    self._a, self._g0, self._g1, self._sensor, out, t_out, v_out)
+        n_lim, n_out = plant_packed_kernel(u, noise, self._packed_states, self._packed_params, self._n_op,
+                                           self._m_creep, out, t_out, v_out)
         self._n_limited += n_lim
         self._n_out += n_out
 

@@ -23,8 +23,10 @@ from drivers._cantilever import (
     CantileverPlant,
     OperatorParams,
     _plant_kernel_py,
+    _plant_packed_kernel_py,
     load_cantilever_config,
     plant_kernel,
+    plant_packed_kernel,
 )
 from piezo_hil.errors import ConfigError
 from piezo_hil.paths import config_path
@@ -137,6 +139,27 @@ def test_numba_kernel_equals_python_kernel(law):
     np.testing.assert_allclose(z_nb, z_py, rtol=1e-12, atol=1e-12)
     assert c_nb == c_py and c_nb[0] > 0  # the drive reaches the rails
     assert len(z_nb) == (32 if law == "operators" else 0)
+
+
+@pytest.mark.parametrize("law", LAWS)
+def test_packed_kernel_equals_the_kernel_on_separate_arrays(law):
+    plant = CantileverPlant(_law(law, creep={"enabled": True}), FS, seed=3)
+    u = _rich_drive(2000, seed=5)
+    noise = np.random.default_rng(0).standard_normal(2000)
+    n_op, m = len(plant._op_r), len(plant._creep_frac)
+    assert m > 0 and np.shares_memory(plant._a, plant._packed_params)
+    state, ops, creep = np.zeros(6), np.zeros(n_op), np.zeros(m)
+    ref = [np.empty(2000) for _ in range(3)]
+    c_ref = plant_kernel(u, noise, state, ops, creep, plant._amp, plant._hyst, plant._op_r, plant._op_w,
+                         plant._creep_frac, plant._creep_rate, plant._a, plant._g0, plant._g1, plant._sensor, *ref)
+    for kernel in (plant_packed_kernel, _plant_packed_kernel_py):
+        states = np.zeros(6 + n_op + m)
+        o = [np.empty(2000) for _ in range(3)]
+        counts = kernel(u, noise, states, plant._packed_params, n_op, m, *o)
+        assert counts == c_ref
+        for a, b in zip(o, ref):
+            np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(states, np.concatenate([state, ops, creep]))
 
 
 def test_reset_reproduces_the_run():
