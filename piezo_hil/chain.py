@@ -8,9 +8,13 @@ stage objects still own their state: the fused kernels take the arrays each stag
 as ``kernel_args`` (updated in place, never replaced) and run the stages' own kernels in
 order, so the result is the stages' result, sample for sample.
 
+Each array argument costs about 65 ns to pass, so the stages expose their arrays packed
+(the shaper's in two, the PI stages' as the rows of one, the limiter's parameters with its
+state) and the kernels' scratch (commanded voltage, tracker output) is one array.
+
 The tracker (the direct PI model, following the actuator's operator state) runs before the
-driver gets the block; ``undo`` keeps the limiter's and the tracker's state from before the
-block, so a block the driver refused can be taken back (:func:`undo_block`).
+driver gets the block; the scratch keeps the limiter's and the tracker's state from before
+the block, so a block the driver refused can be taken back (:func:`undo_block`).
 """
 
 from __future__ import annotations
@@ -24,36 +28,50 @@ from .stages.limiter import limiter_kernel
 from .stages.pi import pi_kernel
 from .stages.shaper import shaper_kernel
 
-__all__ = ["chain_kernel", "output_kernel", "compensate_block", "output_block", "undo_block", "undo_buffer"]
+__all__ = ["chain_kernel", "output_kernel", "chain_scratch", "compensate_block", "output_block", "undo_block"]
 
-_NO_PI = (np.zeros(1), np.zeros(1), np.zeros(1))  # typed placeholders when the compensator is 1/gain
+_NO_PI = (np.zeros((3, 1)),)  # a typed placeholder when the compensator is 1/gain
 
 
-def _output_kernel_py(vcmd, v_min, v_max, max_step, limiter_state, clamped_flag, slew_flag,
-                      r_act, h_act, z_act, volt, track, flags, undo):
-    """Limiter then tracker over one block, keeping their previous state in ``undo``.
+def _output_kernel_py(vcmd, limiter_params, clamped_flag, slew_flag, tracker, volt, flags, scratch):
+    """Limiter then tracker over one block, keeping their previous state.
 
-    ``undo[0]`` receives the limiter's previous output (V), ``undo[1:]`` the tracker's
-    operator state; ``volt`` the limited voltage (V), ``track`` the tracker's output (um);
-    ``flags`` are OR-ed with the limiter's bits. See :func:`~piezo_hil.stages.limiter.limiter_kernel`
-    and :func:`~piezo_hil.stages.pi.pi_kernel` for the other arguments.
+    Parameters
+    ----------
+    vcmd : ndarray, float64, shape (N,)
+        Commanded voltage (V).
+    limiter_params, clamped_flag, slew_flag
+        :class:`~piezo_hil.stages.LimiterStage` ``kernel_args``: ``[v_min, v_max, max_step,
+        last output]`` (the last is updated) and the flag bits.
+    tracker : ndarray, float64, shape (3, M)
+        The tracker's thresholds, weights and operator state (updated), :class:`~piezo_hil.stages.PIStage`
+        ``kernel_args``.
+    volt : ndarray, float64, shape (N,)
+        Receives the limited voltage (V).
+    flags : ndarray, uint8, shape (N,)
+        OR-ed with the limiter's bits.
+    scratch : ndarray, float64, shape (1 + M + 2 N,)
+        From :func:`chain_scratch`: receives the limiter's and the tracker's state from before
+        the block (``[0]``, ``[1:1 + M]``), then room for the commanded voltage and the
+        tracker's output (um).
     """
-    undo[0] = limiter_state[0]
-    for i in range(z_act.shape[0]):
-        undo[1 + i] = z_act[i]
-    limiter_kernel(vcmd, v_min, v_max, max_step, limiter_state, clamped_flag, slew_flag, volt, flags)
-    pi_kernel(volt, r_act, h_act, z_act, track)
+    n = volt.shape[0]
+    m = tracker.shape[1]
+    scratch[0] = limiter_params[3]
+    for i in range(m):
+        scratch[1 + i] = tracker[2, i]
+    limiter_kernel(vcmd, limiter_params[0], limiter_params[1], limiter_params[2], limiter_params[3:],
+                   clamped_flag, slew_flag, volt, flags)
+    pi_kernel(volt, tracker[0], tracker[1], tracker[2], scratch[1 + m + n:1 + m + 2 * n])
 
 
 output_kernel = njit(cache=True)(_output_kernel_py)
 
 
 def _chain_kernel_py(ref_kind, ref_params, ref_table, ref_lo, ref_hi, ref_flag, j0, base_flags,
-                     delays, shaper_weights, ring, pos_arr,
-                     use_pi, r_inv, h_inv, z_inv, inv_gain,
-                     v_min, v_max, max_step, limiter_state, clamped_flag, slew_flag,
-                     r_act, h_act, z_act,
-                     ref, shaped, vcmd, volt, track, flags, undo):
+                     shaper_ints, shaper_floats, use_pi, pi_inverse, inv_gain,
+                     limiter_params, clamped_flag, slew_flag, tracker,
+                     ref, shaped, volt, flags, scratch):
     """The armed block: reference (um) -> shaped (um) -> commanded (V) -> limited (V) -> tracked.
 
     Parameters
@@ -61,43 +79,51 @@ def _chain_kernel_py(ref_kind, ref_params, ref_table, ref_lo, ref_hi, ref_flag, 
     ref_kind, ref_params, ref_table, ref_lo, ref_hi, ref_flag, j0, base_flags
         :func:`~piezo_hil.reference.reference_kernel`'s arguments (``j0``: program-relative
         index of the block's first sample); it writes ``ref`` and sets ``flags``.
-    delays, shaper_weights, ring, pos_arr
-        :func:`~piezo_hil.stages.shaper.shaper_kernel`'s; it writes ``shaped``.
+    shaper_ints, shaper_floats : ndarray
+        :class:`~piezo_hil.stages.ShaperStage` ``kernel_args``: ``[pos, delays...]`` and
+        ``[weights..., ring...]`` of :func:`~piezo_hil.stages.shaper.shaper_kernel`; it writes ``shaped``.
     use_pi : bool
-        Compensate with the PI inverse ``(r_inv, h_inv, z_inv)`` (:func:`~piezo_hil.stages.pi.pi_kernel`),
-        else ``vcmd = shaped * inv_gain`` (V/um).
-    v_min, v_max, max_step, limiter_state, clamped_flag, slew_flag, r_act, h_act, z_act
-        The limiter's and the tracker's, as in :func:`output_kernel`.
-    ref, shaped, vcmd, volt, track : ndarray, float64, shape (N,)
-        Outputs of each stage.
+        Compensate with the PI inverse ``pi_inverse`` (shape (3, K): thresholds, weights,
+        state), else ``vcmd = shaped * inv_gain`` (V/um).
+    limiter_params, clamped_flag, slew_flag, tracker
+        As in :func:`output_kernel`.
+    ref, shaped, volt : ndarray, float64, shape (N,)
+        Reference (um), shaped reference (um), limited voltage (V).
     flags : ndarray, uint8, shape (N,)
         Set to ``base_flags`` plus every stage's bits.
-    undo : ndarray, float64, shape (1 + len(z_act),)
-        Receives the limiter's and tracker's state from before the block.
+    scratch : ndarray
+        From :func:`chain_scratch`, as in :func:`output_kernel`.
     """
+    n = ref.shape[0]
+    taps = shaper_ints.shape[0] - 1
+    v0 = 1 + tracker.shape[1]
+    vcmd = scratch[v0:v0 + n]
     reference_kernel(ref_kind, j0, ref_params, ref_table, ref_lo, ref_hi, base_flags, ref_flag, ref, flags)
-    shaper_kernel(ref, delays, shaper_weights, ring, pos_arr, shaped)
+    shaper_kernel(ref, shaper_ints[1:], shaper_floats[:taps], shaper_floats[taps:], shaper_ints[:1], shaped)
     if use_pi:
-        pi_kernel(shaped, r_inv, h_inv, z_inv, vcmd)
+        pi_kernel(shaped, pi_inverse[0], pi_inverse[1], pi_inverse[2], vcmd)
     else:
-        for i in range(shaped.shape[0]):
+        for i in range(n):
             vcmd[i] = shaped[i] * inv_gain
-    output_kernel(vcmd, v_min, v_max, max_step, limiter_state, clamped_flag, slew_flag, r_act, h_act, z_act,
-                  volt, track, flags, undo)
+    output_kernel(vcmd, limiter_params, clamped_flag, slew_flag, tracker, volt, flags, scratch)
 
 
 chain_kernel = njit(cache=True)(_chain_kernel_py)
 
 
-def undo_buffer(tracker: PIStage) -> np.ndarray:
-    """The ``undo`` array for a tracker (``1 + n_operators`` floats)."""
-    return np.zeros(1 + tracker.kernel_args[2].shape[0])
+def chain_scratch(block_size: int, tracker: PIStage) -> np.ndarray:
+    """The kernels' scratch for blocks of up to ``block_size`` samples and this tracker.
+
+    Layout: the limiter's and the tracker's state from before the last block
+    (``1 + n_operators``), the commanded voltage, the tracker's output (``block_size`` each).
+    """
+    return np.zeros(1 + tracker.kernel_args[0].shape[1] + 2 * int(block_size))
 
 
 def compensate_block(reference: ReferenceGenerator, shaper: ShaperStage, compensator: PIStage | None,
                      inv_gain: float, limiter: LimiterStage, tracker: PIStage, first_sample: int, base_flags: int,
-                     ref: np.ndarray, shaped: np.ndarray, vcmd: np.ndarray, volt: np.ndarray, track: np.ndarray,
-                     flags: np.ndarray, undo: np.ndarray) -> None:
+                     ref: np.ndarray, shaped: np.ndarray, volt: np.ndarray, flags: np.ndarray,
+                     scratch: np.ndarray) -> None:
     """One armed block through every stage (one kernel call; no checks: the hot path).
 
     Parameters
@@ -108,28 +134,28 @@ def compensate_block(reference: ReferenceGenerator, shaper: ShaperStage, compens
         Loop index of the block's first sample (at or after the reference program's start).
     base_flags : int
         Flag bits of every sample of the block.
-    ref, shaped, vcmd, volt, track : ndarray, float64, C-contiguous, shape (N,)
-        Reference (um), shaped reference (um), commanded and limited voltage (V), tracker
-        output (um); distinct arrays.
+    ref, shaped, volt : ndarray, float64, C-contiguous, shape (N,)
+        Reference (um), shaped reference (um) and limited voltage (V); distinct arrays.
     flags : ndarray, uint8, shape (N,)
         The block's flags (overwritten).
-    undo : ndarray
-        From :func:`undo_buffer` for ``tracker``.
+    scratch : ndarray
+        From :func:`chain_scratch` for ``tracker`` and at least ``N`` samples.
     """
     pa = _NO_PI if compensator is None else compensator.kernel_args
     chain_kernel(*reference.kernel_args, first_sample - reference.start_sample, base_flags,
                  *shaper.kernel_args, compensator is not None, *pa, inv_gain,
-                 *limiter.kernel_args, *tracker.kernel_args, ref, shaped, vcmd, volt, track, flags, undo)
+                 *limiter.kernel_args, *tracker.kernel_args, ref, shaped, volt, flags, scratch)
     reference.last_um = ref[-1]
 
 
-def output_block(limiter: LimiterStage, tracker: PIStage, vcmd: np.ndarray, volt: np.ndarray, track: np.ndarray,
-                 flags: np.ndarray, undo: np.ndarray) -> None:
+def output_block(limiter: LimiterStage, tracker: PIStage, vcmd: np.ndarray, volt: np.ndarray, flags: np.ndarray,
+                 scratch: np.ndarray) -> None:
     """Limiter then tracker over one block of commanded voltage ``vcmd`` (V); see :func:`compensate_block`."""
-    output_kernel(vcmd, *limiter.kernel_args, *tracker.kernel_args, volt, track, flags, undo)
+    output_kernel(vcmd, *limiter.kernel_args, *tracker.kernel_args, volt, flags, scratch)
 
 
-def undo_block(limiter: LimiterStage, tracker: PIStage, undo: np.ndarray) -> None:
+def undo_block(limiter: LimiterStage, tracker: PIStage, scratch: np.ndarray) -> None:
     """Put the limiter and the tracker back in their state from before the last block."""
-    limiter.reset(float(undo[0]))
-    tracker.reset(undo[1:])
+    m = tracker.kernel_args[0].shape[1]
+    limiter.reset(float(scratch[0]))
+    tracker.reset(scratch[1:1 + m])

@@ -52,7 +52,7 @@ from numba import njit
 
 from . import telemetry as T
 from .batch import BlockBatch, batch_blocks
-from .chain import compensate_block, output_block, undo_block, undo_buffer
+from .chain import chain_scratch, compensate_block, output_block, undo_block
 from .commands import (
     Arm,
     CommandLimits,
@@ -372,7 +372,6 @@ class ControlLoop:
         self._batch.set_limit(batch_blocks(n, self._pace != "none"))
         self._cur = self._batch.rows[0]  # the rows of the block computed last
         self._vcmd = np.zeros(n)
-        self._track = np.zeros(n)
         lim = config.limits
         self._limiter = LimiterStage(lim.v_min, lim.v_max, lim.slew_v_per_s, fs,
                                      clamped_flag=T.FLAG_VOLTAGE_CLAMPED, slew_flag=T.FLAG_SLEW_LIMITED)
@@ -456,7 +455,7 @@ class ControlLoop:
         self._model = model
         self._model_path = path
         self._tracker = PIStage(model.pi, state)
-        self._undo = undo_buffer(self._tracker)
+        self._scratch = chain_scratch(self._n, self._tracker)
         self._inv_gain = 1.0 / float(model.gain_um_per_v)
         self._refgen = ReferenceGenerator(self._fs, (lo, hi), T.FLAG_REFERENCE_LIMITED)
         self._hold_ref = self._hold_shaped = min(max(self._tracker.output(), lo), hi)
@@ -736,11 +735,11 @@ class ControlLoop:
         flags = np.zeros(n, np.uint8)
         gen = ReferenceGenerator(self._fs, self._refgen.range_um, T.FLAG_REFERENCE_LIMITED)
         limiter, tracker = LimiterStage(-1.0, 1.0, 1.0, self._fs), PIStage(self._model.pi)
-        undo = undo_buffer(tracker)
+        scratch = chain_scratch(n, tracker)
         compensate_block(gen, ShaperStage(self._shaper_stage.shaper, self._fs), PIStage(self._model.pi),
-                         self._inv_gain, limiter, tracker, 0, 0, x, out, out2, out3, np.zeros(n), flags, undo)
+                         self._inv_gain, limiter, tracker, 0, 0, x, out, out2, flags, scratch)
         _idle_kernel(0.0, 0, self._ramp_n, 0.0, 0.0, 0, T.FLAG_RAMPING, x, out, out2, flags)
-        output_block(limiter, tracker, x, out, out2, flags, undo)
+        output_block(limiter, tracker, x, out, flags, scratch)
         _sensor_kernel(out3, -1.0, 1.0, 1.0, 0.0, np.zeros(4), T.FLAG_SENSOR_INVALID, flags)
 
     def _block(self, k: int, late_flag: int) -> None:
@@ -750,25 +749,24 @@ class ControlLoop:
         slot = batch.blocks
         self._cur = rows = batch.rows[slot]
         ref, shaped, volt, defl, flags = rows
-        vcmd, undo = self._vcmd, self._undo
+        scratch = self._scratch
         # the stages in one numba call (piezo_hil.chain); the tracker advances with the limiter,
         # and both are taken back if the driver refuses the block
         if self._armed:
             compensate_block(self._refgen, self._shaper_stage, self._pi, self._inv_gain, self._limiter,
-                             self._tracker, k, T.FLAG_ARMED | late_flag, ref, shaped, vcmd, volt, self._track,
-                             flags, undo)
+                             self._tracker, k, T.FLAG_ARMED | late_flag, ref, shaped, volt, flags, scratch)
         else:
             base = late_flag | (T.FLAG_FAULT if self.state == "fault" else 0)
             _idle_kernel(self._ramp_v0, k - self._ramp_start, self._ramp_n, self._hold_ref, self._hold_shaped,
-                         base, T.FLAG_RAMPING, ref, shaped, vcmd, flags)
-            output_block(self._limiter, self._tracker, vcmd, volt, self._track, flags, undo)
+                         base, T.FLAG_RAMPING, ref, shaped, self._vcmd, flags)
+            output_block(self._limiter, self._tracker, self._vcmd, volt, flags, scratch)
         driver = self.driver
         t_io = time.monotonic()
         try:
             driver.write_block(k, volt)
         except Exception as err:
             # nothing went out: the block is redone at the same index, its samples are lost
-            undo_block(self._limiter, self._tracker, undo)
+            undo_block(self._limiter, self._tracker, scratch)
             self._lost += self._n
             self._driver_errors += 1
             self._t_anchor += self._block_s  # the clock moved on without samples

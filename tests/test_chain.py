@@ -10,11 +10,11 @@ from piezo_hil.chain import (
     _chain_kernel_py,
     _output_kernel_py,
     chain_kernel,
+    chain_scratch,
     compensate_block,
     output_block,
     output_kernel,
     undo_block,
-    undo_buffer,
 )
 from piezo_hil.hysteresis import PIModel
 from piezo_hil.reference import ReferenceGenerator, sine_program
@@ -51,15 +51,23 @@ def buffers():
     return [np.zeros(N) for _ in range(5)] + [np.zeros(N, np.uint8)]
 
 
+def fused_outputs(out, scratch, tracker):
+    """(ref, shaped, vcmd, volt, track, flags), the middle two from the scratch."""
+    m = tracker.state.shape[0]
+    ref, shaped, volt, flags = out
+    return [ref, shaped, scratch[1 + m:1 + m + N], volt, scratch[1 + m + N:1 + m + 2 * N], flags]
+
+
 @pytest.mark.parametrize("compensate", [True, False], ids=["pi_inverse", "gain"])
 def test_compensate_block_equals_the_stages_one_after_the_other(compensate):
     a, b = stages(v_max=20.0, slew=25_000.0), stages(v_max=20.0, slew=25_000.0)  # clamps and slew limits act
-    undo = undo_buffer(a[4])
+    scratch = chain_scratch(N, a[4])
     seen_flags = 0
     for k in range(40, 40 + 60 * N, N):
-        fused, ref = buffers(), buffers()
+        out, ref = [np.zeros(N), np.zeros(N), np.zeros(N), np.zeros(N, np.uint8)], buffers()
         compensate_block(a[0], a[1], a[2] if compensate else None, 1 / 0.375, a[3], a[4], k, T.FLAG_ARMED,
-                         *fused, undo)
+                         *out, scratch)
+        fused = fused_outputs(out, scratch, a[4])
         separate(b[0], b[1], b[2] if compensate else None, 1 / 0.375, b[3], b[4], k, T.FLAG_ARMED, ref)
         for x, y in zip(fused, ref):
             np.testing.assert_array_equal(x, y)
@@ -74,29 +82,30 @@ def test_numba_kernels_equal_their_python_functions():
     results = []
     for chain, output in ((chain_kernel, output_kernel), (_chain_kernel_py, _output_kernel_py)):
         ref_gen, shp, pi, lim, tracker = stages()
-        undo = undo_buffer(tracker)
+        scratch = chain_scratch(N, tracker)
         out = []
         for i, k in enumerate(range(40, 40 + 30 * N, N)):
-            ref, shaped, vcmd, volt, track, flags = buffers()
+            ref, shaped, volt, flags = np.zeros(N), np.zeros(N), np.zeros(N), np.zeros(N, np.uint8)
             chain(*ref_gen.kernel_args, k - ref_gen.start_sample, T.FLAG_ARMED, *shp.kernel_args, i % 2 == 0,
-                  *pi.kernel_args, 2.5, *lim.kernel_args, *tracker.kernel_args, ref, shaped, vcmd, volt, track,
-                  flags, undo)
-            vcmd2, volt2, track2, flags2 = np.full(N, -3.0), np.zeros(N), np.zeros(N), np.zeros(N, np.uint8)
-            output(vcmd2, *lim.kernel_args, *tracker.kernel_args, volt2, track2, flags2, undo)
-            out.append(np.concatenate([ref, shaped, vcmd, volt, track, flags, volt2, track2, flags2, undo]))
+                  *pi.kernel_args, 2.5, *lim.kernel_args, *tracker.kernel_args, ref, shaped, volt, flags, scratch)
+            s1 = scratch.copy()
+            vcmd2, volt2, flags2 = np.full(N, -3.0), np.zeros(N), np.zeros(N, np.uint8)
+            output(vcmd2, *lim.kernel_args, *tracker.kernel_args, volt2, flags2, scratch)
+            out.append(np.concatenate([ref, shaped, volt, flags, s1, volt2, flags2, scratch]))
         results.append(np.concatenate(out))
     np.testing.assert_array_equal(results[0], results[1])
 
 
 def test_undo_puts_limiter_and_tracker_back_as_before_the_block():
     _, _, _, lim, tracker = stages()
-    undo = undo_buffer(tracker)
-    vcmd, volt, track, flags = np.linspace(0.0, 20.0, N), np.zeros(N), np.zeros(N), np.zeros(N, np.uint8)
-    output_block(lim, tracker, vcmd, volt, track, flags, undo)
+    scratch = chain_scratch(N, tracker)
+    vcmd, volt, flags = np.linspace(0.0, 20.0, N), np.zeros(N), np.zeros(N, np.uint8)
+    output_block(lim, tracker, vcmd, volt, flags, scratch)
     v1, z1 = lim.last_v, tracker.state
-    output_block(lim, tracker, vcmd + 10.0, volt, track, flags, undo)
+    output_block(lim, tracker, vcmd + 10.0, volt, flags, scratch)
+    track = fused_outputs([None, None, volt, flags], scratch, tracker)[4]
     assert lim.last_v != v1 and not np.array_equal(tracker.state, z1)
-    undo_block(lim, tracker, undo)
+    undo_block(lim, tracker, scratch)
     assert lim.last_v == v1
     np.testing.assert_array_equal(tracker.state, z1)
     # the tracker's output is the direct model's response to the limited voltage

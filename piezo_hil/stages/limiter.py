@@ -102,8 +102,8 @@ class LimiterStage:
     ([2.0, 4.0, 6.0, 4.0], [4, 4, 6, 6])
     """
 
-    __slots__ = ("_v_min", "_v_max", "_step", "_slew", "_fs", "_state", "_clamped", "_slew_flag", "_scratch",
-                 "kernel_args")
+    __slots__ = ("_v_min", "_v_max", "_step", "_slew", "_fs", "_params", "_state", "_clamped", "_slew_flag",
+                 "_scratch", "kernel_args")
 
     def __init__(self, v_min: float, v_max: float, slew_v_per_s: float, sample_rate_hz: float,
                  initial_v: float = 0.0, clamped_flag: int = CLAMPED_FLAG, slew_flag: int = SLEW_FLAG) -> None:
@@ -124,11 +124,13 @@ class LimiterStage:
         self._slew, self._fs = float(slew_v_per_s), float(sample_rate_hz)
         self._step = self._slew / self._fs
         self._clamped, self._slew_flag = clamped_flag, slew_flag
-        self._state = np.zeros(1)
+        self._params = np.array([self._v_min, self._v_max, self._step, 0.0])
+        self._state = self._params[3:]
         self._scratch = np.zeros(0, np.uint8)
-        self.kernel_args = (self._v_min, self._v_max, self._step, self._state, self._clamped, self._slew_flag)
-        """``(v_min, v_max, max_step, state, clamped_flag, slew_flag)`` of :func:`limiter_kernel`,
-        for a caller fusing kernels (:mod:`piezo_hil.chain`); ``state`` is updated in place."""
+        self.kernel_args = (self._params, self._clamped, self._slew_flag)
+        """``([v_min, v_max, max_step, last output], clamped_flag, slew_flag)``: the arguments of
+        :func:`limiter_kernel` with the state a view of the parameters' array, for a caller
+        fusing kernels (:mod:`piezo_hil.chain`); updated in place, never replaced."""
         self.reset(initial_v)
 
     @property

@@ -73,7 +73,7 @@ class PIStage:
         non-finite values.
     """
 
-    __slots__ = ("_model", "_r", "_h", "_z", "kernel_args")
+    __slots__ = ("_model", "_rhz", "_r", "_h", "_z", "kernel_args")
 
     def __init__(self, model: PIModel, state=None) -> None:
         if not isinstance(model, PIModel):
@@ -81,12 +81,14 @@ class PIStage:
         self._model = model
         # writable copies: the model's arrays are read-only, a distinct numba type that
         # would compile a second specialization of the kernel
-        self._r = np.array(model.thresholds, dtype=np.float64)
-        self._h = np.array(model.weights, dtype=np.float64)
-        self._z = np.zeros(model.n_operators)
-        self.kernel_args = (self._r, self._h, self._z)
-        """``(thresholds, weights, state)`` of :func:`pi_kernel`, for a caller fusing kernels
-        (:mod:`piezo_hil.chain`): the stage's own arrays, updated in place, never replaced."""
+        self._rhz = np.zeros((3, model.n_operators))
+        self._rhz[0] = model.thresholds
+        self._rhz[1] = model.weights
+        self._r, self._h, self._z = self._rhz  # C-contiguous rows
+        self.kernel_args = (self._rhz,)
+        """``(rhz,)``: thresholds, weights and state as the rows of one array, for a caller
+        fusing kernels (:mod:`piezo_hil.chain`), which pays for each array it is passed; the
+        stage's own, updated in place, never replaced."""
         self.reset(state)
 
     @classmethod

@@ -113,14 +113,20 @@ class ShaperStage:
         self._shaper = shaper
         self._fs = float(sample_rate_hz)
         self._method = method
-        self._delays = np.ascontiguousarray(delays, dtype=np.int64)
-        self._weights = np.ascontiguousarray(weights, dtype=np.float64)
-        self._ring = np.zeros(int(history), dtype=np.float64)
-        self._pos = np.zeros(1, dtype=np.int64)
+        taps = len(delays)
+        # two arrays, [pos, delays...] and [weights..., ring...], the kernel's four are views:
+        # a fused kernel (piezo_hil.chain) pays for each array it is passed
+        self._ints = np.zeros(1 + taps, dtype=np.int64)
+        self._floats = np.zeros(taps + int(history), dtype=np.float64)
+        self._pos, self._delays = self._ints[:1], self._ints[1:]
+        self._weights, self._ring = self._floats[:taps], self._floats[taps:]
+        self._delays[:] = delays
+        self._weights[:] = weights
         self._kernel = shaper_kernel
-        self.kernel_args = (self._delays, self._weights, self._ring, self._pos)
-        """``(delays, weights, ring, pos_arr)`` of :func:`shaper_kernel`, for a caller fusing
-        kernels (:mod:`piezo_hil.chain`): the stage's own arrays, updated in place, never replaced."""
+        self.kernel_args = (self._ints, self._floats)
+        """``([pos, delays...], [weights..., ring...])``: the arrays of :func:`shaper_kernel`
+        packed, for a caller fusing kernels (:mod:`piezo_hil.chain`); the stage's own, updated
+        in place, never replaced."""
 
     # ----------------------------------------------------------------- hot path
 
