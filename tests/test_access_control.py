@@ -70,7 +70,8 @@ def test_an_operator_is_accepted(secured):
         obs.close()
 
 
-@pytest.mark.parametrize("creds", [{}, {"user": "operator", "password": "wrong"}, {"user": "intruder", "password": "x"}],
+@pytest.mark.parametrize("creds", [{}, {"user": "operator", "password": "wrong"},
+                                   {"user": "intruder", "password": "x"}],
                          ids=["unauthenticated", "wrong-password", "unknown-user"])
 def test_sessions_without_valid_credentials_cannot_connect(secured, creds):
     _, port, rig, _ = secured

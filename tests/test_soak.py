@@ -29,6 +29,25 @@ from tests.conftest import FS, DaemonProcess, Observer, daemon_config, free_port
 SOAK_S = float(os.environ.get("PIEZO_HIL_SOAK_S", "600"))
 WARM_UP_S = 60.0
 
+# A control for the machine: a separate process that sleeps 1 ms at a time and reports every
+# gap over 20 ms (wall time, duration). A daemon overrun that coincides with one of these was
+# the machine's (the VM or other jobs), not the daemon's.
+_MONITOR = """
+import sys, time
+end = time.monotonic() + float(sys.argv[1])
+last = time.monotonic()
+while last < end:
+    time.sleep(0.001)
+    now = time.monotonic()
+    if now - last > 0.02:
+        print(f"{time.time() - (now - last):.3f} {(now - last) * 1000:.1f}", flush=True)
+    last = now
+"""
+
+
+def _cpu_times() -> list[int]:
+    return [int(x) for x in open("/proc/stat").readline().split()[1:]]
+
 
 class Commander(threading.Thread):
     """Sends a command every 50 ms; cuts runs every 30 s; disarms and re-arms every 2 min."""
@@ -95,10 +114,15 @@ class Commander(threading.Thread):
 @pytest.mark.soak
 @pytest.mark.timeout(int(SOAK_S + WARM_UP_S + 900))
 def test_soak_real_time_20_khz(tmp_path):
+    import subprocess
+    import sys
+
     port = free_port()
     rig = f"soak{port}"
     daemon = DaemonProcess(daemon_config(tmp_path, rig, port))
-    load_start = os.getloadavg()
+    monitor = subprocess.Popen([sys.executable, "-c", _MONITOR, str(WARM_UP_S + SOAK_S + 30)],
+                               stdout=subprocess.PIPE, text=True)
+    load_start, cpu_start = os.getloadavg(), _cpu_times()
     rss: list[tuple[float, int]] = []
     telemetry_blocks = [0]
     try:
@@ -124,7 +148,11 @@ def test_soak_real_time_20_khz(tmp_path):
         obs.close()
     finally:
         rc = daemon.stop(60)
-    load_end = os.getloadavg()
+        monitor.kill()
+    load_end, cpu_end = os.getloadavg(), _cpu_times()
+    machine_stalls = [tuple(float(x) for x in line.split()) for line in monitor.communicate()[0].splitlines()]
+    cpu = [b - a for a, b in zip(cpu_start, cpu_end)]
+    steal_percent = 100.0 * cpu[7] / sum(cpu) if len(cpu) > 7 and sum(cpu) else None
     assert rc == 0, "".join(daemon.stderr)
 
     loop = final["loop"]
@@ -133,34 +161,48 @@ def test_soak_real_time_20_khz(tmp_path):
     peak = max(v for _, v in rss)
     # every run: closed, readable, contiguous, and cut runs adjacent
     runs = sorted(list_runs(tmp_path / "runs"), key=lambda r: r["first_sample"])
-    assert len(runs) == len(commander.runs), (len(runs), len(commander.runs))
+    unreadable: list[str] = []
+    faults: list[dict] = []
     total = 0
     for r in runs:
-        assert not r.get("truncated") and not r.get("damage"), r
         f = RunFile(r["path"])
         expected = r["first_sample"]
         for block in f.iter_blocks():
-            assert block["first_sample"] == expected, f"gap in {r['path']} at {expected}"
+            if block["first_sample"] != expected:
+                unreadable.append(f"gap in {r['path']} at {expected}")
+                break
             expected += len(block["flags"])
-        assert expected == r["first_sample"] + r["sample_count"] and not f.truncated
-        stats = f.stats()
-        assert stats and stats[-1]["lost_samples"] == 0, r["path"]
+        if r.get("truncated") or r.get("damage") or f.truncated or expected != r["first_sample"] + r["sample_count"]:
+            unreadable.append(f"{r['path']}: {r.get('damage')}")
+        faults += f.faults()
         total += r["sample_count"]
     adjacent = sum(1 for a, b in zip(runs, runs[1:]) if b["first_sample"] == a["first_sample"] + a["sample_count"])
     figures = {
         "soak_s": SOAK_S, "warm_up_s": WARM_UP_S, "elapsed_s": loop["elapsed_s"], "samples": loop["sample"],
         "samples_per_s": loop["samples_per_s"], "lost_samples": loop["lost_samples"], "overruns": loop["overruns"],
-        "late_blocks": loop["late_blocks"], "blocks": loop["blocks"], "worst_lateness_ms": loop["worst_lateness_us"] / 1e3,
+        "late_blocks": loop["late_blocks"], "blocks": loop["blocks"],
+        "worst_lateness_ms": loop["worst_lateness_us"] / 1e3,
         "lateness_us": loop["lateness_us"], "faults": loop["faults"], "commands_sent": commander.sent,
-        "commands": loop["commands"], "refused": commander.refused[:5], "runs": len(runs), "adjacent_cuts": adjacent, "rearms": commander.rearms,
+        "commands": loop["commands"], "refused": commander.refused[:5], "runs": len(runs), "adjacent_cuts": adjacent,
+        "rearms": commander.rearms,
         "recorded_samples": total, "rss_kb_after_warm_up": base, "rss_kb_end": end, "rss_kb_peak": peak,
         "rss_change_percent": 100.0 * (end - base) / base, "telemetry_blocks": telemetry_blocks[0],
-        "loadavg_start": load_start, "loadavg_end": load_end, "rss_series": rss,
+        "loadavg_start": load_start, "loadavg_end": load_end, "cpu_steal_percent": steal_percent,
+        "machine_stalls_over_20ms": len(machine_stalls),
+        "machine_stall_max_ms": max((d for _, d in machine_stalls), default=0.0),
+        "machine_stalls_over_100ms": [x for x in machine_stalls if x[1] > 100.0],
+        "faults_recorded": [{k: f.get(k) for k in ("kind", "cause", "time")} for f in faults],
+        "unreadable_runs": unreadable, "rss_series": rss,
     }
     (tmp_path / "soak.json").write_text(json.dumps(figures, indent=1))
-    print(f"\nsoak: {json.dumps({k: v for k, v in figures.items() if k != 'rss_series'})}\nfigures: {tmp_path / 'soak.json'}")
+    summary = json.dumps({k: v for k, v in figures.items() if k != "rss_series"})
+    print(f"\nsoak: {summary}\nfigures: {tmp_path / 'soak.json'}", flush=True)
 
-    assert loop["lost_samples"] == 0 and loop["overruns"] == 0, "samples lost"
+    assert not unreadable, unreadable
+    assert len(runs) == len(commander.runs), (len(runs), len(commander.runs))
+    assert loop["lost_samples"] == 0 and loop["overruns"] == 0, (
+        f"samples lost: {figures['faults_recorded']}; the machine monitor's stalls over 100 ms: "
+        f"{figures['machine_stalls_over_100ms']}")
     assert loop["faults"] == 0 and final["last_fault"] is None, final["last_fault"]
     assert not commander.refused, commander.refused[:3]
     assert abs(end - base) <= 0.05 * base, f"resident memory {base} kB after warm-up, {end} kB at the end"
