@@ -538,6 +538,7 @@ def bench_stages(workdir: Path, n_block: int = 1_000_000, n_python: int = 40_000
     chain_blocks()
     t_blocks = _best(chain_blocks, repeats)
     samples_small = len(blocks) * n
+    t_loop_fused, t_loop_separate = _loop_chain_blocks(model, design, cfg, n, len(blocks), repeats)
 
     # the Python chain, compared with the numba chain from the same (rest) state
     sh2, pi2, li2 = stages()
@@ -623,6 +624,8 @@ def bench_stages(workdir: Path, n_block: int = 1_000_000, n_python: int = 40_000
             "chain_block": (t_blocks - chain_ns * 1e-9 * samples_small) / n_blocks * 1e6,
             "per_stage_call": (t_blocks - chain_ns * 1e-9 * samples_small) / n_blocks / 3 * 1e6,
             "plant_block": (t_plant_blocks - t_plant * per * 1e-9 * samples_small) / n_blocks * 1e6,
+            "loop_chain_fused_block": t_loop_fused / n_blocks * 1e6,
+            "loop_chain_separate_block": t_loop_separate / n_blocks * 1e6,
         },
         "stage_check": {
             "python_chain_max_abs_diff_v": py_diff,
@@ -633,6 +636,47 @@ def bench_stages(workdir: Path, n_block: int = 1_000_000, n_python: int = 40_000
                         f"discretisation) -> PI inverse ({inv.n_operators} operators) -> limiter "
                         f"(range, slew); block size {n}; best of {repeats}"),
     }
+
+
+def _loop_chain_blocks(model, design, cfg, n: int, blocks: int, repeats: int) -> tuple[float, float]:
+    """Seconds for ``blocks`` armed blocks of the loop's whole chain (sine reference -> shaper ->
+    PI inverse -> limiter -> tracker): one fused call per block (:func:`piezo_hil.chain.compensate_block`,
+    as the loop runs it) and the same stages called one by one (the baseline)."""
+    from . import telemetry as T
+    from .chain import chain_scratch, compensate_block
+    from .reference import ReferenceGenerator, sine_program
+    from .stages import LimiterStage, PIStage, ShaperStage
+
+    fs, lim = float(cfg.sample_rate_hz), cfg.limits
+    lo, hi = (float(v) for v in model.output_range_um)
+
+    def stages():
+        ref = ReferenceGenerator(fs, (lo, hi), T.FLAG_REFERENCE_LIMITED)
+        ref.start(sine_program(0.4 * (hi - lo), 20.0, 0.5 * (hi + lo), 1000.0, fs), 0)
+        return (ref, ShaperStage(design, fs), PIStage.inverse_of(model.pi),
+                LimiterStage(lim.v_min, lim.v_max, lim.slew_v_per_s, fs), PIStage(model.pi))
+
+    ref, shaped, vcmd, volt, track = (np.empty(n) for _ in range(5))
+    flags = np.zeros(n, np.uint8)
+    rg, sh, pi, li, tr = stages()
+    scratch = chain_scratch(n, tr)
+
+    def fused():
+        for i in range(blocks):
+            compensate_block(rg, sh, pi, 1.0, li, tr, i * n, T.FLAG_ARMED, ref, shaped, volt, flags, scratch)
+
+    rg2, sh2, pi2, li2, tr2 = stages()
+
+    def separate():
+        for i in range(blocks):
+            rg2.generate(i * n, ref, flags, T.FLAG_ARMED)
+            sh2.process(ref, shaped)
+            pi2.process(shaped, vcmd)
+            li2.process(vcmd, volt, flags)
+            tr2.process(volt, track)
+
+    fused(), separate()
+    return _best(fused, repeats), _best(separate, repeats)
 
 
 # ====================================================================== 2. loop
@@ -1169,6 +1213,10 @@ def _rows(r: dict[str, Any]) -> list[list[str]]:
                      _verdict(st["chain"] < T["chain_ns"])])
         rows.append(["chain ns/sample (20-sample blocks)", _f(st["chain_block20"], ".1f"), "-",
                      f"call {_f(ov['per_stage_call'], '.2f')} us x3/block", "-", "-"])
+        if ov.get("loop_chain_fused_block") is not None:
+            rows.append(["loop chain us/block (ref->...->tracker, fused)", _f(ov["loop_chain_fused_block"], ".2f"),
+                         "-", f"stage by stage {_f(ov['loop_chain_separate_block'], '.2f')}",
+                         _f(_ratio(ov["loop_chain_fused_block"], ov["loop_chain_separate_block"]), ".2f"), "-"])
         rows.append(["plant ns/sample (one block)", _f(st["plant"], ".1f"), f"< {T['plant_ns']:g}",
                      f"Python {_f(st['python_plant'], '.0f')}",
                      _f(_ratio(st["python_plant"], st["plant"]), ".0f") + "x",
