@@ -5,7 +5,8 @@ One process serves one rig under the Zenoh key prefix ``piezo/<rig>``:
 - ``cmd``: a queryable taking one JSON command (:mod:`piezo_hil.commands`) and replying
   ``{"ok": true, "sample": N, ...}`` once the loop has applied it at sample ``N``, or
   ``{"ok": false, "error": "..."}``;
-- ``telemetry``: every sample, one CDR ``SampleBlock`` per loop block
+- ``telemetry``: every sample, one CDR ``SampleBlock`` per loop block when paced, up to
+  :data:`~piezo_hil.batch.BATCH_SAMPLES` consecutive samples per message with ``--no-pace``
   (:func:`piezo_hil.telemetry.encode_block`; each block carries its ``first_sample``);
 - ``status``: JSON, ``status.rate_hz`` times a second and on every state change;
 - ``alive``: a liveliness token while the loop runs.
