@@ -13,7 +13,6 @@ import time
 import numpy as np
 import pytest
 
-from drivers.sim import create as create_sim
 from piezo_hil.batch import BATCH_SAMPLES, BlockBatch, batch_blocks
 from piezo_hil.errors import RecordingError
 
