@@ -356,6 +356,13 @@ class Daemon:
                 self._answer(query, self.loop.shed("rate_limit", f"more than commands.max_rate_hz = {rate:g} "
                                                    "commands per second; retry later"))
                 return
+            size = len(query.payload) if query.payload is not None else 0
+            limit = self.config.commands.max_payload_bytes
+            if size > limit:  # refused before copying: to_bytes() of 64 MiB holds the GIL ~40 ms
+                reply = error_reply(f"payload: {size} bytes exceeds commands.max_payload_bytes = {limit}")
+                self.loop.record_refused({"raw": f"<{size} bytes>"}, reply)
+                self._answer(query, reply)
+                return
             payload = query.payload.to_bytes() if query.payload is not None else b""
             try:
                 cmd = parse_command(payload, self.loop.command_limits)
