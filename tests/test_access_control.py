@@ -122,6 +122,15 @@ def test_piezo_hil_send_takes_credentials_from_options_or_environment(secured):
     assert anon.returncode == 2 and "--user/--password-file" in anon.stderr, anon.stderr
     usage = run("--password-file", str(tmp / "operator.pw"), "status")
     assert usage.returncode == 2 and "--password-file without --user" in usage.stderr
+    # a read-only user watches the status publications (the status *command* is a command)
+    (tmp / "viewer.pw").write_text(USERS["viewer"] + "\n")
+    watch = subprocess.run([sys.executable, "-m", "piezo_hil.cli", "status", "--rig", rig, "--connect",
+                            f"tcp/127.0.0.1:{port}", "--watch", "--count", "1", "--timeout", "5"], cwd=ROOT,
+                           capture_output=True, text=True, timeout=60,
+                           env={**env, "PIEZO_HIL_USER": "viewer", "PIEZO_HIL_PASSWORD_FILE": str(tmp / "viewer.pw")})
+    assert watch.returncode == 0 and '"state": "disarmed"' in watch.stdout, watch.stderr
+    refused = run("--user", "viewer", "--password-file", str(tmp / "viewer.pw"), "status")
+    assert refused.returncode == 2 and "security.operators" in refused.stderr
 
 
 # ----------------------------------------------------------------------------- configuration

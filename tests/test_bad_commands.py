@@ -216,6 +216,7 @@ NAMED = [
      "50001 fields; a command has at most 16"),
     (b"x" * (2 << 20), "exceeds commands.max_payload_bytes = 1048576"),
     (b" " * (8 << 20), "exceeds commands.max_payload_bytes = 1048576"),
+    (b"{" * (64 << 20), "67108864 bytes exceeds commands.max_payload_bytes = 1048576"),  # refused before copying
 ]
 
 
