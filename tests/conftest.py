@@ -337,4 +337,5 @@ def assert_ramped_to_zero(samples: dict[str, Any], fault_sample: int, ramp_sampl
     assert first_zero <= end, (f"0 V reached {first_zero - i_f} samples after the fault, later than "
                                f"{block} + {ramp_samples} (one block + safety.ramp_ms)")
     assert np.all(v[first_zero:] == 0.0), "the output left 0 V after the ramp"
+    print(f"[ramp] 0 V {first_zero - i_f} samples after the fault block's first sample (from {v[i_f]:.2f} V)")
     return first + first_zero
