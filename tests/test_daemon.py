@@ -9,12 +9,7 @@ sample for sample.
 from __future__ import annotations
 
 import json
-import os
-import queue
-import signal
 import socket
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -28,6 +23,7 @@ from piezo_hil.hysteresis import PIModel
 from piezo_hil.modelfile import CompensationModel, save_model
 from piezo_hil.paths import config_path
 from piezo_hil.runfile import RunFile
+from tests.conftest import DaemonProcess as _DaemonProcess
 from piezo_hil.zenoh_session import open_session
 
 FS = 20_000.0
@@ -58,43 +54,9 @@ def write_config(tmp: Path, rig: str, extra: str = "") -> Path:
     return cfg
 
 
-class DaemonProcess:
-    """``python -m piezo_hil.cli serve ...`` with its stdout read on a thread."""
-
-    def __init__(self, config: Path, runs: Path, port: int, *extra: str) -> None:
-        cmd = [sys.executable, "-m", "piezo_hil.cli", "serve", "--config", str(config), "--runs", str(runs),
-               "--listen", f"tcp/127.0.0.1:{port}", *extra]
-        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        self.lines: queue.Queue[str] = queue.Queue()
-        self.stdout: list[str] = []
-        threading.Thread(target=self._read, daemon=True).start()
-
-    def _read(self) -> None:
-        for line in self.proc.stdout:
-            self.stdout.append(line)
-            self.lines.put(line)
-
-    def wait_serving(self, timeout_s: float = 90.0) -> str:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            try:
-                line = self.lines.get(timeout=0.2)
-            except queue.Empty:
-                if self.proc.poll() is not None:
-                    raise AssertionError(f"daemon exited with {self.proc.returncode}: {self.proc.stderr.read()}")
-                continue
-            if "serving" in line:
-                return line
-        raise AssertionError("the daemon did not start serving")
-
-    def stop(self, timeout_s: float = 30.0) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-        try:
-            return self.proc.wait(timeout_s)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            raise
+def DaemonProcess(config: Path, runs: Path, port: int, *extra: str) -> _DaemonProcess:
+    """``piezo-hil serve`` on ``port`` with ``runs`` (the shared helper of tests/conftest.py)."""
+    return _DaemonProcess(config, "--runs", str(runs), "--listen", f"tcp/127.0.0.1:{port}", *extra)
 
 
 class Client:
@@ -165,7 +127,7 @@ def served(tmp_path_factory):
         client.close()
     finally:
         rc = daemon.stop()
-        assert rc == 0, f"exit status {rc}: {daemon.proc.stderr.read()}"
+        assert rc == 0, f"exit status {rc}: {''.join(daemon.stderr)}"
 
 
 def test_daemon_serves_drives_records_and_telemetry_agrees_with_the_run(served):
@@ -315,7 +277,7 @@ def test_sigterm_while_armed_ramps_down_closes_the_run_and_exits_0(tmp_path):
         client.close()
     finally:
         rc = daemon.stop()
-    assert rc == 0, daemon.proc.stderr.read()
+    assert rc == 0, "".join(daemon.stderr)
     assert "stopped at sample" in "".join(daemon.stdout)
     run = RunFile(arm["run"])
     assert not run.truncated and run.damage is None
