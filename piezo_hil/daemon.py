@@ -32,7 +32,6 @@ Serve the simulated cantilever, then drive it from another terminal::
 from __future__ import annotations
 
 import argparse
-import json
 import queue
 import signal
 import sys

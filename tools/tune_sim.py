@@ -135,7 +135,6 @@ def search(params: CantileverParams, fs: float) -> CantileverParams:
                        - TARGETS["hysteresis_percent"], 0.02, 0.95, xtol=1e-5)
         amp = sine_experiment(_with(params, d, alpha, tau), fs)["amplitude_um"]
         d *= TARGETS["amplitude_um"] / amp
-        p = _with(params, d, alpha, tau)
         tau = brentq(lambda tt: step_experiment(_with(params, d, alpha, tt), fs)["overshoot_percent"]
                      - TARGETS["overshoot_percent"], 1e-4, 1e-3, xtol=1e-8)
         print(f"  iteration {it}: d_um_per_v={d:.6f} alpha={alpha:.6f} time_constant_s={tau:.6e}")
