@@ -21,7 +21,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "status": ("piezo_hil.client", "print a daemon's status"),
     "runs": ("piezo_hil.client", "list recorded runs"),
     "plant": ("piezo_hil.plant", "serve a simulated plant to a daemon's remote driver"),
-    "analyze": ("piezo_hil.analysis.session", "analyse recorded runs"),
+    "analyze": ("piezo_hil.cli_analyze", "analyse recorded runs"),
     "calibrate": ("piezo_hil.calibrate", "identify both compensators through a running daemon"),
     "bench": ("piezo_hil.bench", "benchmarks with baselines measured in the same run"),
 }

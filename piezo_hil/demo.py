@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from .analysis import step_metrics
+from .formatting import text_table
 from .hysteresis import hysteresis_percent
 from .identify import identify_model, sine_drive, step_drive
 from .modelfile import CompensationModel, save_model
@@ -269,10 +270,7 @@ def format_table(result: dict) -> str:
                      f"{s['overshoot_percent']:.2f}", note))
         rows.append((f"step 15 um, {s['shaper']} ({s['impulses']} imp): 2 % settling (ms)", p_ts,
                      f"{s['settling_time_ms']:.2f}", ""))
-    widths = [max(len(r[i]) for r in rows) for i in range(4)]
-    lines = ["  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in rows]
-    lines.insert(1, "  ".join("-" * w for w in widths))
-    return "\n".join(lines)
+    return text_table(rows[0], rows[1:], right_align=False)
 
 
 def configure_demo(parser: argparse.ArgumentParser) -> None:

@@ -12,10 +12,11 @@ from __future__ import annotations
 import math
 import re
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Sequence
 
 from ..errors import RecordingError
-from .session import RunAnalysis
+from ..formatting import format_number as _num
+from .result import RunAnalysis
 
 __all__ = ["write_report"]
 
@@ -27,18 +28,6 @@ def _figure(width: float, height: float, ncols: int = 1, nrows: int = 1):
     fig = Figure(figsize=(width, height), layout="constrained")
     axes = fig.subplots(nrows, ncols, squeeze=False)
     return fig, axes
-
-
-def _num(v: Any, spec: str = ".2f") -> str:
-    if v is None:
-        return "-"
-    if isinstance(v, bool):
-        return "on" if v else "off"
-    if isinstance(v, float) and not math.isfinite(v):
-        return "inf" if v > 0 else str(v)
-    if isinstance(v, (int, float)):
-        return format(v, spec)
-    return str(v)
 
 
 def _md_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
