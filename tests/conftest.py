@@ -7,18 +7,14 @@ The helpers start real daemons on loopback the way a lab does: ``python -m piezo
 serve`` with a config written here (a free port, a rig of its own, a temporary runs
 folder), or a :class:`~piezo_hil.daemon.Daemon` in a thread of this process when a test
 must reach its driver (fault injection). Clients use the public :class:`piezo_hil.client.Client`.
-Import them with ``from tests.conftest import ...``.
+Import them with ``from tests.conftest import ...``; the process harness itself
+(``free_port``, ``DaemonProcess``, ``MemorySink``, ``make_model``) is :mod:`piezo_hil.testing`,
+shared with the benchmark.
 """
 
 from __future__ import annotations
 
 import json
-import os
-import queue
-import signal
-import socket
-import subprocess
-import sys
 import threading
 import time
 import tomllib
@@ -27,6 +23,9 @@ from typing import Any, Callable
 
 import numpy as np
 import pytest
+
+from piezo_hil.testing import DaemonProcess as _DaemonProcess
+from piezo_hil.testing import free_port  # noqa: F401  (re-exported: tests import it from here)
 
 ROOT = Path(__file__).resolve().parent.parent
 FS = 20_000.0
@@ -58,13 +57,6 @@ def pytest_collection_modifyitems(config, items):
 
 
 # ----------------------------------------------------------------------------- configs
-
-
-def free_port() -> int:
-    """A TCP port free on 127.0.0.1 right now."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _toml_value(v: Any) -> str:
@@ -124,66 +116,11 @@ def daemon_config(tmp: Path, rig: str, port: int, overrides: dict[str, Any] | No
 # ----------------------------------------------------------------------------- daemons
 
 
-class DaemonProcess:
-    """``python -m piezo_hil.cli serve --config FILE`` with stdout and stderr read on threads."""
+class DaemonProcess(_DaemonProcess):
+    """:class:`piezo_hil.testing.DaemonProcess` (``serve --config FILE``) started in the repository root."""
 
-    def __init__(self, config: Path, *extra: str, preexec_fn: Callable[[], None] | None = None,
-                 env: dict[str, str] | None = None) -> None:
-        cmd = [sys.executable, "-m", "piezo_hil.cli", "serve", "--config", str(config), *extra]
-        self.proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                                     preexec_fn=preexec_fn, env={**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})})
-        self.lines: queue.Queue[str] = queue.Queue()
-        self.stdout: list[str] = []
-        self.stderr: list[str] = []
-        threading.Thread(target=self._read, args=(self.proc.stdout, self.stdout, True), daemon=True).start()
-        threading.Thread(target=self._read, args=(self.proc.stderr, self.stderr, False), daemon=True).start()
-
-    def _read(self, stream, sink: list[str], signal_lines: bool) -> None:
-        for line in stream:
-            sink.append(line)
-            if signal_lines:
-                self.lines.put(line)
-
-    @property
-    def pid(self) -> int:
-        return self.proc.pid
-
-    def wait_serving(self, timeout_s: float = 90.0) -> str:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            try:
-                line = self.lines.get(timeout=0.2)
-            except queue.Empty:
-                if self.proc.poll() is not None:
-                    raise AssertionError(f"daemon exited with {self.proc.returncode}: {''.join(self.stderr)}")
-                continue
-            if "serving" in line:
-                return line
-        raise AssertionError("the daemon did not start serving")
-
-    def stop(self, timeout_s: float = 30.0) -> int:
-        """SIGTERM and wait; the exit status."""
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-        try:
-            return self.proc.wait(timeout_s)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait()
-            raise
-
-    def kill(self) -> None:
-        """SIGKILL (a crash: no ramp, no file closed) and reap."""
-        if self.proc.poll() is None:
-            self.proc.kill()
-        self.proc.wait(30)
-
-    def rss_kb(self) -> int:
-        """Resident memory (VmRSS, kB) from /proc."""
-        for line in Path(f"/proc/{self.pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1])
-        raise AssertionError("no VmRSS")
+    def __init__(self, config: Path, *extra: str, **kw: Any) -> None:
+        super().__init__(config, *extra, **{"cwd": ROOT, **kw})
 
 
 class InProcessDaemon:

@@ -476,21 +476,16 @@ def test_a_run_recorded_by_the_daemon_on_the_simulated_cantilever(tmp_path):
     """The shipped config and model, a real daemon (unpaced): a ZVD step and a
     compensated sine, recorded and analysed (issue 4's targets: < 1 % overshoot, < 5 ms
     settling, < 2 % compensated hysteresis)."""
-    import signal as _signal
-    import socket
     import time
 
     from piezo_hil.client import Client
+    from piezo_hil.testing import DaemonProcess, free_port
 
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port()
     rig = f"analysis{port}"
     endpoint = f"tcp/127.0.0.1:{port}"
     # --no-pace: a stall of this shared machine cannot fault the loop (overrun) and cut the sine
-    proc = subprocess.Popen([sys.executable, "-m", "piezo_hil.cli", "serve", "--rig", rig, "--runs",
-                             str(tmp_path / "runs"), "--listen", endpoint, "--no-pace"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    proc = DaemonProcess(None, "--no-pace", rig=rig, runs=tmp_path / "runs", listen=endpoint)
     try:
         with Client(rig, connect=endpoint) as c:
             assert c.wait_alive(timeout=90.0), "the daemon did not come up"
@@ -511,8 +506,7 @@ def test_a_run_recorded_by_the_daemon_on_the_simulated_cantilever(tmp_path):
             wait_sample(sine["sample"] + int(1.1 * FS))
             assert send({"type": "disarm"})["ok"]
     finally:
-        proc.send_signal(_signal.SIGTERM)
-        assert proc.wait(60) == 0, proc.stderr.read()
+        assert proc.stop(60) == 0, "".join(proc.stderr)
     (run,) = (tmp_path / "runs").glob("*.mcap")
     res = analyze_run(run)
     st, sn = res.steps[0], res.sines[0]

@@ -11,11 +11,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import queue
-import signal
-import socket
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -29,44 +24,12 @@ from piezo_hil.errors import ModelError
 from piezo_hil.hysteresis import PIModel
 from piezo_hil.modelfile import load_model
 from piezo_hil.paths import config_path
+from piezo_hil.testing import DaemonProcess, free_port
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class Daemon:
+def Daemon(runs: Path, port: int, rig: str) -> DaemonProcess:
     """``python -m piezo_hil.cli serve --no-pace`` on the shipped default config."""
-
-    def __init__(self, runs: Path, port: int, rig: str) -> None:
-        cmd = [sys.executable, "-m", "piezo_hil.cli", "serve", "--rig", rig, "--runs", str(runs), "--no-pace",
-               "--listen", f"tcp/127.0.0.1:{port}"]
-        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        self.lines: queue.Queue[str] = queue.Queue()
-        threading.Thread(target=lambda: [self.lines.put(x) for x in self.proc.stdout], daemon=True).start()
-        self.endpoint, self.rig = f"tcp/127.0.0.1:{port}", rig
-
-    def wait_serving(self, timeout_s: float = 90.0) -> None:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            try:
-                if "serving" in self.lines.get(timeout=0.2):
-                    return
-            except queue.Empty:
-                if self.proc.poll() is not None:
-                    raise AssertionError(f"daemon exited with {self.proc.returncode}: {self.proc.stderr.read()}")
-        raise AssertionError("the daemon did not start serving")
-
-    def stop(self) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-        try:
-            return self.proc.wait(30)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            raise
+    return DaemonProcess(None, "--no-pace", rig=rig, runs=runs, listen=f"tcp/127.0.0.1:{port}")
 
 
 @pytest.fixture(scope="module")
@@ -78,17 +41,17 @@ def daemon(tmp_path_factory):
         d.wait_serving()
         yield d
     finally:
-        assert d.stop() == 0, d.proc.stderr.read()
+        assert d.stop() == 0, "".join(d.stderr)
 
 
-def status(d: Daemon) -> dict:
+def status(d: DaemonProcess) -> dict:
     from piezo_hil.client import Client
 
     with Client(d.rig, d.endpoint) as c:
         return c.status()
 
 
-def calibrate_cli(d: Daemon, capsys, *extra: str) -> tuple[int, dict | None, str]:
+def calibrate_cli(d: DaemonProcess, capsys, *extra: str) -> tuple[int, dict | None, str]:
     rc = main(["calibrate", "--rig", d.rig, "--connect", d.endpoint, "--json", *extra])
     out, err = capsys.readouterr()
     return rc, (json.loads(out) if out.strip() else None), err

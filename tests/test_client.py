@@ -11,7 +11,6 @@ import json
 import os
 import queue
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -27,16 +26,13 @@ from piezo_hil.client import Client, DaemonUnreachable, parse_fields
 from piezo_hil.config import config_from_dict
 from piezo_hil.driver import load_driver
 from piezo_hil.errors import CommandError
+from piezo_hil.modelfile import save_model
 from piezo_hil.paths import config_path
+from piezo_hil.testing import DaemonProcess, make_model
+from piezo_hil.testing import free_port as _free_port
 from piezo_hil.zenoh_session import open_session
 
 ROOT = Path(__file__).resolve().parent.parent
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class Responder:
@@ -278,33 +274,11 @@ def test_daemon_remote_config_loads_and_builds_its_driver():
 # --------------------------------------------------------------------------- end to end
 
 
-def _write_model(path: Path) -> None:
-    from piezo_hil.dynamics import SecondOrder
-    from piezo_hil.hysteresis import PIModel
-    from piezo_hil.modelfile import CompensationModel, save_model
-
-    r = np.array([0.0, 5.0, 10.0, 15.0, 20.0, 25.0])
-    h = np.array([0.24, 0.05, 0.04, 0.03, 0.02, 0.01])
-    save_model(CompensationModel(PIModel(r, h), SecondOrder(3092.0, 0.029), (-40.0, 40.0), (-15.0, 15.0), 0.375,
-                                 {"tool": "tests/test_client.py"}), path)
-
-
-def _lines(proc: subprocess.Popen) -> queue.Queue:
-    q: queue.Queue = queue.Queue()
-
-    def read() -> None:
-        for line in proc.stdout:
-            q.put(line)
-
-    threading.Thread(target=read, daemon=True).start()
-    return q
-
-
 def test_cli_against_real_daemon_with_remote_plant(tmp_path, capsys):
     rig = f"e2e{os.getpid()}"
     plant_ep = f"tcp/127.0.0.1:{_free_port()}"
     daemon_ep = f"tcp/127.0.0.1:{_free_port()}"
-    _write_model(tmp_path / "model.json")
+    save_model(make_model(provenance={"tool": "tests/test_client.py"}), tmp_path / "model.json")
     text = config_path("daemon_remote.toml").read_text()
     text = (text.replace('model = "model_sim.json"', 'model = "model.json"')
                 .replace('rig = "sim"', f'rig = "{rig}"')
@@ -319,21 +293,10 @@ def test_cli_against_real_daemon_with_remote_plant(tmp_path, capsys):
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     plant = subprocess.Popen([sys.executable, "-m", "piezo_hil.cli", "plant", "--rig", rig, "--listen", plant_ep],
                              cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env)
-    serve = subprocess.Popen([sys.executable, "-m", "piezo_hil.cli", "serve", "--config", str(tmp_path / "daemon.toml"),
-                              "--runs", str(runs), "--listen", daemon_ep], cwd=ROOT,
-                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    serve = DaemonProcess(tmp_path / "daemon.toml", runs=runs, listen=daemon_ep, cwd=ROOT)
     base = ("--rig", rig, "--connect", daemon_ep)
     try:
-        lines = _lines(serve)
-        deadline = time.monotonic() + 180
-        while True:
-            assert time.monotonic() < deadline, "the daemon did not start serving"
-            assert serve.poll() is None, f"daemon exited {serve.returncode}: {serve.stderr.read()}"
-            try:
-                if "serving" in lines.get(timeout=0.5):
-                    break
-            except queue.Empty:
-                pass
+        serve.wait_serving(180)
         rc, out, _ = _cli(capsys, "status", *base)
         status = json.loads(out)
         assert rc == 0 and status["state"] == "disarmed" and status["driver"]["name"] == "remote"
@@ -361,14 +324,14 @@ def test_cli_against_real_daemon_with_remote_plant(tmp_path, capsys):
         rc, out, _ = _cli(capsys, "runs", "--runs", str(runs))
         assert rc == 0 and "remote-e2e" in out and "complete" in out
     finally:
-        for p in (serve, plant):
+        for p in (serve.proc, plant):
             if p.poll() is None:
                 p.send_signal(signal.SIGTERM)
-        for p in (serve, plant):
-            try:
-                p.wait(30)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
-    assert serve.returncode == 0, serve.stderr.read()
+        serve.stop(30, check=False)
+        try:
+            plant.wait(30)
+        except subprocess.TimeoutExpired:
+            plant.kill()
+            plant.wait()
+    assert serve.proc.returncode == 0, "".join(serve.stderr)
     assert plant.returncode == 0, plant.stderr.read()

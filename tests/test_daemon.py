@@ -9,7 +9,6 @@ sample for sample.
 from __future__ import annotations
 
 import json
-import socket
 import threading
 import time
 from pathlib import Path
@@ -18,11 +17,10 @@ import numpy as np
 import pytest
 
 from piezo_hil import telemetry as T
-from piezo_hil.dynamics import SecondOrder
-from piezo_hil.hysteresis import PIModel
-from piezo_hil.modelfile import CompensationModel, save_model
+from piezo_hil.modelfile import save_model
 from piezo_hil.paths import config_path
 from piezo_hil.runfile import RunFile
+from piezo_hil.testing import free_port, make_model
 from tests.conftest import DaemonProcess as _DaemonProcess
 from piezo_hil.zenoh_session import open_session
 
@@ -30,19 +28,9 @@ FS = 20_000.0
 V_MIN, V_MAX, SLEW = -45.0, 45.0, 400_000.0  # configs/daemon_sim.toml
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def write_config(tmp: Path, rig: str, extra: str = "") -> Path:
     """The shipped daemon config with a model made here (the shipped one may not exist yet)."""
-    r = np.array([0.0, 5.0, 10.0, 15.0, 20.0, 25.0])
-    h = np.array([0.24, 0.05, 0.04, 0.03, 0.02, 0.01])
-    model = CompensationModel(PIModel(r, h), SecondOrder(3092.0, 0.029), (-40.0, 40.0), (-15.0, 15.0), 0.375,
-                              {"tool": "tests/test_daemon.py"})
-    save_model(model, tmp / "model.json")
+    save_model(make_model(provenance={"tool": "tests/test_daemon.py"}), tmp / "model.json")
     text = config_path("daemon_sim.toml").read_text()
     text = text.replace('model = "model_sim.json"', 'model = "model.json"').replace('rig = "sim"', f'rig = "{rig}"')
     # this shared machine stalls for tens of ms under load: tolerate it (the overrun and

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -24,17 +23,12 @@ from drivers.remote import (
 from piezo_hil.driver import Driver, load_driver
 from piezo_hil.errors import ConfigError, DriverError
 from piezo_hil.plant import PlantServer, load_plant_options
+from piezo_hil.testing import free_port as _free_port
 from piezo_hil.zenoh_session import open_session
 
 FS = 20_000.0
 BLOCK = 20
 ROOT = Path(__file__).resolve().parent.parent
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _wait_for(predicate, timeout_s: float = 5.0) -> bool:

@@ -23,76 +23,10 @@ from piezo_hil.hysteresis import PIModel
 from piezo_hil.loop import ControlLoop, _idle_kernel, _idle_kernel_py, _sensor_kernel, _sensor_kernel_py
 from piezo_hil.modelfile import CompensationModel
 from piezo_hil.shaping import shaper
+from piezo_hil.testing import MemorySink, make_model
 
 FS = 20_000.0
 N = 20
-
-
-def make_model(gain_um_per_v: float = 0.375) -> CompensationModel:
-    r = np.array([0.0, 5.0, 10.0, 15.0, 20.0, 25.0])
-    h = np.array([0.24, 0.05, 0.04, 0.03, 0.02, 0.01])
-    return CompensationModel(PIModel(r, h), SecondOrder(3092.0, 0.029), (-40.0, 40.0), (-15.0, 15.0),
-                             gain_um_per_v, {"tool": "tests/test_loop.py"})
-
-
-class MemorySink:
-    """Keeps every block and every callback (a real sink, in memory)."""
-
-    def __init__(self, fail_open: bool = False) -> None:
-        self.blocks: list[tuple] = []
-        self.runs: list[dict] = []
-        self.commands: list[dict] = []
-        self.faults: list[dict] = []
-        self.events: list[dict] = []
-        self.statuses: list[dict] = []
-        self.fail_open = fail_open
-        self.lock = threading.Lock()
-
-    def on_block(self, k, ref, shaped, volt, defl, flags):
-        with self.lock:
-            self.blocks.append((k, ref.copy(), shaped.copy(), volt.copy(), defl.copy(), flags.copy()))
-
-    def open_run(self, label, first_sample, models):
-        if self.fail_open:
-            raise RecordingError("runs folder /nowhere is not writable: Permission denied")
-        self.runs.append({"label": label, "first": first_sample, "last": None, "models": models})
-        return f"mem://{label}/{len(self.runs)}"
-
-    def close_run(self, last_sample, reason, stats):
-        self.runs[-1]["last"] = last_sample
-        self.runs[-1]["reason"] = reason
-
-    def on_command(self, record):
-        self.commands.append(record)
-
-    def on_fault(self, fault):
-        self.faults.append(fault)
-
-    def on_event(self, event):
-        self.events.append(event)
-
-    def on_status(self, status):
-        self.statuses.append(status)
-
-    def on_stats(self, stats):
-        pass
-
-    def signals(self) -> dict[str, np.ndarray]:
-        with self.lock:
-            blocks = list(self.blocks)
-        names = ("sample", "reference_um", "shaped_um", "voltage_v", "deflection_um", "flags")
-        out = {name: np.concatenate([b[i] for b in blocks]) for i, name in enumerate(names) if i}
-        out["sample"] = np.concatenate([np.arange(b[0], b[0] + len(b[1])) for b in blocks])
-        return out
-
-    def wait_for_sample(self, k: int, timeout_s: float = 10.0) -> None:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            with self.lock:
-                if self.blocks and self.blocks[-1][0] + N > k:
-                    return
-            time.sleep(0.005)
-        raise AssertionError(f"the loop did not reach sample {k} within {timeout_s} s")
 
 
 def make_loop(config: dict | None = None, model: CompensationModel | None = None, driver=None,
