@@ -791,6 +791,33 @@ class CantileverPlant:
         self._n_limited += n_lim
         self._n_out += n_out
 
+    def step_block_python(self, u: np.ndarray, out: np.ndarray, true_out: np.ndarray | None = None,
+                          voltage_out: np.ndarray | None = None) -> None:
+        """:meth:`step_block` run by the pure-Python kernel: the same arithmetic, about 300 times slower.
+
+        The baseline of ``piezo-hil bench``. The state and the noise stream are this
+        plant's, so it continues where :meth:`step_block` left off and vice versa; the
+        results equal the numba kernel's to rounding (``fastmath`` reassociation).
+
+        Parameters
+        ----------
+        u, out, true_out, voltage_out : ndarray (n,)
+            As for :meth:`step_block`.
+        """
+        n = u.shape[0]
+        if out.shape[0] != n:
+            raise ValueError(f"out: length {out.shape[0]} must equal len(u) = {n}")
+        noise = self._draw_noise(np.empty(n)) if self._noisy else np.zeros(n)
+        t_out = np.empty(n) if true_out is None else true_out
+        v_out = np.empty(n) if voltage_out is None else voltage_out
+        if t_out.shape[0] != n or v_out.shape[0] != n:
+            raise ValueError(f"true_out/voltage_out: lengths must equal len(u) = {n}")
+        n_lim, n_out = _plant_kernel_py(u, noise, self._state, self._op_state, self._creep_state, self._amp,
+                                        self._hyst, self._op_r, self._op_w, self._creep_frac, self._creep_rate,
+                                        self._a, self._g0, self._g1, self._sensor, out, t_out, v_out)
+        self._n_limited += n_lim
+        self._n_out += n_out
+
     def trace(self, u: np.ndarray) -> PlantTrace:
         """Run a whole command array from the current state, returning every signal."""
         u = np.ascontiguousarray(u, dtype=np.float64)

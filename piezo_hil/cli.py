@@ -23,7 +23,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "plant": ("piezo_hil.plant", "serve a simulated plant to a daemon's remote driver"),
     "analyze": ("piezo_hil.cli_analyze", "analyse recorded runs"),
     "calibrate": ("piezo_hil.calibrate", "identify both compensators through a running daemon"),
-    "bench": ("piezo_hil.bench", "benchmarks with baselines measured in the same run"),
+    "bench": ("piezo_hil.cli_bench", "benchmarks with baselines measured in the same run"),
 }
 
 

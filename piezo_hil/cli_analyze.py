@@ -46,7 +46,6 @@ def configure_analyze(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bar (shown only on a terminal)")
 
 
-
 def run_analyze(args: argparse.Namespace) -> int:
     """``piezo-hil analyze``: 0 on success, 2 if a file cannot be read (others are still analysed)."""
     try:

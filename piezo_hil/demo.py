@@ -61,10 +61,10 @@ class _Rig:
     block: int = 2000
 
     def _driver(self):
-        from drivers.sim import create
+        from .driver import load_driver  # the sim driver through the seam, as the daemon loads it
 
         self.seed += 1
-        drv = create({"seed": self.seed})
+        drv = load_driver("sim", {"seed": self.seed})
         drv.open(self.sample_rate_hz, self.block)
         return drv
 

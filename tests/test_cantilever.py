@@ -142,6 +142,25 @@ def test_numba_kernel_equals_python_kernel(law):
 
 
 @pytest.mark.parametrize("law", LAWS)
+def test_step_block_python_continues_step_block_with_the_same_noise(law):
+    # the bench's Python baseline: the plant's own state and noise stream, so the two paths interleave
+    u = _rich_drive(3000, seed=7)
+    ref = CantileverPlant(_law(law, creep={"enabled": True}), FS, seed=4)
+    mixed = CantileverPlant(_law(law, creep={"enabled": True}), FS, seed=4)
+    y_ref = [np.empty(3000) for _ in range(3)]
+    ref.step_block(u, *y_ref)
+    y_mix = [np.empty(3000) for _ in range(3)]
+    for i, j, fn in ((0, 1000, mixed.step_block), (1000, 2500, mixed.step_block_python), (2500, 3000, mixed.step_block)):
+        fn(u[i:j], *(y[i:j] for y in y_mix))
+    for a, b in zip(y_ref, y_mix):
+        np.testing.assert_allclose(b, a, rtol=1e-12, atol=1e-9)
+    assert (mixed.limited_samples, mixed.out_of_range_samples) == (ref.limited_samples, ref.out_of_range_samples)
+    assert mixed.limited_samples > 0
+    with pytest.raises(ValueError, match="out: length 3 must equal len"):
+        mixed.step_block_python(u[:4], np.empty(3))
+
+
+@pytest.mark.parametrize("law", LAWS)
 def test_packed_kernel_equals_the_kernel_on_separate_arrays(law):
     plant = CantileverPlant(_law(law, creep={"enabled": True}), FS, seed=3)
     u = _rich_drive(2000, seed=5)

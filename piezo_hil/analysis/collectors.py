@@ -420,7 +420,6 @@ class Timeline:
                 "bin_s": self.width / fs}
 
 
-
 def _trace_key(seg: Segment) -> tuple:
     c = seg.command
     return (seg.kind, seg.shaper, seg.hysteresis_compensation, c.get("target_um"), c.get("frequency_hz"),
