@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from .analysis import step_metrics
+from .formatting import text_table
 from .hysteresis import hysteresis_percent
 from .identify import identify_model, sine_drive, step_drive
 from .modelfile import CompensationModel, save_model
@@ -60,10 +61,10 @@ class _Rig:
     block: int = 2000
 
     def _driver(self):
-        from drivers.sim import create
+        from .driver import load_driver  # the sim driver through the seam, as the daemon loads it
 
         self.seed += 1
-        drv = create({"seed": self.seed})
+        drv = load_driver("sim", {"seed": self.seed})
         drv.open(self.sample_rate_hz, self.block)
         return drv
 
@@ -269,10 +270,7 @@ def format_table(result: dict) -> str:
                      f"{s['overshoot_percent']:.2f}", note))
         rows.append((f"step 15 um, {s['shaper']} ({s['impulses']} imp): 2 % settling (ms)", p_ts,
                      f"{s['settling_time_ms']:.2f}", ""))
-    widths = [max(len(r[i]) for r in rows) for i in range(4)]
-    lines = ["  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in rows]
-    lines.insert(1, "  ".join("-" * w for w in widths))
-    return "\n".join(lines)
+    return text_table(rows[0], rows[1:], right_align=False)
 
 
 def configure_demo(parser: argparse.ArgumentParser) -> None:
