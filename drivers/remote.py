@@ -68,6 +68,7 @@ from typing import Any, Literal, NamedTuple
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
+from piezo_hil import strictjson
 from piezo_hil.driver import DriverHealth
 from piezo_hil.errors import ConfigError, DriverError
 from piezo_hil.zenoh_session import key
@@ -363,7 +364,7 @@ class RemoteDriver:
         for r in replies:
             if r.ok is not None:
                 try:
-                    return json.loads(r.ok.payload.to_bytes())
+                    return strictjson.loads(r.ok.payload.to_bytes())
                 except ValueError as exc:
                     raise DriverError(f"remote: the plant's reply on {self.ctl_key} is not JSON: {exc}") from None
             raise DriverError(f"remote: the plant answered {request.get('op')!r} with an error: "

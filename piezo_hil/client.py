@@ -32,6 +32,7 @@ import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
+from . import strictjson
 from .errors import CommandError, PiezoHilError
 from .zenoh_session import key, open_session
 
@@ -217,7 +218,7 @@ class Client:
 
     def subscribe_status(self, callback: Callable[[dict[str, Any]], None]) -> Subscription:
         """Call ``callback`` with every status publication (a dict)."""
-        return self._subscribe("status", callback, json.loads)
+        return self._subscribe("status", callback, strictjson.loads)
 
     def _subscribe(self, leaf: str, callback: Callable[[Any], None], decode: Callable[[bytes], Any]) -> Subscription:
         holder: list[Subscription] = []
@@ -239,9 +240,11 @@ class Client:
 def _as_reply(data: bytes, error: bool = False) -> dict[str, Any]:
     text = data.decode(errors="replace")
     try:
-        reply = json.loads(text)
-    except ValueError:
+        reply = strictjson.loads(text)
+    except json.JSONDecodeError:
         return {"ok": False, "error": text if error else f"reply is not JSON: {text[:200]!r}"}
+    except ValueError as exc:  # a key given twice: which one counts is ambiguous
+        return {"ok": False, "error": f"reply refused: {exc}"}
     if not isinstance(reply, dict):
         return {"ok": False, "error": f"reply is not a JSON object: {text[:200]!r}"}
     if error:
@@ -258,15 +261,17 @@ def parse_fields(fields: Sequence[str]) -> dict[str, Any]:
     Raises
     ------
     CommandError
-        A field without ``=`` or with an empty key.
+        A field without ``=``, with an empty key, or given twice.
     """
     out: dict[str, Any] = {}
     for f in fields:
         name, sep, value = f.partition("=")
         if not sep or not name:
             raise CommandError(f"field {f!r}: expected key=value (e.g. target_um=5)")
+        if name in out:
+            raise CommandError(f"field {name!r} given twice; each field may appear once")
         try:
-            out[name] = json.loads(value)
+            out[name] = strictjson.loads(value)
         except ValueError:
             out[name] = value
     return out
@@ -326,7 +331,7 @@ def _command_from_args(args: argparse.Namespace) -> dict[str, Any]:
     else:
         raise CommandError("missing the command: TYPE [key=value ...] or --json '{...}'")
     try:
-        cmd = json.loads(text)
+        cmd = strictjson.loads(text)
     except ValueError as exc:
         raise CommandError(f"--json: not valid JSON ({exc})") from None
     if not isinstance(cmd, dict):

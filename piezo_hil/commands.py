@@ -32,6 +32,7 @@ from pydantic import (
     model_validator,
 )
 
+from . import strictjson
 from .errors import CommandError
 
 __all__ = [
@@ -336,7 +337,8 @@ def parse_command(payload: bytes | str, limits: CommandLimits | None = None) -> 
     ------
     CommandError
         For an oversized payload, invalid UTF-8 or JSON, an unknown type, a missing or
-        extra field, a non-finite number, or a value out of its bound (naming them).
+        extra field, a key given twice, a non-finite number, or a value out of its bound
+        (naming them).
     """
     limits = limits or _NO_LIMITS
     size = len(payload)
@@ -352,7 +354,7 @@ def parse_command(payload: bytes | str, limits: CommandLimits | None = None) -> 
     else:
         text = payload
     try:
-        data = json.loads(text, parse_constant=_refuse_constant)
+        data = strictjson.loads(text, parse_constant=_refuse_constant)
     except json.JSONDecodeError as err:
         raise CommandError(f"payload: not valid JSON ({err.msg} at line {err.lineno} column {err.colno})") from None
     except ValueError as err:

@@ -4,11 +4,18 @@ A model file holds what the identification produced: the PI hysteresis model
 (thresholds, weights), the second-order dynamics (omega_n, zeta, gain), the
 input range the PI model was identified over (commands are limited to it), the
 matching deflection range, and provenance (tool, date, data, fit residuals).
+
+A file named by a remote client (``reload_model``) is read with ``quiet=True``: the errors
+never quote the file's content (a readable JSON file that is not a model may hold anything)
+and every failure to open or read it is the same "cannot read", so a client learns nothing
+about files it could not load. Duplicate keys are refused (:mod:`piezo_hil.strictjson`).
 """
 
 from __future__ import annotations
 
 import json
+import os
+import stat
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -16,6 +23,7 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
+from . import strictjson
 from .errors import ConfigError, ModelError
 
 __all__ = ["CompensationModel", "load_model", "save_model", "model_to_dict", "model_from_dict"]
@@ -80,7 +88,7 @@ class _ModelFile(BaseModel):
     @classmethod
     def _format(cls, v: str) -> str:
         if v != FORMAT:
-            raise ValueError(f"must be {FORMAT!r}, got {v!r}")
+            raise ValueError(f"must be {FORMAT!r}")
         return v
 
     @field_validator("version")
@@ -98,12 +106,21 @@ class _ModelFile(BaseModel):
         return v
 
 
-def _pydantic_message(err: ValidationError, source: str) -> str:
+_KNOWN_KEYS = frozenset(_ModelFile.model_fields) | frozenset(_PIFile.model_fields) | frozenset(_DynamicsFile.model_fields)
+
+
+def _pydantic_message(err: ValidationError, source: str, quiet: bool = False) -> str:
+    """One part per error; ``quiet``: no value and no unknown key is quoted (only the format's own names)."""
     parts = []
-    for e in err.errors():
-        loc = ".".join(str(x) for x in e["loc"]) or "(root)"
-        parts.append(f"{loc}: {e['msg']} (got {e.get('input')!r})")
-    return f"{source}: " + "; ".join(parts)
+    for e in err.errors(include_url=False):
+        loc = [str(x) for x in e["loc"]]
+        if quiet and e["type"] == "extra_forbidden":
+            parts.append(f"{'.'.join(loc[:-1]) or '(root)'}: a field that is not part of the model format")
+        elif quiet:
+            parts.append(f"{'.'.join(loc) or '(root)'}: {e['msg']}")
+        else:
+            parts.append(f"{'.'.join(loc) or '(root)'}: {e['msg']} (got {e.get('input')!r})")
+    return f"{source}: " + "; ".join(dict.fromkeys(parts))
 
 
 def model_to_dict(model: CompensationModel) -> dict:
@@ -127,8 +144,10 @@ def model_to_dict(model: CompensationModel) -> dict:
     }
 
 
-def model_from_dict(data: Any, source: str = "model") -> CompensationModel:
+def model_from_dict(data: Any, source: str = "model", quiet: bool = False) -> CompensationModel:
     """Validate a decoded model file and build the model objects.
+
+    ``quiet``: the errors quote no value of ``data`` that fails the format (see the module notes).
 
     Raises
     ------
@@ -142,7 +161,7 @@ def model_from_dict(data: Any, source: str = "model") -> CompensationModel:
     try:
         f = _ModelFile.model_validate(data)
     except ValidationError as err:
-        raise ConfigError(_pydantic_message(err, source)) from None
+        raise ConfigError(_pydantic_message(err, source, quiet)) from None
     try:
         pi = PIModel(np.asarray(f.pi.thresholds), np.asarray(f.pi.weights))
         pi.inverse()  # a model the loop cannot invert is refused at load, not in the loop
@@ -159,22 +178,70 @@ def model_from_dict(data: Any, source: str = "model") -> CompensationModel:
     )
 
 
-def load_model(path: str | Path) -> CompensationModel:
+def load_model(path: str | Path, *, max_bytes: int | None = None, bound: str = "max_bytes",
+               quiet: bool = False) -> CompensationModel:
     """Read and validate a model file.
+
+    Parameters
+    ----------
+    path : str or Path
+        The file (a regular file; a FIFO or device is refused without blocking).
+    max_bytes : int, optional
+        Larger files are refused, after reading at most ``max_bytes + 1`` bytes.
+    bound : str
+        The name of ``max_bytes`` in the message (e.g. ``"commands.max_model_bytes"``).
+    quiet : bool
+        For a file named by a remote client: one message for every failure to open or read
+        (missing, not readable, not a regular file), and no content quoted in any error.
 
     Raises
     ------
     ConfigError
-        If the file is missing, not JSON, or fails validation.
+        If the file cannot be read, is too large, is not UTF-8 JSON (or repeats a key), or
+        fails validation.
     """
     path = Path(path)
+    source = f"model file {path}"
+    raw = _read_bounded(path, max_bytes, bound, quiet, source)
     try:
-        data = json.loads(path.read_text())
-    except OSError as err:
-        raise ConfigError(f"model file {path}: cannot read ({err.strerror or err})") from None
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as err:
+        raise ConfigError(f"{source}: not UTF-8 text ({err.reason} at byte {err.start})") from None
+    try:
+        data = strictjson.loads(text)
     except json.JSONDecodeError as err:
-        raise ConfigError(f"model file {path}: not valid JSON ({err})") from None
-    return model_from_dict(data, source=f"model file {path}")
+        raise ConfigError(f"{source}: not valid JSON ({err.msg} at line {err.lineno} column {err.colno})") from None
+    except strictjson.DuplicateKeyError as err:
+        if quiet and err.key not in _KNOWN_KEYS:
+            raise ConfigError(f"{source}: a key appears twice in one JSON object; each key may appear once") from None
+        raise ConfigError(f"{source}: {err}") from None
+    except RecursionError:
+        raise ConfigError(f"{source}: JSON nested too deeply") from None
+    return model_from_dict(data, source=source, quiet=quiet)
+
+
+def _read_bounded(path: Path, max_bytes: int | None, bound: str, quiet: bool, source: str) -> bytes:
+    """The file's bytes: a regular file, opened without blocking, at most ``max_bytes``."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+    except OSError as err:
+        raise ConfigError(_cannot_read(path, source, err, quiet)) from None
+    try:
+        with os.fdopen(fd, "rb") as f:
+            if not stat.S_ISREG(os.fstat(f.fileno()).st_mode):
+                raise ConfigError(_cannot_read(path, source, None, quiet))
+            raw = f.read() if max_bytes is None else f.read(max_bytes + 1)
+    except OSError as err:
+        raise ConfigError(_cannot_read(path, source, err, quiet)) from None
+    if max_bytes is not None and len(raw) > max_bytes:
+        raise ConfigError(f"{source}: larger than {bound} = {max_bytes} bytes")
+    return raw
+
+
+def _cannot_read(path: Path, source: str, err: OSError | None, quiet: bool) -> str:
+    if quiet:
+        return f"cannot read model file {path}"
+    return f"{source}: cannot read ({'not a regular file' if err is None else err.strerror or err})"
 
 
 def save_model(model: CompensationModel, path: str | Path) -> Path:

@@ -55,6 +55,7 @@ from drivers.remote import (
     plant_key,
 )
 
+from . import strictjson
 from .driver import Driver, load_driver
 from .errors import ConfigError, DriverError
 
@@ -229,7 +230,7 @@ class PlantServer:
 
     def _on_ctl(self, query) -> None:
         try:
-            req = json.loads(query.payload.to_bytes() if query.payload is not None else b"")
+            req = strictjson.loads(query.payload.to_bytes() if query.payload is not None else b"")
             if not isinstance(req, dict):
                 raise ValueError("expected a JSON object")
             op = req.get("op")

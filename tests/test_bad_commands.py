@@ -206,6 +206,8 @@ NAMED = [
     (b'{"type": "arm", "label": "../../etc/passwd"}', "label"),
     (b'{"type": "reload_model", "path": "/etc/passwd"}', "must name a .json model file"),
     (b'{"type": "hysteresis_compensation", "enabled": "yes"}', "enabled"),
+    (b'{"type": "disarm", "type": "status"}', "duplicate key 'type' in a JSON object"),  # issue 9, finding 12
+    (b'{"type": "step", "target_um": 1, "target_um": 99}', "duplicate key 'target_um'"),
     (b"[" * 100_000 + b"]" * 100_000, "nested too deeply"),
     (b'{"type": "status", "pad": "' + b"x" * 900_000 + b'"}', "pad: unknown field"),
     (b'{"type": "trajectory", "dt_s": 0.001, "points_um": [' + b"1e999, " * 120_000 + b"0]}",

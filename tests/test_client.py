@@ -122,6 +122,14 @@ def test_parse_fields_refuses(bad):
         parse_fields([bad])
 
 
+def test_a_reply_with_a_key_given_twice_is_refused():
+    """Issue 9, finding 12: {"ok": false, "ok": true} must not read as a success."""
+    from piezo_hil.client import _as_reply
+
+    reply = _as_reply(b'{"ok": false, "ok": true}')
+    assert reply == {"ok": False, "error": "reply refused: duplicate key 'ok' in a JSON object; each key may appear once"}
+
+
 # --------------------------------------------------------------------------- Client class
 
 
@@ -206,6 +214,8 @@ def test_send_json_forms(daemon, capsys):
                         ((*base, "--json", "{oops"), "--json: not valid JSON"),
                         ((*base, "--json", "{}", "arm"), "either --json or TYPE"),
                         ((*base, "arm", "target"), "field 'target': expected key=value"),
+                        ((*base, "--json", '{"type": "status", "type": "arm"}'), "duplicate key 'type'"),
+                        ((*base, "step", "target_um=1", "target_um=9"), "field 'target_um' given twice"),
                         (base, "missing the command")]:
         rc, out, err = _cli(capsys, *argv)
         assert rc == 2 and match in err and out == ""

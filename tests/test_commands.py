@@ -108,6 +108,16 @@ def test_invalid_commands_name_field_value_and_bound(payload, match):
         parse_command(payload, LIMITS)
 
 
+@pytest.mark.parametrize("payload, key", [
+    (b'{"type": "status", "type": "arm"}', "type"),  # issue 9, finding 12: this armed the daemon
+    (b'{"type": "step", "target_um": 1.0, "target_um": 14.0}', "target_um"),
+    (b'{"type": "trajectory", "points_um": [0, 1], "dt_s": 0.1, "dt_s": 1e-3}', "dt_s"),
+])
+def test_duplicate_keys_are_refused_naming_the_key(payload, key):
+    with pytest.raises(CommandError, match=rf"payload: duplicate key '{key}' in a JSON object; each key may appear once"):
+        parse_command(payload, LIMITS)
+
+
 def test_without_limits_only_rig_independent_checks_run():
     assert parse({"type": "step", "target_um": 1e6}, limits=None).target_um == 1e6
     with pytest.raises(CommandError, match="target_um: required field missing"):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import socket
@@ -405,3 +406,11 @@ def test_killed_plant_process_makes_read_block_raise():
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+def test_plant_refuses_a_request_with_a_key_given_twice(plant):
+    """Issue 9, finding 12: the last "op" would have won."""
+    replies = list(plant.session.get(plant_key(plant.rig, "ctl"), payload='{"op": "nope", "op": "clear_faults"}',
+                                     timeout=5.0))
+    reply = json.loads(replies[0].ok.payload.to_bytes())
+    assert reply["ok"] is False and "duplicate key 'op' in a JSON object" in reply["error"], reply

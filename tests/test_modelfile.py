@@ -74,3 +74,17 @@ def test_the_shipped_model_is_valid_and_has_provenance():
     assert m.provenance["tool"] == "piezo_hil.identify.identify_model"
     assert m.provenance["created_by"] == "tools/make_sim_model.py"
     m.pi.inverse()
+
+
+def test_duplicate_keys_are_refused_naming_the_key(tmp_path):
+    """Issue 9, finding 12: the last of two keys silently won."""
+    text = json.dumps(model_to_dict(_model()))
+    path = tmp_path / "dup.json"
+    path.write_text(text[:-1] + ', "gain_um_per_v": 9.0}')
+    with pytest.raises(ConfigError, match=r"dup.json: duplicate key 'gain_um_per_v' in a JSON object"):
+        load_model(path)
+    # quoting a key that is not part of the format would show the file's content
+    path.write_text('{"db_password": 1, "db_password": 2}')
+    with pytest.raises(ConfigError, match=r"a key appears twice in one JSON object") as err:
+        load_model(path, quiet=True)
+    assert "db_password" not in str(err.value)
