@@ -220,12 +220,12 @@ def demag_path(amplitude: float, frequency_hz: float = 20.0, cycles: int = 40, d
     return path
 
 
-def default_model_path(rig: str, when: float | None = None) -> Path:
-    """``configs/model_<rig>_<UTC time>.json`` in the shipped configs folder (never overwrites)."""
+def default_model_path(rig: str, when: float | None = None, folder: str | Path | None = None) -> Path:
+    """``model_<rig>_<UTC time>.json`` in ``folder`` (default: the shipped configs folder; never overwrites)."""
     from .paths import CONFIG_DIR
 
     stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime(time.time() if when is None else when))
-    return CONFIG_DIR / f"model_{rig}_{stamp}.json"
+    return Path(CONFIG_DIR if folder is None else folder) / f"model_{rig}_{stamp}.json"
 
 
 # ------------------------------------------------------------------------------ the daemon
@@ -519,7 +519,8 @@ def calibrate(client, plan: CalibrationPlan | None = None, thresholds: Threshold
     thresholds : Thresholds, optional
         Verification bounds (default: 2 %, 1 %, 5 ms).
     out : path, optional
-        Model file to write on success (default :func:`default_model_path`).
+        Model file to write on success, inside the daemon's model folder (``commands.model_dir``,
+        published in its status; default :func:`default_model_path` there).
     runs_dir : path, optional
         Where the daemon's run files are, seen from here (default: the paths it reports).
     keep_traces : bool
@@ -559,6 +560,11 @@ def calibrate(client, plan: CalibrationPlan | None = None, thresholds: Threshold
     if st["state"] != "disarmed" or st.get("ramping"):
         raise CommandError(f"the daemon is {st['state']}{' (ramping)' if st.get('ramping') else ''}: calibrate needs "
                            "the rig to itself; disarm it first (piezo-hil send disarm)")
+    # the daemon reloads models only from its model folder (commands.model_dir), seen from here
+    model_dir = (st.get("limits") or {}).get("model_dir")
+    if out is not None and model_dir is not None and not Path(out).resolve().is_relative_to(Path(model_dir)):
+        raise CommandError(f"--out {out} is outside the daemon's model folder {model_dir} (commands.model_dir): "
+                           "the daemon could not load the model; write it there, or set commands.model_dir")
     rig.log(f"daemon {st['rig']}: driver {(st.get('driver') or {}).get('name')}, {rig.fs:g} Hz, pacing "
             f"{(st.get('loop') or {}).get('pacing')}, model {st['model'].get('path')}")
     saved = {"shaper": dict(st["shaper"]), "hysteresis_compensation": bool(st["hysteresis_compensation"]),
@@ -566,7 +572,11 @@ def calibrate(client, plan: CalibrationPlan | None = None, thresholds: Threshold
                                                                         st["model"]["zeta"])}
     result = Calibration()
     opt = AnalysisOptions(keep_traces=4 if keep_traces else 0)
-    workdir = Path(tempfile.mkdtemp(prefix="piezo-hil-calibrate-"))
+    # the candidate goes where the daemon may read it (a temporary folder, removed at the end)
+    try:
+        workdir = Path(tempfile.mkdtemp(prefix=".piezo-hil-calibrate-", dir=model_dir))
+    except OSError:  # not writable from here: the daemon will say it cannot read the candidate
+        workdir = Path(tempfile.mkdtemp(prefix="piezo-hil-calibrate-"))
     loaded = None  # path of the model we loaded into the daemon, when it is not the saved one
     final_path: Path | None = None
     try:
@@ -631,7 +641,7 @@ def calibrate(client, plan: CalibrationPlan | None = None, thresholds: Threshold
                             "step": {k: after_step[k] for k in ("shaper", "target_um", "overshoot_percent",
                                                                 "settling_time_ms")}}
             final = dataclasses.replace(model, provenance={**model.provenance, "verification": verification})
-            target = Path(out) if out is not None else default_model_path(str(st["rig"]))
+            target = Path(out) if out is not None else default_model_path(str(st["rig"]), folder=model_dir)
             try:
                 written = save_model(final, target)
             except OSError as err:

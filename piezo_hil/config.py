@@ -5,8 +5,8 @@ field, the value and the bound. Cross-field checks that keep the actuator safe l
 here too (0 V inside the voltage range, a fault ramp the slew limit can follow, a
 buffer at least one block deep), so a config that loads is one the loop can run.
 
-Paths: ``model`` is resolved relative to the config file's folder; ``runs_dir`` is
-relative to the working directory (like ``--runs``).
+Paths: ``model`` and ``commands.model_dir`` are resolved relative to the config file's
+folder; ``runs_dir`` is relative to the working directory (like ``--runs``).
 """
 
 from __future__ import annotations
@@ -194,6 +194,13 @@ class CommandsConfig(_Section):
     max_rate_hz : float
         Commands accepted per second (token bucket, bursts up to ``queue_size``); the excess
         is shed before parsing, so a flood costs the loop (which shares the interpreter) little.
+    model_dir : Path or None
+        The only folder ``reload_model`` reads from (symlinks resolved; a relative command path
+        is taken from here); relative to the config file. Default: the folder of ``model``.
+        The configured ``model`` itself may always be reloaded.
+    max_model_bytes : int
+        Larger model files are refused. Reading and validating one holds the interpreter lock
+        the loop shares: 64 KiB take 2-4 ms (a model is about 2 KB), 1 MiB 27-50 ms.
     """
 
     queue_size: int = Field(64, ge=1, le=100_000)
@@ -202,6 +209,8 @@ class CommandsConfig(_Section):
     max_trajectory_samples: int = Field(1_200_000, ge=2)
     reply_timeout_s: float = Field(2.0, gt=0, le=600)
     max_rate_hz: float = Field(500.0, gt=0)
+    model_dir: Path | None = None
+    max_model_bytes: int = Field(1 << 16, ge=1024, le=1 << 24)
 
 
 class StatusConfig(_Section):
@@ -404,6 +413,11 @@ def config_from_dict(
     model = merged.get("model")
     if isinstance(model, str) and model and base_dir is not None and not Path(model).is_absolute():
         merged["model"] = str((base_dir / model).resolve())
+    commands = merged.get("commands")
+    if isinstance(commands, dict) and base_dir is not None:
+        value = commands.get("model_dir")
+        if isinstance(value, str) and value and not Path(value).is_absolute():
+            commands["model_dir"] = str((base_dir / value).resolve())
     security = merged.get("security")
     if isinstance(security, dict) and base_dir is not None:
         for name in ("dictionary_file", "password_file"):

@@ -45,6 +45,7 @@ import sys
 import threading
 import time
 import traceback
+from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
@@ -321,6 +322,15 @@ class _PreparedRun:
         self.token, self.label, self.model, self.used = token, label, model, False
 
 
+class _PreparedModel:
+    """A model file read and checked for ``reload_model``, with the shaper designed for it."""
+
+    __slots__ = ("model", "path", "stage", "shaper_key")
+
+    def __init__(self, model: CompensationModel, path: str, stage: ShaperStage, shaper_key: tuple) -> None:
+        self.model, self.path, self.stage, self.shaper_key = model, path, stage, shaper_key
+
+
 def _shaper_info(s: Shaper, stage: ShaperStage | None = None) -> dict[str, Any]:
     info: dict[str, Any] = {"name": s.name, "impulses": s.impulses, "omega_n_rad_s": s.omega_n, "zeta": s.zeta,
                             "duration_s": s.duration}
@@ -346,7 +356,7 @@ class ControlLoop:
     sink : LoopSink, optional
         Telemetry and recording (:class:`NullSink` by default).
     model_path : str, optional
-        Where the model came from (shown in status).
+        Where the model came from (shown in status; ``reload_model`` may read it again).
 
     Raises
     ------
@@ -388,6 +398,12 @@ class ControlLoop:
         self._publish_now = False
         self._io_error: str | None = None
         self._install_model(model, model_path)
+        # reload_model reads only inside this folder, or the model the daemon started with
+        home = config.model if config.model is not None else model_path
+        self._model_home = Path(home).resolve() if home is not None else None
+        folder = config.commands.model_dir if config.commands.model_dir is not None else (
+            self._model_home.parent if self._model_home is not None else None)
+        self._model_dir = Path(folder).resolve() if folder is not None else None
         try:
             design = self._design_shaper(comp.shaper, *self._shaper_override)
             self._shaper_stage = ShaperStage(design, fs)
@@ -571,15 +587,46 @@ class ControlLoop:
         if isinstance(command, ShaperCommand):
             return self._design_shaper(command.name, command.omega_n_rad_s, command.zeta)
         if isinstance(command, ReloadModel):
-            model = load_model(command.path)
-            model.pi.inverse()
-            return model
+            self._refuse_reload_unless_at_rest()  # before touching the file; checked again when applied
+            path = self._model_file(command.path)
+            model = load_model(path, max_bytes=self.config.commands.max_model_bytes,
+                               bound="commands.max_model_bytes", quiet=True, shown=command.path)
+            name, override = self._shaper_stage.shaper.name, self._shaper_override
+            stage = ShaperStage(self._design_shaper(name, *override, dynamics=model.dynamics), self._fs)
+            return _PreparedModel(model, str(path), stage, (name, override))
         if isinstance(command, (Arm, RunStart, RunStop)):
             if self._armed == isinstance(command, Arm):
                 return None  # nothing to open (if the state changes first, the loop opens the file itself)
             label = command.label if isinstance(command, (Arm, RunStart)) else self._session_label
             return self._prepare_run(label)
         return None
+
+    def _model_file(self, text: str) -> Path:
+        """The file ``reload_model`` may read for ``text``: inside ``commands.model_dir`` once
+        every symlink is resolved (a relative path is taken from there), or the configured model.
+
+        Raises
+        ------
+        CommandError
+            Naming the field and the bound; nothing says whether a file exists.
+        """
+        if self._model_dir is None:
+            raise CommandError("path: no model folder is configured (commands.model_dir, or model); "
+                               "reload_model reads no file")
+        given = Path(text)
+        try:
+            path = (given if given.is_absolute() else self._model_dir / given).resolve()
+        except (OSError, RuntimeError):  # a symlink loop
+            raise CommandError(f"cannot read model file {text}") from None
+        if path == self._model_home or path.is_relative_to(self._model_dir):
+            return path
+        raise CommandError(f"path = {text!r} is outside commands.model_dir = {str(self._model_dir)!r} "
+                           "(symlinks resolved); reload_model reads model files from there only")
+
+    def _refuse_reload_unless_at_rest(self) -> None:
+        if self._armed or self._ramping:
+            raise CommandError(f"refused in state '{self.state}'" + (" while ramping" if self._ramping else "")
+                               + ": disarm first")
 
     def _prepare_run(self, label: str) -> Any:
         """The next run file, created on the caller's thread (the loop thread must not wait for
@@ -1086,17 +1133,16 @@ class ControlLoop:
                 raise CommandError(f"cannot open the next run ({err}); the output ramps to 0 V") from None
             return {**ok, "run": path, "closed": closed, "label": label}
         if isinstance(cmd, ReloadModel):
-            if self._armed or self._ramping:
-                raise CommandError(f"refused in state '{self.state}'" + (" while ramping" if self._ramping else "")
-                                   + ": disarm first")
+            self._refuse_reload_unless_at_rest()  # the state may have changed since it was prepared
+            if prepared.shaper_key != (self._shaper_stage.shaper.name, self._shaper_override):
+                raise CommandError("refused: the shaper changed while the model file was read; send reload_model again")
             # what can fail comes first, so a refused reload changes nothing
-            stage = ShaperStage(self._design_shaper(self._shaper_stage.shaper.name, *self._shaper_override,
-                                                    dynamics=prepared.dynamics), self._fs)
-            state = _carry_play_state(self._model.pi.thresholds, self._tracker.state, prepared.pi.thresholds)
-            self._install_model(prepared, cmd.path, state)
-            self._shaper_stage = stage
+            model = prepared.model
+            state = _carry_play_state(self._model.pi.thresholds, self._tracker.state, model.pi.thresholds)
+            self._install_model(model, prepared.path, state)
+            self._shaper_stage = prepared.stage
             self._shaper_stage.reset(self._hold_ref)
-            self._event(k, "reload_model", path=cmd.path)
+            self._event(k, "reload_model", path=prepared.path)
             return {**ok, "model": self._model_info()}
         raise CommandError(f"unsupported command type {cmd.type!r}")
 
@@ -1241,7 +1287,8 @@ class ControlLoop:
                           "value_um": float(self._refgen.last_um)},
             "output_v": lim.last_v,
             "limits": {"v_min": lim.v_min, "v_max": lim.v_max, "slew_v_per_s": lim.slew_v_per_s,
-                       "reference_range_um": list(self._refgen.range_um)},
+                       "reference_range_um": list(self._refgen.range_um),
+                       "model_dir": None if self._model_dir is None else str(self._model_dir)},
             "fault": self._fault,
             "last_fault": self._last_fault,
             "run": dict(self._run) if self._run else None,

@@ -179,7 +179,7 @@ def model_from_dict(data: Any, source: str = "model", quiet: bool = False) -> Co
 
 
 def load_model(path: str | Path, *, max_bytes: int | None = None, bound: str = "max_bytes",
-               quiet: bool = False) -> CompensationModel:
+               quiet: bool = False, shown: str | None = None) -> CompensationModel:
     """Read and validate a model file.
 
     Parameters
@@ -193,6 +193,9 @@ def load_model(path: str | Path, *, max_bytes: int | None = None, bound: str = "
     quiet : bool
         For a file named by a remote client: one message for every failure to open or read
         (missing, not readable, not a regular file), and no content quoted in any error.
+    shown : str, optional
+        The file's name in messages (default ``path``), e.g. as the client gave it, not where
+        its symlinks lead.
 
     Raises
     ------
@@ -201,8 +204,9 @@ def load_model(path: str | Path, *, max_bytes: int | None = None, bound: str = "
         fails validation.
     """
     path = Path(path)
-    source = f"model file {path}"
-    raw = _read_bounded(path, max_bytes, bound, quiet, source)
+    shown = str(path) if shown is None else shown
+    source = f"model file {shown}"
+    raw = _read_bounded(path, max_bytes, bound, quiet, shown)
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as err:
@@ -220,28 +224,28 @@ def load_model(path: str | Path, *, max_bytes: int | None = None, bound: str = "
     return model_from_dict(data, source=source, quiet=quiet)
 
 
-def _read_bounded(path: Path, max_bytes: int | None, bound: str, quiet: bool, source: str) -> bytes:
+def _read_bounded(path: Path, max_bytes: int | None, bound: str, quiet: bool, shown: str) -> bytes:
     """The file's bytes: a regular file, opened without blocking, at most ``max_bytes``."""
     try:
         fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
     except OSError as err:
-        raise ConfigError(_cannot_read(path, source, err, quiet)) from None
+        raise ConfigError(_cannot_read(shown, err, quiet)) from None
     try:
         with os.fdopen(fd, "rb") as f:
             if not stat.S_ISREG(os.fstat(f.fileno()).st_mode):
-                raise ConfigError(_cannot_read(path, source, None, quiet))
+                raise ConfigError(_cannot_read(shown, None, quiet))
             raw = f.read() if max_bytes is None else f.read(max_bytes + 1)
     except OSError as err:
-        raise ConfigError(_cannot_read(path, source, err, quiet)) from None
+        raise ConfigError(_cannot_read(shown, err, quiet)) from None
     if max_bytes is not None and len(raw) > max_bytes:
-        raise ConfigError(f"{source}: larger than {bound} = {max_bytes} bytes")
+        raise ConfigError(f"model file {shown}: larger than {bound} = {max_bytes} bytes")
     return raw
 
 
-def _cannot_read(path: Path, source: str, err: OSError | None, quiet: bool) -> str:
+def _cannot_read(shown: str, err: OSError | None, quiet: bool) -> str:
     if quiet:
-        return f"cannot read model file {path}"
-    return f"{source}: cannot read ({'not a regular file' if err is None else err.strerror or err})"
+        return f"cannot read model file {shown}"
+    return f"model file {shown}: cannot read ({'not a regular file' if err is None else err.strerror or err})"
 
 
 def save_model(model: CompensationModel, path: str | Path) -> Path:

@@ -40,9 +40,14 @@ def free_port() -> int:
 class Daemon:
     """``python -m piezo_hil.cli serve --no-pace`` on the shipped default config."""
 
-    def __init__(self, runs: Path, port: int, rig: str) -> None:
-        cmd = [sys.executable, "-m", "piezo_hil.cli", "serve", "--rig", rig, "--runs", str(runs), "--no-pace",
-               "--listen", f"tcp/127.0.0.1:{port}"]
+    def __init__(self, runs: Path, port: int, rig: str, model_dir: Path) -> None:
+        # the shipped config, with a model folder holding the tests' temporary files
+        config = runs.parent / "daemon.toml"
+        config.write_text(config_path("daemon_sim.toml").read_text().replace(
+            'model = "model_sim.json"', f'model = {json.dumps(str(config_path("model_sim.json")))}').replace(
+            "[commands]\n", f"[commands]\nmodel_dir = {json.dumps(str(model_dir))}\n"))
+        cmd = [sys.executable, "-m", "piezo_hil.cli", "serve", "--config", str(config), "--rig", rig, "--runs",
+               str(runs), "--no-pace", "--listen", f"tcp/127.0.0.1:{port}"]
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         self.lines: queue.Queue[str] = queue.Queue()
         threading.Thread(target=lambda: [self.lines.put(x) for x in self.proc.stdout], daemon=True).start()
@@ -73,7 +78,7 @@ class Daemon:
 def daemon(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("calibrate")
     port = free_port()
-    d = Daemon(tmp / "runs", port, f"cal{port}")
+    d = Daemon(tmp / "runs", port, f"cal{port}", tmp_path_factory.getbasetemp())
     try:
         d.wait_serving()
         yield d
@@ -218,6 +223,16 @@ def test_an_armed_daemon_is_refused_untouched(daemon, capsys):
             c.command({"type": "disarm"})
 
 
+def test_a_model_file_the_daemon_could_not_load_is_refused_before_any_experiment(daemon, capsys):
+    before = status(daemon)
+    rc, fig, err = calibrate_cli(daemon, capsys, "--out", "/nonexistent/x.json")
+    assert rc == 1 and fig["passed"] is False and fig["model"] is None
+    assert (f"--out /nonexistent/x.json is outside the daemon's model folder {before['limits']['model_dir']} "
+            "(commands.model_dir)") in fig["error"]
+    now = status(daemon)
+    assert now["sample"] > before["sample"] and now["run"] is None and now["model"] == before["model"]
+
+
 def test_no_daemon_is_a_clear_error_exit_2(capsys):
     port = free_port()
     rc = main(["calibrate", "--rig", f"nobody{port}", "--connect", f"tcp/127.0.0.1:{port}", "--timeout", "0.5",
@@ -282,12 +297,13 @@ def test_default_model_path_is_timestamped_in_configs():
 # ----------------------------------------------------------------------------- reload_model, as calibrate uses it
 
 
-def _loop(shaper_name: str = "zvd"):
+def _loop(shaper_name: str, model_dir: Path):
     from drivers.sim import create as create_sim
     from piezo_hil.config import config_from_dict
     from piezo_hil.loop import ControlLoop
 
-    cfg = config_from_dict({"pacing": {"enabled": False}, "compensation": {"shaper": shaper_name}})
+    cfg = config_from_dict({"pacing": {"enabled": False}, "compensation": {"shaper": shaper_name},
+                            "commands": {"model_dir": str(model_dir)}})
     return ControlLoop(cfg, create_sim({}), load_model(config_path("model_sim.json")))
 
 
@@ -305,11 +321,11 @@ def _wait(loop, k: int) -> None:
 
 
 @pytest.fixture
-def running_loop():
+def running_loop(tmp_path):
     loops = []
 
     def start(shaper_name: str = "zvd"):
-        loop = _loop(shaper_name)
+        loop = _loop(shaper_name, tmp_path)  # reload_model reads the test's files
         thread = threading.Thread(target=loop.run, daemon=True)
         thread.start()
         loops.append((loop, thread))

@@ -257,7 +257,7 @@ def test_bad_commands_change_nothing():
         r = send(loop, {"type": "shaper", "name": "zv", "zeta": 0.99})
         assert r["ok"] is True  # a valid (if odd) design is accepted
         r = send(loop, {"type": "reload_model", "path": "/nonexistent/m.json"})
-        assert not r["ok"] and "cannot read" in r["error"]
+        assert not r["ok"] and "refused in state 'armed': disarm first" in r["error"]
         r = send(loop, {"type": "reload_model", "path": "configs/daemon_sim.json"})
         assert not r["ok"]
         after = loop.status()
@@ -550,3 +550,118 @@ def test_a_self_clocked_driver_paces_the_loop():
     assert st["pacing"] == "driver", "the driver's clock, whatever pacing.enabled says"
     assert st["sample"] <= st["elapsed_s"] * FS + 3 * N, "the loop cannot outrun the driver's clock"
     assert st["lateness_us"]["p50"] is not None
+
+
+# ----------------------------------------------------------------------------- reload_model (issue 9, findings 7, 8)
+
+
+def _model_file(folder, name: str = "m.json", **changes):
+    import dataclasses
+
+    from piezo_hil.modelfile import save_model
+
+    folder.mkdir(parents=True, exist_ok=True)
+    return save_model(dataclasses.replace(make_model(), **changes), folder / name)
+
+
+def test_reload_model_is_refused_while_armed_before_the_file_is_read_and_bounded_in_size(tmp_path, monkeypatch):
+    """Finding 7: the armed check comes first, the file size is bounded, parsing happens on the
+    caller's thread, and a state change while the file is read is caught when applied."""
+    import piezo_hil.loop as loop_module
+
+    reads: list[str] = []
+    real_load = loop_module.load_model
+
+    def spy(path, **kw):
+        reads.append(threading.current_thread().name)
+        return real_load(path, **kw)
+
+    monkeypatch.setattr(loop_module, "load_model", spy)
+    path = _model_file(tmp_path, gain_um_per_v=0.3)
+    loop, sink = make_loop({"commands": {"model_dir": str(tmp_path), "max_model_bytes": 4096}})
+    loop_thread = threading.Thread(target=loop.run, name="the-loop", daemon=True)
+    loop_thread.start()
+    try:
+        assert send(loop, {"type": "arm"})["ok"]
+        r = send(loop, {"type": "reload_model", "path": str(path)})
+        assert r == {"ok": False, "error": "reload_model: refused in state 'armed': disarm first"}
+        assert reads == [], "the file was read although the loop was armed"
+        d = send(loop, {"type": "disarm"})
+        sink.wait_for_sample(d["ramp_end_sample"] + 2 * N)
+        # too large: refused naming the bound
+        big = tmp_path / "big.json"
+        big.write_text(path.read_text()[:-1] + ', "pad": "' + "x" * 5000 + '"}')
+        r = send(loop, {"type": "reload_model", "path": str(big)})
+        assert r["ok"] is False and r["error"] == (f"reload_model: model file {big}: larger than "
+                                                   "commands.max_model_bytes = 4096 bytes")
+        assert loop.model.gain_um_per_v == 0.375
+        # the loop arms while the file is being read: the reload is refused when applied
+        def arm_meanwhile(p, **kw):
+            model = spy(p, **kw)
+            assert send(loop, {"type": "arm"})["ok"]
+            return model
+
+        monkeypatch.setattr(loop_module, "load_model", arm_meanwhile)
+        r = send(loop, {"type": "reload_model", "path": str(path)})
+        assert r["ok"] is False and "refused in state 'armed': disarm first" in r["error"] and "sample" in r
+        assert loop.model.gain_um_per_v == 0.375
+        assert reads and "the-loop" not in reads, reads  # parsed on the submitting thread
+        d = send(loop, {"type": "disarm"})
+        sink.wait_for_sample(d["ramp_end_sample"] + 2 * N)
+        monkeypatch.setattr(loop_module, "load_model", spy)
+        assert send(loop, {"type": "reload_model", "path": str(path)})["ok"]
+        assert loop.model.gain_um_per_v == 0.3
+    finally:
+        loop.request_stop("test done")
+        loop_thread.join(30)
+
+
+def test_reload_model_reads_only_the_model_folder_and_reveals_nothing(tmp_path):
+    """Finding 8: no file content in any error, one message for missing / unreadable / not a
+    file, and no path outside commands.model_dir (symlinks resolved)."""
+    import os
+
+    folder = tmp_path / "models"
+    _model_file(folder, "good.json", gain_um_per_v=0.3)
+    outside = _model_file(tmp_path / "elsewhere", "outside.json")
+    (folder / "secret.json").write_text('{"db_password": "hunter2", "format": "hunter3"}')
+    (folder / "dir.json").mkdir()
+    (folder / "dangling.json").symlink_to(folder / "nowhere.json")
+    (folder / "link.json").symlink_to(outside)
+    os.mkfifo(folder / "fifo.json")  # opening it for reading would block: refused without opening it so
+    loop, sink = make_loop({"commands": {"model_dir": str(folder)}})
+    with running(loop):
+        r = send(loop, {"type": "reload_model", "path": str(folder / "secret.json")})
+        assert r["ok"] is False and "hunter" not in r["error"] and "db_password" not in r["error"], r
+        assert "a field that is not part of the model format" in r["error"]
+        errors = {}
+        for name in ("missing.json", "dir.json", "dangling.json", "fifo.json"):
+            r = send(loop, {"type": "reload_model", "path": str(folder / name)})
+            errors[name] = r["error"].replace(name, "X")
+        assert set(errors.values()) == {f"reload_model: cannot read model file {folder / 'X'}"}, errors
+        for path in (str(outside), str(folder / "link.json"), str(folder / ".." / "elsewhere" / "outside.json"),
+                     "../elsewhere/outside.json"):
+            r = send(loop, {"type": "reload_model", "path": path})
+            assert r["ok"] is False and r["error"] == (
+                f"reload_model: path = {path!r} is outside commands.model_dir = {str(folder)!r} (symlinks "
+                "resolved); reload_model reads model files from there only"), r
+        assert loop.model.gain_um_per_v == 0.375
+        r = send(loop, {"type": "reload_model", "path": "good.json"})  # relative: from the model folder
+        assert r["ok"] and r["model"]["path"] == str(folder / "good.json") and r["model"]["gain_um_per_v"] == 0.3
+        assert loop.status()["limits"]["model_dir"] == str(folder)
+    assert not any("hunter" in repr(c) for c in sink.commands)
+
+
+def test_reload_model_without_a_model_folder_reads_nothing_but_the_configured_model_comes_back(tmp_path):
+    path = _model_file(tmp_path / "a", "start.json")
+    other = _model_file(tmp_path / "a", "other.json", gain_um_per_v=0.3)
+    cfg = config_from_dict({"pacing": {"enabled": False}, "commands": {"model_dir": str(tmp_path / "b")}})
+    loop = ControlLoop(cfg, create_sim({}), make_model(), MemorySink(), model_path=str(path))
+    with running(loop):
+        assert "is outside commands.model_dir" in send(loop, {"type": "reload_model", "path": str(other)})["error"]
+        assert send(loop, {"type": "reload_model", "path": str(path)})["ok"]  # the daemon's own model
+    loop, _ = make_loop()  # no model file and no folder configured
+    with running(loop):
+        r = send(loop, {"type": "reload_model", "path": str(path)})
+        assert r["error"] == ("reload_model: path: no model folder is configured (commands.model_dir, or model); "
+                              "reload_model reads no file")
