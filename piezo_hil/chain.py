@@ -15,9 +15,22 @@ state) and the kernels' scratch (commanded voltage, tracker output) is one array
 The tracker (the direct PI model, following the actuator's operator state) runs before the
 driver gets the block; the scratch keeps the limiter's and the tracker's state from before
 the block, so a block the driver refused can be taken back (:func:`undo_block`).
+
+Bumpless transfer (:func:`start_transfer`): when the compensator changes while armed (PI
+inverse on or off), the new one would map the same shaped reference to another voltage (6.8 V
+in one sample after a 15 um sine). Its input starts instead at the deflection that makes it
+give the voltage on the actuator now (the tracked deflection for the PI inverse from the
+matched state, ``v gain`` for the linear gain), and the offset to the shaped reference fades
+out as a raised cosine, ``offset (1 + cos(pi j / n)) / 2`` at sample ``j < n``: the first
+voltage is the last one plus the usual per-sample change, the slope is continuous at both
+ends, and over ``n`` samples of ``N`` resonance periods the residual vibration is about
+``1 / (N^2 - 1)`` of the offset. The shaped signal the loop hands on includes the offset (it
+is the compensator's input), so ``P(voltage) = shaped`` holds throughout.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 from numba import njit
@@ -28,7 +41,10 @@ from .stages.limiter import limiter_kernel
 from .stages.pi import pi_kernel
 from .stages.shaper import shaper_kernel
 
-__all__ = ["chain_kernel", "output_kernel", "chain_scratch", "compensate_block", "output_block", "undo_block"]
+__all__ = ["chain_kernel", "output_kernel", "chain_scratch", "compensate_block", "output_block", "undo_block",
+           "start_transfer", "transfer_left"]
+
+_TRANSFER = 3  # the scratch's last values: [offset (um), samples done, samples in the transfer]
 
 _NO_PI = (np.zeros((3, 1)),)  # a typed placeholder when the compensator is 1/gain
 
@@ -92,7 +108,8 @@ def _chain_kernel_py(ref_kind, ref_params, ref_table, ref_lo, ref_hi, ref_flag, 
     flags : ndarray, uint8, shape (N,)
         Set to ``base_flags`` plus every stage's bits.
     scratch : ndarray
-        From :func:`chain_scratch`, as in :func:`output_kernel`.
+        From :func:`chain_scratch`, as in :func:`output_kernel`; its last three values are the
+        bumpless transfer in progress (:func:`start_transfer`), added to ``shaped``.
     """
     n = ref.shape[0]
     taps = shaper_ints.shape[0] - 1
@@ -100,6 +117,14 @@ def _chain_kernel_py(ref_kind, ref_params, ref_table, ref_lo, ref_hi, ref_flag, 
     vcmd = scratch[v0:v0 + n]
     reference_kernel(ref_kind, j0, ref_params, ref_table, ref_lo, ref_hi, base_flags, ref_flag, ref, flags)
     shaper_kernel(ref, shaper_ints[1:], shaper_floats[:taps], shaper_floats[taps:], shaper_ints[:1], shaped)
+    t = scratch.shape[0] - 3
+    if scratch[t + 1] < scratch[t + 2]:  # a bumpless transfer: the offset fades out as a raised cosine
+        offset, done, total = scratch[t], scratch[t + 1], scratch[t + 2]
+        for i in range(n):
+            j = done + i
+            if j < total:
+                shaped[i] += offset * 0.5 * (1.0 + math.cos(math.pi * j / total))
+        scratch[t + 1] = min(done + n, total)
     if use_pi:
         pi_kernel(shaped, pi_inverse[0], pi_inverse[1], pi_inverse[2], vcmd)
     else:
@@ -115,9 +140,34 @@ def chain_scratch(block_size: int, tracker: PIStage) -> np.ndarray:
     """The kernels' scratch for blocks of up to ``block_size`` samples and this tracker.
 
     Layout: the limiter's and the tracker's state from before the last block
-    (``1 + n_operators``), the commanded voltage, the tracker's output (``block_size`` each).
+    (``1 + n_operators``), the commanded voltage, the tracker's output (``block_size`` each),
+    the bumpless transfer (3: offset, samples done, samples in all; none at first).
     """
-    return np.zeros(1 + tracker.kernel_args[0].shape[1] + 2 * int(block_size))
+    return np.zeros(1 + tracker.kernel_args[0].shape[1] + 2 * int(block_size) + _TRANSFER)
+
+
+def start_transfer(scratch: np.ndarray, offset_um: float, n_samples: int) -> None:
+    """Start a bumpless transfer: the next armed blocks add ``offset_um`` to the compensator's
+    input, fading out as a raised cosine over ``n_samples`` (any transfer in progress ends).
+
+    Parameters
+    ----------
+    scratch : ndarray
+        From :func:`chain_scratch`.
+    offset_um : float
+        The new compensator's input that reproduces the actuator's voltage now, minus the
+        last shaped reference (um); finite.
+    n_samples : int
+        Length of the fade (samples); 0 ends any transfer.
+    """
+    t = scratch.shape[0] - _TRANSFER
+    scratch[t:] = (float(offset_um), 0.0, float(max(0, int(n_samples))))
+
+
+def transfer_left(scratch: np.ndarray) -> int:
+    """Samples of the bumpless transfer still to come (0: none in progress)."""
+    t = scratch.shape[0] - _TRANSFER
+    return int(scratch[t + 2] - scratch[t + 1])
 
 
 def compensate_block(reference: ReferenceGenerator, shaper: ShaperStage, compensator: PIStage | None,

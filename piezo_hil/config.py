@@ -168,12 +168,18 @@ class CompensationConfig(_Section):
     """The chain at start-up; commands change it at run time.
 
     ``omega_n_rad_s`` / ``zeta`` override the model's dynamics for the shaper design.
+    ``transfer_ms``: switching the compensation (or the shaper) while armed is bumpless: the
+    new compensator starts from the voltage on the actuator and the difference to the shaped
+    reference fades out over this time as a raised cosine (:mod:`piezo_hil.chain`); 20 ms is
+    ten periods of the shipped model's resonance, leaving under 1 % of the difference as
+    vibration.
     """
 
     shaper: str = Field("zvd", min_length=1)
     omega_n_rad_s: float | None = Field(None, gt=0)
     zeta: float | None = Field(None, ge=0, lt=1)
     hysteresis_compensation: bool = True
+    transfer_ms: float = Field(20.0, gt=0, le=10_000)
 
 
 class CommandsConfig(_Section):

@@ -53,7 +53,7 @@ from numba import njit
 
 from . import telemetry as T
 from .batch import BlockBatch, batch_blocks
-from .chain import chain_scratch, compensate_block, output_block, undo_block
+from .chain import chain_scratch, compensate_block, output_block, start_transfer, undo_block
 from .commands import (
     Arm,
     CommandLimits,
@@ -393,6 +393,7 @@ class ControlLoop:
         comp = config.compensation
         self._shaper_override = (comp.omega_n_rad_s, comp.zeta)
         self._hyst = comp.hysteresis_compensation
+        self._transfer_n = max(1, int(round(comp.transfer_ms * fs / 1000.0)))
         self._sample = 0
         self._written = 0
         self._publish_now = False
@@ -1110,15 +1111,24 @@ class ControlLoop:
                 stage.reset(self._hold_ref)
             self._shaper_stage = stage
             self._shaper_override = (cmd.omega_n_rad_s, cmd.zeta)
+            if self._armed:  # bumpless: the compensator's input goes on from its last value
+                self._bumpless(float(self._cur[1][-1]))
             info = _shaper_info(prepared, stage)
             self._event(k, "shaper", shaper=info)
             return {**ok, "shaper": info}
         if isinstance(cmd, HysteresisCompensation):
-            if self._armed:
-                self._pi = PIStage.inverse_of(self._model.pi, self._tracker.state) if cmd.enabled else None
+            transfer: dict[str, Any] = {}
+            if self._armed and cmd.enabled != self._hyst:
+                # bumpless: the new compensator's input starts where it gives the voltage on the
+                # actuator now (the inverse from the matched state maps the tracked deflection to
+                # it), then fades to the shaped reference (piezo_hil.chain)
+                pi = PIStage.inverse_of(self._model.pi, self._tracker.state) if cmd.enabled else None
+                now_um = self._tracker.output() if cmd.enabled else self._limiter.last_v * self._model.gain_um_per_v
+                self._pi = pi
+                transfer = self._bumpless(now_um)
             self._hyst = cmd.enabled
-            self._event(k, "hysteresis_compensation", enabled=cmd.enabled)
-            return {**ok, "enabled": cmd.enabled}
+            self._event(k, "hysteresis_compensation", enabled=cmd.enabled, **transfer)
+            return {**ok, "enabled": cmd.enabled, **transfer}
         if isinstance(cmd, (RunStart, RunStop)):
             self._refuse_unless_armed(cmd)
             if self._ramping:
@@ -1145,6 +1155,17 @@ class ControlLoop:
             self._event(k, "reload_model", path=prepared.path)
             return {**ok, "model": self._model_info()}
         raise CommandError(f"unsupported command type {cmd.type!r}")
+
+    def _bumpless(self, input_um: float) -> dict[str, Any]:
+        """Start a bumpless transfer to the chain now installed: its compensator's input is
+        ``input_um`` at the next sample, fading to the shaped reference over ``compensation.transfer_ms``."""
+        stage = self._shaper_stage
+        shaped_um = float(np.dot(stage.weights, stage.state[-1 - stage.delays]))  # its last output
+        offset = input_um - shaped_um
+        if not math.isfinite(offset):
+            offset = 0.0
+        start_transfer(self._scratch, offset, self._transfer_n)
+        return {"transfer_offset_um": offset, "transfer_samples": self._transfer_n}
 
     def _arm(self, label: str, k: int, prepared: _PreparedRun | None = None) -> dict[str, Any]:
         if self._armed:
@@ -1174,6 +1195,7 @@ class ControlLoop:
         path = self._open_run(label, k, prepared)  # RecordingError: refused, nothing changed
         self._session_label = label
         self._pi = pi
+        start_transfer(self._scratch, 0.0, 0)  # the chain starts bumpless: no transfer left from before
         self._refgen.start(hold_program(start), k)
         self._shaper_stage.reset(start)
         self._sensor_state[1] = 0.0

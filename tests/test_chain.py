@@ -14,6 +14,8 @@ from piezo_hil.chain import (
     compensate_block,
     output_block,
     output_kernel,
+    start_transfer,
+    transfer_left,
     undo_block,
 )
 from piezo_hil.hysteresis import PIModel
@@ -110,3 +112,30 @@ def test_undo_puts_limiter_and_tracker_back_as_before_the_block():
     np.testing.assert_array_equal(tracker.state, z1)
     # the tracker's output is the direct model's response to the limited voltage
     np.testing.assert_allclose(track[-1], MODEL.run(np.concatenate([np.linspace(0.0, 20.0, N), volt]))[-1])
+
+
+@pytest.mark.parametrize("chain", [chain_kernel, _chain_kernel_py], ids=["numba", "python"])
+def test_a_bumpless_transfer_adds_a_raised_cosine_to_the_compensator_input(chain):
+    """Issue 9, finding 6: the offset fades as offset (1 + cos(pi j / n)) / 2, then nothing."""
+    a, b = stages(), stages()
+    sa, sb = chain_scratch(N, a[4]), chain_scratch(N, b[4])
+    n, offset = 50, -2.5
+    start_transfer(sa, offset, n)
+    assert transfer_left(sa) == n and transfer_left(sb) == 0
+    got, plain = [], []
+    for k in range(40, 40 + 5 * N, N):
+        for (ref_gen, shp, pi, lim, tracker), scratch, keep in ((a, sa, got), (b, sb, plain)):
+            ref, shaped, volt, flags = np.zeros(N), np.zeros(N), np.zeros(N), np.zeros(N, np.uint8)
+            chain(*ref_gen.kernel_args, k - ref_gen.start_sample, T.FLAG_ARMED, *shp.kernel_args, True,
+                  *pi.kernel_args, 2.5, *lim.kernel_args, *tracker.kernel_args, ref, shaped, volt, flags, scratch)
+            keep.append((shaped, volt))
+    shaped_a, volt_a = (np.concatenate([g[i] for g in got]) for i in (0, 1))
+    shaped_b = np.concatenate([p[0] for p in plain])
+    j = np.arange(5 * N)
+    np.testing.assert_allclose(shaped_a - shaped_b, np.where(j < n, offset * 0.5 * (1 + np.cos(np.pi * j / n)), 0.0),
+                               atol=1e-12)
+    assert transfer_left(sa) == 0
+    # the compensator saw the offset input: the direct model of its voltage gives it back
+    np.testing.assert_allclose(MODEL.run(volt_a), shaped_a, atol=1e-9)
+    start_transfer(sa, 1.0, 0)
+    assert transfer_left(sa) == 0

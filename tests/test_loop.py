@@ -665,3 +665,87 @@ def test_reload_model_without_a_model_folder_reads_nothing_but_the_configured_mo
         r = send(loop, {"type": "reload_model", "path": str(path)})
         assert r["error"] == ("reload_model: path: no model folder is configured (commands.model_dir, or model); "
                               "reload_model reads no file")
+
+
+# ----------------------------------------------------------------------------- bumpless switching (issue 9, finding 6)
+
+
+def _resonance_amplitude(y: np.ndarray, f_hz: float) -> float:
+    """Amplitude (um) of the component of ``y`` at ``f_hz``: least squares with an affine trend."""
+    t = np.arange(y.shape[0]) / FS
+    basis = np.column_stack([np.sin(2 * np.pi * f_hz * t), np.cos(2 * np.pi * f_hz * t), np.ones_like(t), t])
+    c = np.linalg.lstsq(basis, y, rcond=None)[0]
+    return float(np.hypot(c[0], c[1]))
+
+
+def _max_inverse_slope_v_per_um(model: CompensationModel, hysteresis: bool) -> float:
+    """The compensator's steepest slope: 1 / (smallest partial sum of the PI weights), or 1 / gain."""
+    return 1.0 / float(np.min(np.cumsum(model.pi.weights))) if hysteresis else 1.0 / model.gain_um_per_v
+
+
+@pytest.mark.parametrize("before, after", [(False, True), (True, False)], ids=["on", "off"])
+def test_switching_hysteresis_compensation_while_armed_is_bumpless(before, after):
+    """Holding 0 um after a 15 um sine, switching the PI inverse gave a 6.83 V step in one sample
+    and 0.87 um of ringing at the resonance. Now the voltage moves no faster than the transfer's
+    fade allows, the resonance stays quiet, and the compensator's state is the actuator's."""
+    from piezo_hil.modelfile import load_model
+    from piezo_hil.paths import config_path
+
+    model = load_model(config_path("model_sim.json"))
+    loop, sink = make_loop({"compensation": {"hysteresis_compensation": before, "shaper": "zvd"}}, model=model)
+    with running(loop):
+        send(loop, {"type": "arm"})
+        sine = send(loop, {"type": "sine", "amplitude_um": 15.0, "frequency_hz": 5.0, "cycles": 1.25})
+        sink.wait_for_sample(sine["end_sample"] + 4000)
+        hold = send(loop, {"type": "step", "target_um": 0.0})
+        sink.wait_for_sample(hold["sample"] + 4000)
+        switch = send(loop, {"type": "hysteresis_compensation", "enabled": after})
+        n = 400  # compensation.transfer_ms = 20 ms
+        sink.wait_for_sample(switch["sample"] + n + 2000)
+    sig = sink.signals()
+    i = int(np.searchsorted(sig["sample"], switch["sample"]))
+    v, y, shaped = sig["voltage_v"], sig["deflection_um"], sig["shaped_um"]
+    assert np.all(np.diff(v[i - 2000:i]) == 0.0)  # holding: the voltage was constant before the switch
+    # what the new compensator must be asked for to keep the voltage, minus the reference
+    now_um = model.pi.run(v[:i])[-1] if after else v[i - 1] * model.gain_um_per_v
+    offset = now_um - shaped[i - 1]
+    assert 1.0 < abs(offset) < 5.0  # the remanence the two compensators disagree about
+    # the fastest the fade moves the compensator's input, through its steepest slope
+    fade_v = np.pi / 2 * abs(offset) / n * _max_inverse_slope_v_per_um(model, after)
+    steps = np.abs(np.diff(v[i - 1:i + n + 2000]))
+    assert steps.max() <= 1.05 * fade_v, f"{steps.max():.3f} V in one sample, the fade allows {fade_v:.3f} V"
+    assert fade_v < 400_000.0 / FS / 100  # well below the slew limit (20 V per sample)
+    f_n = model.dynamics.omega_n / (2 * np.pi)
+    during, after_fade = _resonance_amplitude(y[i:i + n], f_n), _resonance_amplitude(y[i + n:i + 2 * n], f_n)
+    assert during < 0.05 and after_fade < 0.01, (during, after_fade)
+    # the compensator's state is carried: from the switch on, the compensator's input (the shaped
+    # signal, fade included) is what it asked of the actuator
+    end = i + n + 2000
+    if after:
+        np.testing.assert_allclose(model.pi.run(v[:end])[i:], shaped[i:end], atol=1e-9)
+    else:
+        np.testing.assert_allclose(v[i:end] * model.gain_um_per_v, shaped[i:end], atol=1e-9)
+    np.testing.assert_allclose(shaped[i + n:end], 0.0, atol=1e-12)  # the fade is over: the reference again
+    assert switch["transfer_samples"] == n and switch["transfer_offset_um"] == pytest.approx(offset, abs=1e-9)
+
+
+def test_switching_the_shaper_while_moving_is_bumpless():
+    """zvd -> zvdd mid-sine gave a 3.7 V step (the shapers' outputs differ by their delays)."""
+    from piezo_hil.modelfile import load_model
+    from piezo_hil.paths import config_path
+
+    model = load_model(config_path("model_sim.json"))
+    loop, sink = make_loop({"compensation": {"shaper": "zvd"}}, model=model)
+    with running(loop):
+        send(loop, {"type": "arm"})
+        sine = send(loop, {"type": "sine", "amplitude_um": 14.0, "frequency_hz": 20.0, "cycles": 40})
+        sink.wait_for_sample(sine["sample"] + 2000)
+        switch = send(loop, {"type": "shaper", "name": "zvdd"})
+        sink.wait_for_sample(switch["sample"] + 1000)
+        assert switch["sample"] + 1000 < sine["end_sample"]
+    sig = sink.signals()
+    i = int(np.searchsorted(sig["sample"], switch["sample"]))
+    v = sig["voltage_v"]
+    usual = np.abs(np.diff(v[i - 2000:i])).max()  # the sine's per-sample change
+    steps = np.abs(np.diff(v[i - 1:i + 1000]))
+    assert steps.max() <= 1.1 * usual + 0.05, (steps.max(), usual)
