@@ -12,7 +12,10 @@ A paced loop hands every block to the sink at once; an unpaced one gathers up to
 before anything else reaches the sink (:mod:`piezo_hil.batch`).
 
 When not armed (disarmed, faulted, or ramping down) the chain is replaced by the ramp
-to 0 V, still through the limiter, so the slew limit holds on every path.
+to 0 V, still through the limiter, so the slew limit holds on every path. Arming starts
+the chain at the voltage on the actuator; switching the compensation or the shaper while
+armed does too, and fades the difference out over ``compensation.transfer_ms``
+(:func:`piezo_hil.chain.start_transfer`).
 
 States: ``disarmed`` (0 V), ``armed``, ``fault`` (0 V, waits for ``arm`` or ``disarm``).
 A fault (driver error, sensor invalid or stuck beyond the configured count, an overrun
