@@ -19,6 +19,8 @@ the block, so a block the driver refused can be taken back (:func:`undo_block`).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numba import njit
 
@@ -93,6 +95,12 @@ def _chain_kernel_py(ref_kind, ref_params, ref_table, ref_lo, ref_hi, ref_flag, 
         Set to ``base_flags`` plus every stage's bits.
     scratch : ndarray
         From :func:`chain_scratch`, as in :func:`output_kernel`.
+
+    Returns
+    -------
+    int
+        The index of the block's first sample whose shaped reference, commanded voltage or
+        limited voltage is not finite, or -1 if every sample is finite.
     """
     n = ref.shape[0]
     taps = shaper_ints.shape[0] - 1
@@ -106,6 +114,10 @@ def _chain_kernel_py(ref_kind, ref_params, ref_table, ref_lo, ref_hi, ref_flag, 
         for i in range(n):
             vcmd[i] = shaped[i] * inv_gain
     output_kernel(vcmd, limiter_params, clamped_flag, slew_flag, tracker, volt, flags, scratch)
+    for i in range(n):  # a stage gone wrong must not go unnoticed: the caller faults
+        if not (math.isfinite(shaped[i]) and math.isfinite(vcmd[i]) and math.isfinite(volt[i])):
+            return i
+    return -1
 
 
 chain_kernel = njit(cache=True)(_chain_kernel_py)
@@ -123,8 +135,8 @@ def chain_scratch(block_size: int, tracker: PIStage) -> np.ndarray:
 def compensate_block(reference: ReferenceGenerator, shaper: ShaperStage, compensator: PIStage | None,
                      inv_gain: float, limiter: LimiterStage, tracker: PIStage, first_sample: int, base_flags: int,
                      ref: np.ndarray, shaped: np.ndarray, volt: np.ndarray, flags: np.ndarray,
-                     scratch: np.ndarray) -> None:
-    """One armed block through every stage (one kernel call; no checks: the hot path).
+                     scratch: np.ndarray) -> int:
+    """One armed block through every stage (one kernel call; no checks but one: the hot path).
 
     Parameters
     ----------
@@ -140,12 +152,20 @@ def compensate_block(reference: ReferenceGenerator, shaper: ShaperStage, compens
         The block's flags (overwritten).
     scratch : ndarray
         From :func:`chain_scratch` for ``tracker`` and at least ``N`` samples.
+
+    Returns
+    -------
+    int
+        -1 if every shaped, commanded and limited sample is finite, else the first index that
+        is not (the caller faults; :func:`chain_kernel`). The commanded voltage is in
+        ``scratch[1 + M:1 + M + N]`` (``M`` the tracker's operators).
     """
     pa = _NO_PI if compensator is None else compensator.kernel_args
-    chain_kernel(*reference.kernel_args, first_sample - reference.start_sample, base_flags,
+    bad = chain_kernel(*reference.kernel_args, first_sample - reference.start_sample, base_flags,
                  *shaper.kernel_args, compensator is not None, *pa, inv_gain,
                  *limiter.kernel_args, *tracker.kernel_args, ref, shaped, volt, flags, scratch)
     reference.last_um = ref[-1]
+    return bad
 
 
 def output_block(limiter: LimiterStage, tracker: PIStage, vcmd: np.ndarray, volt: np.ndarray, flags: np.ndarray,

@@ -49,6 +49,13 @@ __all__ = [
     "Command",
     "COMMAND_TYPES",
     "CommandLimits",
+    "SHAPER_OMEGA_BAND",
+    "SHAPER_MIN_SAMPLES_PER_PERIOD",
+    "SHAPER_MAX_ZETA",
+    "DEFAULT_SHAPER_PERIODS",
+    "DYNAMIC_SLACK",
+    "shaper_mode_error",
+    "mode_gain",
     "parse_command",
     "error_reply",
 ]
@@ -56,22 +63,63 @@ __all__ = [
 _LABEL = r"^[A-Za-z0-9][A-Za-z0-9 _.+-]{0,63}$"
 
 
+SHAPER_OMEGA_BAND = (0.25, 4.0)
+"""A shaper's design ``omega_n`` lies within these multiples of the model's identified one.
+
+Two octaves either side: wider than any identification error or drift of the mode a shaper
+is meant for (a ZV shaper leaves 5 % vibration at 0.93..1.07 times its design frequency,
+the 3-hump EI at 0.6..1.4), narrow enough that the shaper's delays stay a few resonance
+periods (the history) and its taps resolve the mode (:data:`SHAPER_MIN_SAMPLES_PER_PERIOD`)."""
+
+SHAPER_MIN_SAMPLES_PER_PERIOD = 8.0
+"""A shaper's design mode has at least this many loop samples per undamped period (at 20 kHz:
+``omega_n <= 15,708`` rad/s, 2.5 kHz). The exact discretisation needs 4 per damped period;
+below 8 a one-sample tap error is more than 45 degrees of the mode's phase."""
+
+SHAPER_MAX_ZETA = 0.5
+"""Largest design damping ratio of a shaper command. Shapers are for lightly damped modes
+(the identified one is about 0.03); at 0.5 the step response overshoots 16 %, the damped
+period is 1.15 times the undamped one, and a ZV shaper's second impulse is 14 %."""
+
+DYNAMIC_SLACK = 0.02
+"""How far a sine's predicted deflection (amplitude times the mode's gain) may exceed the
+identified output range, as a fraction of its half-width: the gain is 1.02 at 0.14 times
+the resonance, so slow sines are bounded by the range alone."""
+
+DEFAULT_SHAPER_PERIODS = 8.0
+"""Default bound on a shaper's duration (its largest delay), in periods of the model's
+identified mode: the 3-hump EI shaper, the longest (2 periods of its design mode), at the
+lowest design frequency (:data:`SHAPER_OMEGA_BAND`, a quarter) lasts 8."""
+
+
 @dataclass(frozen=True)
 class CommandLimits:
     """Bounds a command is checked against (from the config and the model).
+
+    Build the rig's with :meth:`for_model`; the defaults check nothing rig-dependent.
 
     Attributes
     ----------
     output_range_um : (float, float)
         Identified deflection range of the model: references must stay inside.
     sample_rate_hz : float
-        Loop sample rate; sine frequencies must be below Nyquist.
+        Loop sample rate; sine frequencies must be below Nyquist, trajectory points no
+        closer than one sample period.
     max_trajectory_samples : int
-        Longest trajectory after resampling to the loop rate.
+        Longest trajectory or sine after resampling to the loop rate.
     max_payload_bytes : int
         Larger payloads are refused before parsing.
     shaper_names : tuple of str, optional
         Accepted shaper names (empty: not checked here).
+    dynamics : (float, float), optional
+        The model's identified mode ``(omega_n rad/s, zeta)``: a sine's amplitude, times the
+        mode's gain at its frequency, must stay inside the output range (None: not checked).
+    shaper_omega_n_rad_s : (float, float)
+        Inclusive band of a shaper command's ``omega_n_rad_s``.
+    shaper_max_zeta : float
+        Largest ``zeta`` of a shaper command (inclusive).
+    max_shaper_delay_s : float
+        Longest shaper (its largest delay, s); checked by the loop once the shaper is designed.
     """
 
     output_range_um: tuple[float, float] = (-math.inf, math.inf)
@@ -79,9 +127,72 @@ class CommandLimits:
     max_trajectory_samples: int = 1_200_000
     max_payload_bytes: int = 1 << 20
     shaper_names: tuple[str, ...] = ()
+    dynamics: tuple[float, float] | None = None
+    shaper_omega_n_rad_s: tuple[float, float] = (0.0, math.inf)
+    shaper_max_zeta: float = 1.0
+    max_shaper_delay_s: float = math.inf
+
+    @classmethod
+    def for_model(cls, output_range_um: tuple[float, float], omega_n_rad_s: float, zeta: float,
+                  sample_rate_hz: float, *, max_shaper_delay_s: float | None = None,
+                  **fields: Any) -> CommandLimits:
+        """The bounds of a rig: every one derived from the model, the sample rate and the config.
+
+        Parameters
+        ----------
+        output_range_um : (float, float)
+            The model's identified output range (um).
+        omega_n_rad_s, zeta : float
+            The model's identified mode.
+        sample_rate_hz : float
+            The loop rate (Hz).
+        max_shaper_delay_s : float, optional
+            Longest shaper (s); default :data:`DEFAULT_SHAPER_PERIODS` periods of the mode.
+        **fields
+            The other attributes (``max_trajectory_samples``, ``max_payload_bytes``, ``shaper_names``).
+
+        Returns
+        -------
+        CommandLimits
+            With the shaper band ``[omega_n / 4, min(4 omega_n, 2 pi fs / 8)]`` rad/s
+            (:data:`SHAPER_OMEGA_BAND`, :data:`SHAPER_MIN_SAMPLES_PER_PERIOD`) and ``zeta <=``
+            :data:`SHAPER_MAX_ZETA`.
+        """
+        wn, fs = float(omega_n_rad_s), float(sample_rate_hz)
+        lo = SHAPER_OMEGA_BAND[0] * wn
+        hi = min(SHAPER_OMEGA_BAND[1] * wn, 2.0 * math.pi * fs / SHAPER_MIN_SAMPLES_PER_PERIOD)
+        if max_shaper_delay_s is None:
+            max_shaper_delay_s = DEFAULT_SHAPER_PERIODS * 2.0 * math.pi / wn
+        return cls(output_range_um=(float(output_range_um[0]), float(output_range_um[1])), sample_rate_hz=fs,
+                   dynamics=(wn, float(zeta)), shaper_omega_n_rad_s=(lo, hi), shaper_max_zeta=SHAPER_MAX_ZETA,
+                   max_shaper_delay_s=float(max_shaper_delay_s), **fields)
 
 
 _NO_LIMITS = CommandLimits()
+
+
+def shaper_mode_error(omega_n_rad_s: float | None, zeta: float | None, limits: CommandLimits) -> str | None:
+    """Why a shaper design mode is out of bounds (None if it is not, or is the model's own).
+
+    The message names the field, the value and the bound.
+    """
+    lo, hi = limits.shaper_omega_n_rad_s
+    if omega_n_rad_s is not None and not lo <= omega_n_rad_s <= hi:
+        why = ""
+        if limits.dynamics is not None:
+            why = (f" ({SHAPER_OMEGA_BAND[0]:g} to {SHAPER_OMEGA_BAND[1]:g} times the model's identified "
+                   f"omega_n = {limits.dynamics[0]:.6g} rad/s, at most 2 pi fs / {SHAPER_MIN_SAMPLES_PER_PERIOD:g} "
+                   f"at {limits.sample_rate_hz:g} Hz)")
+        return f"omega_n_rad_s = {omega_n_rad_s!r} rad/s is outside [{lo:.6g}, {hi:.6g}] rad/s{why}"
+    if zeta is not None and not 0.0 <= zeta <= limits.shaper_max_zeta:
+        return f"zeta = {zeta!r} is outside [0, {limits.shaper_max_zeta:g}] (shapers are for lightly damped modes)"
+    return None
+
+
+def mode_gain(frequency_hz: float, omega_n_rad_s: float, zeta: float) -> float:
+    """``|H(j 2 pi f)|`` of the unit-gain second-order mode ``omega_n^2 / (s^2 + 2 zeta omega_n s + omega_n^2)``."""
+    r = 2.0 * math.pi * frequency_hz / omega_n_rad_s
+    return 1.0 / math.hypot(1.0 - r * r, 2.0 * zeta * r)
 
 
 def _limits(info: ValidationInfo) -> CommandLimits:
@@ -147,12 +258,21 @@ class Sine(_Command):
             raise ValueError(
                 f"frequency_hz = {self.frequency_hz} Hz must be below the Nyquist frequency {nyquist} Hz"
             )
+        f_min = limits.sample_rate_hz / limits.max_trajectory_samples
+        if not self.frequency_hz >= f_min:
+            raise ValueError(
+                f"frequency_hz = {self.frequency_hz} Hz is below {f_min:.6g} Hz: one period would last more "
+                f"than commands.max_trajectory_samples = {limits.max_trajectory_samples} samples"
+            )
         n = self.cycles * limits.sample_rate_hz / self.frequency_hz
         if n > limits.max_trajectory_samples:
             raise ValueError(
                 f"cycles = {self.cycles} at {self.frequency_hz} Hz lasts {n:.0f} samples, more than "
                 f"commands.max_trajectory_samples = {limits.max_trajectory_samples}"
             )
+        if not round(n) >= 1:
+            raise ValueError(f"cycles = {self.cycles} at {self.frequency_hz} Hz lasts {n:.3g} samples, "
+                             "less than one sample")
         lo, hi = limits.output_range_um
         if not (lo <= self.offset_um - self.amplitude_um and self.offset_um + self.amplitude_um <= hi):
             raise ValueError(
@@ -160,6 +280,21 @@ class Sine(_Command):
                 f"{self.offset_um + self.amplitude_um}] um leaves the model's identified output range "
                 f"[{lo}, {hi}] um"
             )
+        if limits.dynamics is not None and self.amplitude_um > 0.0:
+            # the deflection the model predicts: the mode amplifies the sine (the shapers do not:
+            # positive impulses summing to 1 have |S(jw)| <= 1), so near resonance only small
+            # amplitudes stay inside the range
+            g = mode_gain(self.frequency_hz, *limits.dynamics)
+            reach = self.amplitude_um * g
+            room = min(self.offset_um - lo, hi - self.offset_um) + DYNAMIC_SLACK * (hi - lo) / 2.0
+            if not reach <= room:
+                raise ValueError(
+                    f"amplitude_um = {self.amplitude_um} um at {self.frequency_hz} Hz: the model's mode "
+                    f"(omega_n = {limits.dynamics[0]:.6g} rad/s, zeta = {limits.dynamics[1]:.3g}) amplifies it "
+                    f"{g:.3g} times to {reach:.4g} um around offset_um = {self.offset_um}, beyond the identified "
+                    f"output range [{lo}, {hi}] um (+{DYNAMIC_SLACK:.0%} of its half-width); at most "
+                    f"{room / g:.4g} um at this frequency"
+                )
         return self
 
 
@@ -185,6 +320,12 @@ class Trajectory(_Command):
                 f"sample_rate_hz={self.sample_rate_hz}, dt_s={self.dt_s}"
             )
         limits = _limits(info)
+        if not self.dt * limits.sample_rate_hz >= 1.0 - 1e-9:
+            field = ("dt_s", self.dt_s, "s") if self.dt_s is not None else ("sample_rate_hz", self.sample_rate_hz, "Hz")
+            raise ValueError(
+                f"{field[0]} = {field[1]} {field[2]}: points closer than the loop's sample period "
+                f"{1.0 / limits.sample_rate_hz:.6g} s (a rate above {limits.sample_rate_hz:g} Hz) cannot be followed"
+            )
         n = (len(self.points_um) - 1) * self.dt * limits.sample_rate_hz + 1
         if n > limits.max_trajectory_samples:
             raise ValueError(
@@ -203,7 +344,9 @@ class Trajectory(_Command):
 class ShaperCommand(_Command):
     """Switch the input shaper (bumpless); ``"none"`` passes the reference through.
 
-    ``omega_n_rad_s`` / ``zeta`` override the model's dynamics for the design.
+    ``omega_n_rad_s`` / ``zeta`` override the model's dynamics for the design, within
+    :attr:`CommandLimits.shaper_omega_n_rad_s` and :attr:`CommandLimits.shaper_max_zeta`;
+    the loop refuses a design lasting more than :attr:`CommandLimits.max_shaper_delay_s`.
     """
 
     type: Literal["shaper"]
@@ -215,9 +358,13 @@ class ShaperCommand(_Command):
 
     @model_validator(mode="after")
     def _known(self, info: ValidationInfo) -> ShaperCommand:
-        names = _limits(info).shaper_names
+        limits = _limits(info)
+        names = limits.shaper_names
         if names and self.name not in names:
             raise ValueError(f"name = {self.name!r} is not a shaper; known shapers are {list(names)}")
+        error = shaper_mode_error(self.omega_n_rad_s, self.zeta, limits)
+        if error is not None:
+            raise ValueError(error)
         return self
 
 

@@ -167,13 +167,17 @@ class WatchdogConfig(_Section):
 class CompensationConfig(_Section):
     """The chain at start-up; commands change it at run time.
 
-    ``omega_n_rad_s`` / ``zeta`` override the model's dynamics for the shaper design.
+    ``omega_n_rad_s`` / ``zeta`` override the model's dynamics for the shaper design (within
+    the bounds of a shaper command: :meth:`piezo_hil.commands.CommandLimits.for_model`).
+    ``max_shaper_delay_ms`` bounds every shaper's duration, and sizes its input history;
+    default 8 periods of the model's resonance (16 ms at 492 Hz).
     """
 
     shaper: str = Field("zvd", min_length=1)
     omega_n_rad_s: float | None = Field(None, gt=0)
     zeta: float | None = Field(None, ge=0, lt=1)
     hysteresis_compensation: bool = True
+    max_shaper_delay_ms: float | None = Field(None, gt=0, le=1000)
 
 
 class CommandsConfig(_Section):

@@ -67,6 +67,7 @@ from .commands import (
     Step,
     Trajectory,
     error_reply,
+    shaper_mode_error,
 )
 from .config import DaemonConfig
 from .driver import Driver
@@ -389,9 +390,8 @@ class ControlLoop:
         self._io_error: str | None = None
         self._install_model(model, model_path)
         try:
-            design = self._design_shaper(comp.shaper, *self._shaper_override)
-            self._shaper_stage = ShaperStage(design, fs)
-        except ModelError as err:
+            self._shaper_stage = self._shaper_stage_for(comp.shaper, *self._shaper_override)
+        except (ModelError, CommandError) as err:
             raise ConfigError(f"compensation.shaper: {err}") from None
         self._shaper_stage.reset(self._hold_ref)
         self._pi: PIStage | None = None
@@ -460,18 +460,43 @@ class ControlLoop:
         self._refgen = ReferenceGenerator(self._fs, (lo, hi), T.FLAG_REFERENCE_LIMITED)
         self._hold_ref = self._hold_shaped = min(max(self._tracker.output(), lo), hi)
         self._refgen.start(hold_program(self._hold_ref), self._sample)
-        self.command_limits = CommandLimits(
-            output_range_um=(lo, hi),
-            sample_rate_hz=self._fs,
+        delay_ms = self.config.compensation.max_shaper_delay_ms
+        self.command_limits = CommandLimits.for_model(
+            (lo, hi), float(model.dynamics.omega_n), float(model.dynamics.zeta), self._fs,
+            max_shaper_delay_s=None if delay_ms is None else delay_ms * 1e-3,
             max_trajectory_samples=self.config.commands.max_trajectory_samples,
             max_payload_bytes=self.config.commands.max_payload_bytes,
             shaper_names=tuple(shaper_names()),
         )
+        # every shaper stage has this ring: the longest shaper's delays (a split tap adds one) fit
+        self._shaper_history = int(math.floor(self.command_limits.max_shaper_delay_s * self._fs)) + 2
 
     def _design_shaper(self, name: str, omega_n: float | None, zeta: float | None, dynamics=None) -> Shaper:
         dyn = self._model.dynamics if dynamics is None else dynamics
         return shaper(name, float(dyn.omega_n if omega_n is None else omega_n),
                       float(dyn.zeta if zeta is None else zeta))
+
+    def _shaper_stage_for(self, name: str, omega_n: float | None, zeta: float | None) -> ShaperStage:
+        """Design a shaper within the command bounds and build its stage (allocates: never on the loop thread).
+
+        Raises
+        ------
+        CommandError
+            For a design mode or a duration out of bounds (naming the field, value and bound).
+        ModelError
+            For a design that fails.
+        """
+        limits = self.command_limits
+        error = shaper_mode_error(omega_n, zeta, limits)
+        if error is not None:
+            raise CommandError(error)
+        design = self._design_shaper(name, omega_n, zeta)
+        if not design.duration <= limits.max_shaper_delay_s:
+            raise CommandError(
+                f"shaper {name!r} at omega_n_rad_s = {design.omega_n!r}, zeta = {design.zeta!r} lasts "
+                f"{design.duration * 1e3:.4g} ms, more than compensation.max_shaper_delay_ms = "
+                f"{limits.max_shaper_delay_s * 1e3:.4g} ms")
+        return ShaperStage(design, self._fs, self._shaper_history)
 
     @property
     def model(self) -> CompensationModel:
@@ -568,8 +593,8 @@ class ControlLoop:
             return sine_program(command.amplitude_um, command.frequency_hz, command.offset_um, command.cycles, self._fs)
         if isinstance(command, Trajectory):
             return trajectory_program(command.points_um, command.dt, self._fs)
-        if isinstance(command, ShaperCommand):
-            return self._design_shaper(command.name, command.omega_n_rad_s, command.zeta)
+        if isinstance(command, ShaperCommand):  # the loop thread only swaps it in
+            return self._shaper_stage_for(command.name, command.omega_n_rad_s, command.zeta)
         if isinstance(command, ReloadModel):
             model = load_model(command.path)
             model.pi.inverse()
@@ -736,8 +761,9 @@ class ControlLoop:
         gen = ReferenceGenerator(self._fs, self._refgen.range_um, T.FLAG_REFERENCE_LIMITED)
         limiter, tracker = LimiterStage(-1.0, 1.0, 1.0, self._fs), PIStage(self._model.pi)
         scratch = chain_scratch(n, tracker)
-        compensate_block(gen, ShaperStage(self._shaper_stage.shaper, self._fs), PIStage(self._model.pi),
-                         self._inv_gain, limiter, tracker, 0, 0, x, out, out2, flags, scratch)
+        stage = ShaperStage(self._shaper_stage.shaper, self._fs, self._shaper_stage.history)
+        compensate_block(gen, stage, PIStage(self._model.pi), self._inv_gain, limiter, tracker, 0, 0,
+                         x, out, out2, flags, scratch)
         _idle_kernel(0.0, 0, self._ramp_n, 0.0, 0.0, 0, T.FLAG_RAMPING, x, out, out2, flags)
         output_block(limiter, tracker, x, out, flags, scratch)
         _sensor_kernel(out3, -1.0, 1.0, 1.0, 0.0, np.zeros(4), T.FLAG_SENSOR_INVALID, flags)
@@ -753,9 +779,11 @@ class ControlLoop:
         # the stages in one numba call (piezo_hil.chain); the tracker advances with the limiter,
         # and both are taken back if the driver refuses the block
         if self._armed:
-            compensate_block(self._refgen, self._shaper_stage, self._pi, self._inv_gain, self._limiter,
-                             self._tracker, k, T.FLAG_ARMED | late_flag, ref, shaped, volt, flags, scratch)
-        else:
+            bad = compensate_block(self._refgen, self._shaper_stage, self._pi, self._inv_gain, self._limiter,
+                                   self._tracker, k, T.FLAG_ARMED | late_flag, ref, shaped, volt, flags, scratch)
+            if bad >= 0:
+                self._non_finite(k, bad, rows)  # the block becomes the start of the ramp to 0 V
+        if not self._armed:
             base = late_flag | (T.FLAG_FAULT if self.state == "fault" else 0)
             _idle_kernel(self._ramp_v0, k - self._ramp_start, self._ramp_n, self._hold_ref, self._hold_shaped,
                          base, T.FLAG_RAMPING, ref, shaped, self._vcmd, flags)
@@ -814,6 +842,21 @@ class ControlLoop:
             self._flush()
         if self._ramping and self._sample >= self._ramp_start + self._ramp_n:
             self._end_ramp(self._sample)
+
+    def _non_finite(self, k: int, i: int, rows: tuple) -> None:
+        """A stage produced nan or inf at sample ``k + i``: fault, the ramp to 0 V starts at ``k``.
+
+        The block is taken back before anything is written (limiter and tracker as before
+        it), so the caller recomputes it as the first block of the ramp.
+        """
+        ref, shaped, volt = rows[0], rows[1], rows[2]
+        vcmd = self._scratch[1 + self._tracker.kernel_args[0].shape[1]:][i]
+        signal, value = next((name, float(x)) for name, x in (("shaped reference", shaped[i]),
+                              ("commanded voltage", vcmd), ("voltage", volt[i])) if not math.isfinite(x))
+        undo_block(self._limiter, self._tracker, self._scratch)
+        shaped[:] = ref  # what the ramp holds (the shaper's output is not to be trusted)
+        self._fault_now(k, "non_finite", f"{signal} = {value} at sample {k + i} (reference {float(ref[i])} um, "
+                        f"shaper {self._shaper_stage.shaper.name!r}); the output ramps to 0 V from sample {k}", k)
 
     def _move_block(self, src: tuple, dst: tuple) -> None:
         for a, b in zip(src, dst):
@@ -899,7 +942,8 @@ class ControlLoop:
         self._armed = False
         self._pi = None
         self._hold_ref = self._refgen.last_um
-        self._hold_shaped = float(self._cur[1][-1])
+        shaped = float(self._cur[1][-1])
+        self._hold_shaped = shaped if math.isfinite(shaped) else self._hold_ref
         self._ramp_v0 = self._limiter.last_v
         self._ramp_start = start
         self._ramping = True
@@ -1058,12 +1102,14 @@ class ControlLoop:
         if isinstance(cmd, Disarm):
             return {**ok, **self._disarm(k)}
         if isinstance(cmd, ShaperCommand):
-            stage = self._shaper_stage.with_shaper(prepared)
-            if not self._armed:
+            stage = prepared  # built off the loop thread: no design, no allocation here
+            if self._armed:
+                stage.take_history(self._shaper_stage)  # bumpless: an in-place copy of the ring
+            else:
                 stage.reset(self._hold_ref)
             self._shaper_stage = stage
             self._shaper_override = (cmd.omega_n_rad_s, cmd.zeta)
-            info = _shaper_info(prepared, stage)
+            info = _shaper_info(stage.shaper, stage)
             self._event(k, "shaper", shaper=info)
             return {**ok, "shaper": info}
         if isinstance(cmd, HysteresisCompensation):

@@ -46,6 +46,7 @@ __all__ = [
     "robustness_band",
     "discretize_shaper",
     "DISCRETIZE_METHODS",
+    "MAX_DELAY_SAMPLES",
 ]
 
 _SUM_TOL = 1e-9
@@ -607,6 +608,10 @@ def robustness_band(
 
 DISCRETIZE_METHODS = ("vector", "linear", "nearest")
 
+MAX_DELAY_SAMPLES = 1 << 24
+"""Largest tap delay :func:`discretize_shaper` produces (samples; 14 min at 20 kHz): far below
+the range where float64 sample positions stop being exact integers and int64 casts overflow."""
+
 
 def discretize_shaper(
     shaper: Shaper,
@@ -647,9 +652,15 @@ def discretize_shaper(
     Returns
     -------
     delays : ndarray of int64, shape (m,)
-        Strictly increasing sample delays, ``delays[0] == 0``.
+        Strictly increasing sample delays, ``delays[0] == 0``, at most :data:`MAX_DELAY_SAMPLES` + 1.
     weights : ndarray of float64, shape (m,)
         Tap weights, summing to 1.
+
+    Raises
+    ------
+    ModelError
+        For an unknown method, a bad sample rate, a shaper lasting more than
+        :data:`MAX_DELAY_SAMPLES` samples, or (``"vector"``) an unknown or unsampled design mode.
     """
     if method not in DISCRETIZE_METHODS:
         raise ModelError(f"method = {method!r}; valid methods: {', '.join(DISCRETIZE_METHODS)}")
@@ -659,6 +670,13 @@ def discretize_shaper(
     fs = float(fs)
     amps = np.asarray(shaper.amplitudes, dtype=float)
     pos = np.asarray(shaper.times, dtype=float) * fs
+    # checked before any cast to int: a huge float casts to INT64_MIN, a negative delay
+    # that would index outside any buffer
+    if not (np.all(np.isfinite(pos)) and pos[-1] <= MAX_DELAY_SAMPLES):
+        raise ModelError(
+            f"shaper {shaper.name!r}: duration {shaper.duration!r} s is {pos[-1]!r} samples at {fs!r} Hz, "
+            f"more than {MAX_DELAY_SAMPLES} samples"
+        )
     if method == "nearest":
         return _merge(np.rint(pos).astype(np.int64), amps)
 

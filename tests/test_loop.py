@@ -254,8 +254,8 @@ def test_bad_commands_change_nothing():
         before = loop.status()
         for bad in ({"type": "run_start", "label": "x"},):
             pass
-        r = send(loop, {"type": "shaper", "name": "zv", "zeta": 0.99})
-        assert r["ok"] is True  # a valid (if odd) design is accepted
+        r = send(loop, {"type": "shaper", "name": "zv", "zeta": 0.5})
+        assert r["ok"] is True  # the edge of the bound is accepted
         r = send(loop, {"type": "reload_model", "path": "/nonexistent/m.json"})
         assert not r["ok"] and "cannot read" in r["error"]
         r = send(loop, {"type": "reload_model", "path": "configs/daemon_sim.json"})

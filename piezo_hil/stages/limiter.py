@@ -2,7 +2,8 @@
 
 The last stage before the driver, always on, whatever the commands: a sample is first
 clamped to ``[v_min, v_max]``, then its change from the previous output sample to
-``+- slew_v_per_s / sample_rate_hz``. A non-finite input holds the previous output.
+``+- slew_v_per_s / sample_rate_hz``. A non-finite input (nan, +-inf) holds the previous
+output, flagged as clamped: the output is finite whatever the input (the loop faults on it).
 Each limited sample gets a flag bit, so telemetry and recordings show where the limits
 acted. Because the previous output is always inside the range, the slew-limited value
 (between the previous output and the clamped input) is too.
@@ -49,9 +50,12 @@ def _limiter_kernel_py(x, v_min, v_max, max_step, state, clamped_flag, slew_flag
     for i in range(x.shape[0]):
         v = x[i]
         f = 0
-        if not (v >= v_min):  # below the range, or nan
+        if not math.isfinite(v):  # nan or +-inf: no command at all, hold (the chain faults)
             f = clamped_flag
-            v = v_min if v < v_min else last
+            v = last
+        elif v < v_min:
+            f = clamped_flag
+            v = v_min
         elif v > v_max:
             f = clamped_flag
             v = v_max

@@ -17,7 +17,7 @@ from numba import njit
 from ..errors import ModelError
 from ..shaping import DISCRETIZE_METHODS, Shaper, discretize_shaper
 
-__all__ = ["ShaperStage", "shaper_kernel"]
+__all__ = ["ShaperStage", "shaper_kernel", "MAX_HISTORY"]
 
 
 def _shaper_kernel_py(x, delays, weights, ring, pos_arr, out):
@@ -60,6 +60,26 @@ def _shaper_kernel_py(x, delays, weights, ring, pos_arr, out):
 
 shaper_kernel = njit(cache=True)(_shaper_kernel_py)
 
+MAX_HISTORY = 1 << 22
+"""Longest ring buffer a stage allocates (samples: 32 MiB, 3.5 min at 20 kHz)."""
+
+
+def _check_taps(name: str, delays: np.ndarray, weights: np.ndarray, history: int) -> None:
+    """Refuse taps the kernel could not index safely: every ``ring[pos - delay]`` (wrapped
+    once) is inside the ring iff ``0 <= delay < history``; weights must be finite."""
+    if delays.ndim != 1 or delays.shape != weights.shape or delays.size == 0 or delays.dtype != np.int64:
+        raise ModelError(f"shaper {name!r}: delays {delays.dtype}{delays.shape} and weights {weights.shape} "
+                         "must be non-empty int64 / float64 arrays of equal length")
+    if delays[0] < 0 or np.any(np.diff(delays) <= 0):
+        raise ModelError(f"shaper {name!r}: delays {delays.tolist()} must be >= 0 and strictly increasing")
+    if delays[-1] >= history:
+        raise ModelError(
+            f"history = {history} samples must exceed the largest delay "
+            f"{int(delays[-1])} samples of shaper {name!r}"
+        )
+    if not np.all(np.isfinite(weights)):
+        raise ModelError(f"shaper {name!r}: weights {weights.tolist()} must be finite")
+
 
 class ShaperStage:
     """Per-sample input shaper.
@@ -71,10 +91,17 @@ class ShaperStage:
     sample_rate_hz : float
         Loop sample rate in Hz.
     history : int
-        Ring-buffer length in samples; must exceed the largest tap delay
-        (4096 samples is 205 ms at 20 kHz).
+        Ring-buffer length in samples, at most :data:`MAX_HISTORY`; must exceed the largest
+        tap delay (4096 samples is 205 ms at 20 kHz).
     method : {"vector", "linear", "nearest"}
         Discretisation of impulse times (:func:`piezo_hil.shaping.discretize_shaper`).
+
+    Raises
+    ------
+    ModelError
+        For a history outside ``[1, MAX_HISTORY]`` or not above the largest delay, a
+        negative or non-increasing delay, or a non-finite weight: so every index the kernel
+        reads, ``pos - delay`` wrapped once, lies inside the ring.
 
     Notes
     -----
@@ -105,11 +132,9 @@ class ShaperStage:
         delays, weights = discretize_shaper(shaper, sample_rate_hz, method)
         if isinstance(history, bool) or not isinstance(history, (int, np.integer)):
             raise ModelError(f"history = {history!r} must be an integer number of samples")
-        if history <= delays[-1]:
-            raise ModelError(
-                f"history = {history} samples must exceed the largest delay "
-                f"{int(delays[-1])} samples of shaper {shaper.name!r}"
-            )
+        if not 1 <= history <= MAX_HISTORY:
+            raise ModelError(f"history = {history} samples is outside [1, {MAX_HISTORY}] samples")
+        _check_taps(shaper.name, delays, weights, int(history))
         self._shaper = shaper
         self._fs = float(sample_rate_hz)
         self._method = method
@@ -162,6 +187,18 @@ class ShaperStage:
             self._ring[size - past.shape[0] :] = past
         self._pos[0] = size - 1
 
+    def take_history(self, other: ShaperStage) -> None:
+        """Continue from ``other``'s input history (the bumpless switch of :meth:`with_shaper`).
+
+        With equal history lengths this copies in place (no allocation: the loop thread
+        swaps in a stage built elsewhere); otherwise the newest inputs that fit are taken.
+        """
+        if other._ring.shape[0] == self._ring.shape[0]:
+            self._ring[:] = other._ring
+            self._pos[0] = other._pos[0]
+        else:
+            self._load_history(other.state)
+
     def with_shaper(self, new_shaper: Shaper) -> ShaperStage:
         """A stage running ``new_shaper`` on this stage's input history.
 
@@ -175,7 +212,7 @@ class ShaperStage:
         delays, _ = discretize_shaper(new_shaper, self._fs, self._method)
         history = max(self._ring.shape[0], int(delays[-1]) + 1)
         stage = ShaperStage(new_shaper, self._fs, history, self._method)
-        stage._load_history(self.state)
+        stage.take_history(self)
         return stage
 
     # ----------------------------------------------------------------- read-only views
