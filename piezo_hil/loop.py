@@ -469,7 +469,7 @@ class ControlLoop:
             shaper_names=tuple(shaper_names()),
         )
         # every shaper stage has this ring: the longest shaper's delays (a split tap adds one) fit
-        self._shaper_history = int(math.floor(self.command_limits.max_shaper_delay_s * self._fs)) + 2
+        self._shaper_history = int(math.floor(self.command_limits.max_shaper_delay_s * (1.0 + 1e-9) * self._fs)) + 2
 
     def _design_shaper(self, name: str, omega_n: float | None, zeta: float | None, dynamics=None) -> Shaper:
         dyn = self._model.dynamics if dynamics is None else dynamics
@@ -491,7 +491,7 @@ class ControlLoop:
         if error is not None:
             raise CommandError(error)
         design = self._design_shaper(name, omega_n, zeta)
-        if not design.duration <= limits.max_shaper_delay_s:
+        if not design.duration <= limits.max_shaper_delay_s * (1.0 + 1e-9):  # the band's edge designs fit
             raise CommandError(
                 f"shaper {name!r} at omega_n_rad_s = {design.omega_n!r}, zeta = {design.zeta!r} lasts "
                 f"{design.duration * 1e3:.4g} ms, more than compensation.max_shaper_delay_ms = "

@@ -110,3 +110,34 @@ def test_undo_puts_limiter_and_tracker_back_as_before_the_block():
     np.testing.assert_array_equal(tracker.state, z1)
     # the tracker's output is the direct model's response to the limited voltage
     np.testing.assert_allclose(track[-1], MODEL.run(np.concatenate([np.linspace(0.0, 20.0, N), volt]))[-1])
+
+
+@pytest.mark.parametrize("kernel", [chain_kernel, _chain_kernel_py], ids=["numba", "python"])
+@pytest.mark.parametrize("where", ["shaper_ring", "shaper_weight", "pi_inverse"])
+def test_a_non_finite_stage_output_is_reported_with_its_index(kernel, where):
+    """Issue 9: a nan in the chain returned nothing; the limiter held the last voltage and nobody knew."""
+    ref_gen, shp, pi, lim, tracker = stages()
+    scratch = chain_scratch(N, tracker)
+    ref, shaped, volt, flags = np.zeros(N), np.zeros(N), np.zeros(N), np.zeros(N, np.uint8)
+    args = lambda k: (*ref_gen.kernel_args, k - ref_gen.start_sample, T.FLAG_ARMED, *shp.kernel_args, True,  # noqa: E731
+                      *pi.kernel_args, 2.5, *lim.kernel_args, *tracker.kernel_args, ref, shaped, volt, flags, scratch)
+    assert kernel(*args(40)) == -1
+    taps = shp.kernel_args[0].shape[0] - 1
+    if where == "shaper_ring":
+        shp.kernel_args[1][taps:] = np.inf  # every past input: the first output is inf - inf
+    elif where == "shaper_weight":
+        shp.kernel_args[1][0] = np.nan
+    else:
+        pi.kernel_args[0][1, 0] = np.nan  # a weight of the inverse: the commanded voltage is nan
+    assert kernel(*args(40 + N)) == 0
+    assert np.all(np.isfinite(volt)), "the limiter never passes a non-finite value"
+    assert np.all(volt == volt[0]), "it holds the last finite voltage"
+
+
+def test_compensate_block_returns_the_first_non_finite_index():
+    ref_gen, shp, pi, lim, tracker = stages()
+    scratch = chain_scratch(N, tracker)
+    out = [np.zeros(N), np.zeros(N), np.zeros(N), np.zeros(N, np.uint8)]
+    assert compensate_block(ref_gen, shp, pi, 2.5, lim, tracker, 40, T.FLAG_ARMED, *out, scratch) == -1
+    assert compensate_block(ref_gen, shp, None, np.nan, lim, tracker, 40 + N, T.FLAG_ARMED, *out, scratch) == 0
+    assert np.all(np.isfinite(out[2]))

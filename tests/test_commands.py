@@ -1,6 +1,8 @@
 """Tests of command parsing: every type, bounds from the rig, and errors naming field, value, bound."""
 
 import json
+import math
+import re
 
 import pytest
 from hypothesis import given, settings
@@ -145,3 +147,81 @@ def test_random_fields_parse_or_raise_command_error(kind, fields):
     except CommandError:
         return
     assert cmd.type == kind
+
+
+# ----------------------------------------------------------------------------- physical bounds (issue 9, findings 1-2)
+
+RIG = CommandLimits.for_model((-15.0, 15.0), 3092.0, 0.029, 20_000.0, max_trajectory_samples=1_200_000,
+                              shaper_names=("none", "zv", "zvd", "zvdd", "ei", "3hump_ei"))
+
+
+def test_rig_limits_are_derived_from_the_model_and_the_sample_rate():
+    assert RIG.shaper_omega_n_rad_s == (773.0, 12368.0)  # a quarter to 4 times the model's
+    fast = CommandLimits.for_model((-15.0, 15.0), 3092.0, 0.029, 5_000.0)
+    assert fast.shaper_omega_n_rad_s[1] == pytest.approx(2 * math.pi * 5_000.0 / 8)  # 8 samples per period
+    assert RIG.shaper_max_zeta == 0.5
+    assert RIG.max_shaper_delay_s == pytest.approx(8 * 2 * math.pi / 3092.0)  # 8 resonance periods
+    assert CommandLimits.for_model((-1, 1), 3092.0, 0.029, 20_000.0, max_shaper_delay_s=0.05).max_shaper_delay_s == 0.05
+
+
+@pytest.mark.parametrize("omega", [1e-300, 1e-15, 0.001, 772.9, 12368.1, 1e300, 5e-324])
+def test_absurd_shaper_omega_n_is_refused_naming_field_value_and_bound(omega):
+    with pytest.raises(CommandError, match=rf"shaper: omega_n_rad_s = {re.escape(repr(omega))} rad/s is outside "
+                                           r"\[773, 12368\] rad/s \(0.25 to 4 times the model's identified omega_n"):
+        parse({"type": "shaper", "name": "zvd", "omega_n_rad_s": omega}, RIG)
+
+
+@pytest.mark.parametrize("zeta", [0.5000001, 0.99, 0.9999999999999999])
+def test_shaper_zeta_beyond_lightly_damped_is_refused(zeta):
+    with pytest.raises(CommandError, match=rf"zeta = {re.escape(repr(zeta))} is outside \[0, 0.5\]"):
+        parse({"type": "shaper", "name": "zv", "zeta": zeta}, RIG)
+
+
+@pytest.mark.parametrize("fields", [{"omega_n_rad_s": 773.0}, {"omega_n_rad_s": 12368.0}, {"zeta": 0.5},
+                                    {"zeta": 0.0}, {"zeta": 1e-300}, {}])
+def test_shaper_at_the_edges_of_its_bounds_is_accepted(fields):
+    assert isinstance(parse({"type": "shaper", "name": "zvd", **fields}, RIG), ShaperCommand)
+
+
+@pytest.mark.parametrize(
+    "obj, match",
+    [
+        ({"type": "sine", "amplitude_um": 1, "frequency_hz": 1e-300, "cycles": 1e-300},
+         r"frequency_hz = 1e-300 Hz is below 0.0166667 Hz: one period would last more than "
+         r"commands.max_trajectory_samples = 1200000"),
+        ({"type": "sine", "amplitude_um": 1, "frequency_hz": 10, "cycles": 1e-300},
+         r"cycles = 1e-300 at 10.0 Hz lasts 2e-297 samples, less than one sample"),
+        ({"type": "sine", "amplitude_um": 1, "frequency_hz": 1e300, "cycles": 1}, r"below the Nyquist frequency"),
+        ({"type": "sine", "amplitude_um": 1e300, "frequency_hz": 10, "cycles": 1}, r"leaves the model's identified"),
+        ({"type": "sine", "amplitude_um": 5, "frequency_hz": 492, "cycles": 10},
+         r"amplitude_um = 5.0 um at 492.0 Hz: the model's mode \(omega_n = 3092 rad/s, zeta = 0.029\) amplifies it "
+         r"17.2 times to 86.\d+ um around offset_um = 0.0, beyond the identified output range \[-15.0, 15.0\] um "
+         r"\(\+2% of its half-width\); at most 0.8\d+ um at this frequency"),
+        ({"type": "trajectory", "points_um": [0, 1], "dt_s": 1e-300},
+         r"dt_s = 1e-300 s: points closer than the loop's sample period 5e-05 s"),
+        ({"type": "trajectory", "points_um": [0, 1], "sample_rate_hz": 1e300},
+         r"sample_rate_hz = 1e\+300 Hz: points closer than the loop's sample period"),
+        ({"type": "trajectory", "points_um": [0, 1], "dt_s": 1e300}, r"commands.max_trajectory_samples"),
+        ({"type": "trajectory", "points_um": [0, 1], "sample_rate_hz": 1e-300}, r"commands.max_trajectory_samples"),
+        ({"type": "step", "target_um": 1e-300 + 15.1}, r"outside the model's identified output range"),
+    ],
+)
+def test_absurd_references_are_refused_naming_field_value_and_bound(obj, match):
+    with pytest.raises(CommandError, match=match):
+        parse(obj, RIG)
+
+
+@pytest.mark.parametrize(
+    "obj",
+    [
+        {"type": "sine", "amplitude_um": 0.85, "frequency_hz": 492.0, "cycles": 10},  # at resonance: small
+        {"type": "sine", "amplitude_um": 7.5, "frequency_hz": 10.0, "offset_um": 7.5, "cycles": 1},  # edge, slow
+        {"type": "sine", "amplitude_um": 1e-300, "frequency_hz": 9999.0, "cycles": 1},
+        {"type": "sine", "amplitude_um": 1.0, "frequency_hz": 20_000.0 / 1_200_000, "cycles": 1},
+        {"type": "trajectory", "points_um": [0, 15, -15], "dt_s": 5e-5},  # one point per loop sample
+        {"type": "trajectory", "points_um": [0, 15], "sample_rate_hz": 20_000.0},
+        {"type": "step", "target_um": 1e-300},
+    ],
+)
+def test_references_at_the_edges_of_their_bounds_are_accepted(obj):
+    assert parse(obj, RIG).type == obj["type"]

@@ -550,3 +550,130 @@ def test_a_self_clocked_driver_paces_the_loop():
     assert st["pacing"] == "driver", "the driver's clock, whatever pacing.enabled says"
     assert st["sample"] <= st["elapsed_s"] * FS + 3 * N, "the loop cannot outrun the driver's clock"
     assert st["lateness_us"]["p50"] is not None
+
+
+# ----------------------------------------------------------------------------- shaper bounds, non-finite faults (issue 9)
+
+
+def submit_unchecked(loop: ControlLoop, obj) -> dict:
+    """A command past the parser's rig bounds (as a client of another build could send): the loop checks again."""
+    import json
+
+    return loop.submit(parse_command(json.dumps(obj).encode()), timeout_s=10)
+
+
+def assert_finite_and_armed(loop, sink, k0):
+    sink.wait_for_sample(k0 + 4000)
+    assert loop.state == "armed" and not sink.faults, sink.faults
+    sig = sink.signals()
+    for name in ("shaped_um", "voltage_v", "deflection_um"):
+        assert np.all(np.isfinite(sig[name])), name
+    assert np.abs(sig["deflection_um"]).max() < 15.0 * 1.2
+    assert_within_limits(sig)
+
+
+@pytest.mark.parametrize("omega", [1e-300, 1e-15, 0.001, 1e-6, 1e300])
+def test_a_shaper_outside_its_band_is_refused_and_the_output_stays_finite(omega):
+    """Finding 1 (1e-300: delays overflowed, the kernel read outside its ring, NaN and rail-to-rail
+    swings) and finding 2 (0.001: a 1 GB history filled on the loop thread; 1e-6: MemoryError)."""
+    loop, sink = make_loop()
+    with running(loop):
+        send(loop, {"type": "arm"})
+        send(loop, {"type": "step", "target_um": 5.0})
+        r = submit_unchecked(loop, {"type": "shaper", "name": "zvd", "omega_n_rad_s": omega})
+        assert not r["ok"] and f"omega_n_rad_s = {omega!r} rad/s is outside [773, 12368] rad/s" in r["error"], r
+        assert "internal error" not in r["error"]
+        k0 = loop.sample
+        with pytest.raises(Exception, match="omega_n_rad_s"):  # the parser with the rig's limits says the same
+            send(loop, {"type": "shaper", "name": "zvd", "omega_n_rad_s": omega})
+        assert_finite_and_armed(loop, sink, k0)
+        assert loop.status()["shaper"]["name"] == "zvd" and loop.status()["shaper"]["omega_n_rad_s"] == 3092.0
+
+
+def test_a_shaper_longer_than_the_configured_history_is_refused():
+    loop, sink = make_loop({"compensation": {"max_shaper_delay_ms": 2.5}})  # zvd lasts 2.03 ms, zvdd 3.05 ms
+    assert loop._shaper_stage.history == 52
+    with running(loop):
+        send(loop, {"type": "arm"})
+        r = send(loop, {"type": "shaper", "name": "zvdd"})
+        assert not r["ok"] and ("shaper 'zvdd' at omega_n_rad_s = 3092.0, zeta = 0.029 lasts 3.049 ms, more than "
+                                "compensation.max_shaper_delay_ms = 2.5 ms") in r["error"], r
+        assert send(loop, {"type": "shaper", "name": "zv"})["ok"]
+        assert_finite_and_armed(loop, sink, loop.sample)
+
+
+def test_an_out_of_band_shaper_in_the_config_is_refused_at_start():
+    from piezo_hil.errors import ConfigError
+
+    for comp, match in (({"omega_n_rad_s": 1e-300}, r"omega_n_rad_s = 1e-300 rad/s is outside \[773, 12368\]"),
+                        ({"zeta": 0.9}, r"zeta = 0.9 is outside \[0, 0.5\]"),
+                        ({"max_shaper_delay_ms": 1.0}, r"lasts 2.033 ms, more than compensation.max_shaper_delay_ms")):
+        with pytest.raises(ConfigError, match="compensation.shaper: .*" + match):
+            ControlLoop(config_from_dict({"compensation": comp}), create_sim({}), make_model())
+
+
+def test_shaper_stages_are_built_off_the_loop_thread(monkeypatch):
+    """Finding 2: designing the shaper and allocating its history ran on the loop thread."""
+    import piezo_hil.stages.shaper as mod
+
+    built: list[str] = []
+    init = mod.ShaperStage.__init__
+
+    def recording_init(self, *args, **kwargs):
+        built.append(threading.current_thread().name)
+        init(self, *args, **kwargs)
+
+    monkeypatch.setattr(mod.ShaperStage, "__init__", recording_init)
+    loop, sink = make_loop()
+    thread = threading.Thread(target=loop.run, daemon=True, name="the-loop")
+    thread.start()
+    try:
+        deadline = time.monotonic() + 30
+        while not loop.running and time.monotonic() < deadline:
+            time.sleep(0.001)
+        del built[:]  # the start-up's (the kernels' warm-up): from now on, only commands build stages
+        for name in ("zv", "ei", "3hump_ei", "none"):
+            assert send(loop, {"type": "shaper", "name": name})["ok"]  # disarmed
+        send(loop, {"type": "arm"})
+        send(loop, {"type": "step", "target_um": 5.0})
+        for name in ("zvdd", "mzv", "zvd"):
+            assert send(loop, {"type": "shaper", "name": name, "omega_n_rad_s": 3000.0})["ok"]  # armed
+        k0 = loop.sample
+    finally:
+        loop.request_stop("test done")
+        thread.join(30)
+    assert built == ["MainThread"] * 7, f"stages built on the loop thread: {built}"
+    sig = sink.signals()
+    i0 = int(np.searchsorted(sig["sample"], k0))
+    np.testing.assert_allclose(sig["shaped_um"][i0 - 200:i0], 5.0, atol=1e-9)  # the switches were bumpless
+
+
+def test_a_non_finite_chain_output_faults_and_ramps_to_zero_from_that_block():
+    """A nan anywhere in the chain: on main the limiter held the last voltage and the loop stayed armed."""
+    loop, sink = make_loop({"safety": {"ramp_ms": 10.0}})
+    ramp_n = 200
+    with running(loop):
+        send(loop, {"type": "arm"})
+        k0 = send(loop, {"type": "step", "target_um": 12.0})["sample"]
+        sink.wait_for_sample(k0 + 400)
+        loop._shaper_stage.kernel_args[1][0] = np.nan  # a stage gone wrong (the first tap's weight)
+        deadline = time.monotonic() + 10
+        while loop.state != "fault" and time.monotonic() < deadline:
+            time.sleep(0.002)
+        assert loop.state == "fault"
+        fault = sink.faults[0]
+        sink.wait_for_sample(fault["sample"] + ramp_n + 1000)
+    assert fault["kind"] == "non_finite" and fault["cause"].startswith("shaped reference = nan at sample "), fault
+    assert f"the output ramps to 0 V from sample {fault['sample']}" in fault["cause"]
+    sig = sink.signals()
+    assert_within_limits(sig)
+    for name in ("reference_um", "shaped_um", "voltage_v", "deflection_um"):
+        assert np.all(np.isfinite(sig[name])), name
+    i_f = int(np.searchsorted(sig["sample"], fault["sample"]))
+    v = sig["voltage_v"]
+    assert abs(v[i_f - 1]) > 10.0 and fault["voltage_v"] == v[i_f - 1]
+    steps = np.diff(v[i_f - 1:i_f + ramp_n])
+    assert np.all(steps < 0) and np.ptp(steps) < 1e-9, "a linear ramp from the faulty block's first sample"
+    assert np.all(v[i_f + ramp_n - 1:i_f + ramp_n + 500] == 0.0), "0 V within the configured ramp time"
+    assert np.all(sig["flags"][i_f:i_f + ramp_n] & T.FLAG_RAMPING) and np.all(sig["flags"][i_f:] & T.FLAG_FAULT)
+    np.testing.assert_array_equal(sig["shaped_um"][i_f:], sig["reference_um"][i_f:])

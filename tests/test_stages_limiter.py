@@ -17,7 +17,7 @@ def _reference(x, v_min, v_max, step, last):
     clamped = np.zeros(x.shape, bool)
     slewed = np.zeros(x.shape, bool)
     for i, v in enumerate(x):
-        if np.isnan(v):
+        if not np.isfinite(v):  # nan and +-inf hold the last output
             c, clamped[i] = last, True
         else:
             c = float(np.clip(v, v_min, v_max))
@@ -38,6 +38,8 @@ def test_random_input_matches_reference_and_respects_limits(kernel):
     rng = np.random.default_rng(3)
     x = rng.normal(0.0, 60.0, 5000)
     x[rng.integers(0, x.size, 50)] = np.nan
+    x[rng.integers(0, x.size, 20)] = np.inf  # issue 9: +inf drove the output to v_max
+    x[rng.integers(0, x.size, 20)] = -np.inf
     step = 5e5 / FS
     state = np.array([0.0])
     out = np.empty_like(x)

@@ -195,3 +195,73 @@ def test_stage_errors():
     stage = ShaperStage(Shaper("x", (0.5, 0.5), (0.0, 1e-3)), FS, method="linear")
     with pytest.raises(ModelError, match="new_shaper must be a Shaper"):
         stage.with_shaper(None)
+
+
+# ----------------------------------------------------------------------------- every index inside the ring (issue 9)
+
+
+@pytest.mark.parametrize("omega", [1e-300, 1e-15, 1e-9])
+def test_overflowing_delays_are_refused_before_any_cast(omega):
+    """On main, omega_n = 1e-300 gave delays of INT64_MIN that passed the history check."""
+    s = shaper("zvd", omega, ZETA)
+    for method in ("vector", "linear", "nearest"):
+        with pytest.raises(ModelError, match=r"shaper 'zvd': duration .* samples at 20000.0 Hz, more than 16777216"):
+            discretize_shaper(s, FS, method)
+        with pytest.raises(ModelError, match=r"more than 16777216 samples"):
+            ShaperStage(s, FS, method=method)
+
+
+def test_a_shaper_lasting_longer_than_its_ring_is_refused():
+    s = shaper("zvd", 0.001, ZETA)  # 6,283 s: 125 million samples, a 1 GB ring on main
+    with pytest.raises(ModelError, match="more than 16777216 samples"):
+        ShaperStage(s, FS, history=4096)
+    with pytest.raises(ModelError, match="more than 16777216 samples"):
+        ShaperStage(shaper("zv", WN, ZETA), FS).with_shaper(s)
+    with pytest.raises(ModelError, match=r"history = 4194305 samples is outside \[1, 4194304\]"):
+        ShaperStage(shaper("zv", WN, ZETA), FS, history=(1 << 22) + 1)
+    with pytest.raises(ModelError, match=r"history = 0 samples is outside"):
+        ShaperStage(shaper("none", WN, ZETA), FS, history=0)
+
+
+def test_taps_the_kernel_could_not_index_are_refused(monkeypatch):
+    import piezo_hil.stages.shaper as mod
+
+    bad = [
+        (np.array([0, -5], np.int64), np.array([0.5, 0.5]), r"delays \[0, -5\] must be >= 0 and strictly increasing"),
+        (np.array([-9223372036854775808], np.int64), np.array([1.0]), "must be >= 0"),
+        (np.array([0, 3, 3], np.int64), np.array([0.3, 0.3, 0.4]), "strictly increasing"),
+        (np.array([0, 64], np.int64), np.array([0.5, 0.5]), "history = 64 samples must exceed the largest delay 64"),
+        (np.array([0, 1], np.int64), np.array([0.5, np.nan]), "weights .* must be finite"),
+        (np.array([0.0, 1.0]), np.array([0.5, 0.5]), "int64 / float64 arrays"),
+    ]
+    for delays, weights, match in bad:
+        monkeypatch.setattr(mod, "discretize_shaper", lambda *a, d=delays, w=weights: (d, w))
+        with pytest.raises(ModelError, match=match):
+            ShaperStage(shaper("zv", WN, ZETA), FS, history=64)
+
+
+@pytest.mark.parametrize("name", ["none", "zv", "zvd", "zvdd", "mzv", "ei", "2hump_ei", "3hump_ei"])
+@pytest.mark.parametrize("ratio", [0.25, 1.0, 4.0])
+def test_every_tap_of_every_bounded_design_is_inside_the_ring(name, ratio):
+    stage = ShaperStage(shaper(name, WN * ratio, ZETA), FS, history=327)  # the loop's default history
+    d = stage.delays
+    assert d[0] == 0 and np.all(np.diff(d) > 0) and d[-1] < stage.history
+    x = _signal(1000)
+    out = np.empty_like(x)
+    stage.process(x, out)
+    assert np.all(np.isfinite(out))
+
+
+def test_take_history_copies_in_place_and_switches_bumplessly():
+    a = ShaperStage(shaper("zv", WN, ZETA), FS, history=128)
+    x = _signal(300, seed=5)
+    a.process(x, np.empty_like(x))
+    b = ShaperStage(shaper("zvdd", WN, ZETA), FS, history=128)
+    ring = b.kernel_args[1]
+    b.take_history(a)
+    assert b.kernel_args[1] is ring, "the arrays the fused kernel holds are kept"
+    np.testing.assert_array_equal(b.state, a.state)
+    np.testing.assert_array_equal(b.state, a.with_shaper(shaper("zvdd", WN, ZETA)).state)
+    c = ShaperStage(shaper("zvdd", WN, ZETA), FS, history=64)  # another length: the newest inputs that fit
+    c.take_history(a)
+    np.testing.assert_array_equal(c.state, a.state[-64:])
