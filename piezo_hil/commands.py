@@ -53,9 +53,9 @@ __all__ = [
     "SHAPER_MIN_SAMPLES_PER_PERIOD",
     "SHAPER_MAX_ZETA",
     "DEFAULT_SHAPER_PERIODS",
-    "DYNAMIC_SLACK",
     "shaper_mode_error",
     "mode_gain",
+    "overshoot_fraction",
     "parse_command",
     "error_reply",
 ]
@@ -80,11 +80,6 @@ SHAPER_MAX_ZETA = 0.5
 """Largest design damping ratio of a shaper command. Shapers are for lightly damped modes
 (the identified one is about 0.03); at 0.5 the step response overshoots 16 %, the damped
 period is 1.15 times the undamped one, and a ZV shaper's second impulse is 14 %."""
-
-DYNAMIC_SLACK = 0.02
-"""How far a sine's predicted deflection (amplitude times the mode's gain) may exceed the
-identified output range, as a fraction of its half-width: the gain is 1.02 at 0.14 times
-the resonance, so slow sines are bounded by the range alone."""
 
 DEFAULT_SHAPER_PERIODS = 8.0
 """Default bound on a shaper's duration (its largest delay), in periods of the model's
@@ -113,7 +108,8 @@ class CommandLimits:
         Accepted shaper names (empty: not checked here).
     dynamics : (float, float), optional
         The model's identified mode ``(omega_n rad/s, zeta)``: a sine's amplitude, times the
-        mode's gain at its frequency, must stay inside the output range (None: not checked).
+        mode's gain at its frequency, must stay inside the output range widened by the
+        overshoot of a step across it (at 0.029, 0.91 of its width; None: not checked).
     shaper_omega_n_rad_s : (float, float)
         Inclusive band of a shaper command's ``omega_n_rad_s``.
     shaper_max_zeta : float
@@ -187,6 +183,11 @@ def shaper_mode_error(omega_n_rad_s: float | None, zeta: float | None, limits: C
     if zeta is not None and not 0.0 <= zeta <= limits.shaper_max_zeta:
         return f"zeta = {zeta!r} is outside [0, {limits.shaper_max_zeta:g}] (shapers are for lightly damped modes)"
     return None
+
+
+def overshoot_fraction(zeta: float) -> float:
+    """Step overshoot of the mode, ``exp(-zeta pi / sqrt(1 - zeta^2))`` (0 if not underdamped)."""
+    return math.exp(-zeta * math.pi / math.sqrt(1.0 - zeta * zeta)) if zeta < 1.0 else 0.0
 
 
 def mode_gain(frequency_hz: float, omega_n_rad_s: float, zeta: float) -> float:
@@ -282,18 +283,20 @@ class Sine(_Command):
             )
         if limits.dynamics is not None and self.amplitude_um > 0.0:
             # the deflection the model predicts: the mode amplifies the sine (the shapers do not:
-            # positive impulses summing to 1 have |S(jw)| <= 1), so near resonance only small
-            # amplitudes stay inside the range
-            g = mode_gain(self.frequency_hz, *limits.dynamics)
+            # positive impulses summing to 1 have |S(jw)| <= 1); it may reach as far as a step
+            # across the whole range does unshaped, no further
+            wn, zeta = limits.dynamics
+            g = mode_gain(self.frequency_hz, wn, zeta)
             reach = self.amplitude_um * g
-            room = min(self.offset_um - lo, hi - self.offset_um) + DYNAMIC_SLACK * (hi - lo) / 2.0
+            over = overshoot_fraction(zeta) * (hi - lo)
+            room = min(self.offset_um - lo, hi - self.offset_um) + over
             if not reach <= room:
                 raise ValueError(
                     f"amplitude_um = {self.amplitude_um} um at {self.frequency_hz} Hz: the model's mode "
-                    f"(omega_n = {limits.dynamics[0]:.6g} rad/s, zeta = {limits.dynamics[1]:.3g}) amplifies it "
-                    f"{g:.3g} times to {reach:.4g} um around offset_um = {self.offset_um}, beyond the identified "
-                    f"output range [{lo}, {hi}] um (+{DYNAMIC_SLACK:.0%} of its half-width); at most "
-                    f"{room / g:.4g} um at this frequency"
+                    f"(omega_n = {wn:.6g} rad/s, zeta = {zeta:.3g}) amplifies it {g:.3g} times to {reach:.4g} um "
+                    f"around offset_um = {self.offset_um}, beyond the identified output range [{lo}, {hi}] um "
+                    f"widened by a full-range step's overshoot ({over:.4g} um); at most {room / g:.4g} um "
+                    "at this frequency"
                 )
         return self
 

@@ -39,7 +39,7 @@ import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from piezo_hil.commands import COMMAND_TYPES, CommandLimits, parse_command
+from piezo_hil.commands import COMMAND_TYPES, CommandLimits, mode_gain, parse_command
 from piezo_hil.errors import CommandError
 from piezo_hil.modelfile import load_model
 from piezo_hil.shaping import shaper_names
@@ -57,9 +57,9 @@ from tests.conftest import (
 
 V_MIN, V_MAX, SLEW = -10.0, 30.0, 50_000.0
 MODEL = load_model(ROOT / "configs" / "model_sim.json")
-LIMITS = CommandLimits(output_range_um=tuple(MODEL.output_range_um), sample_rate_hz=FS,
-                       max_trajectory_samples=1_200_000, max_payload_bytes=1 << 20,
-                       shaper_names=tuple(shaper_names()))
+LIMITS = CommandLimits.for_model(tuple(MODEL.output_range_um), MODEL.dynamics.omega_n, MODEL.dynamics.zeta, FS,
+                                max_trajectory_samples=1_200_000, max_payload_bytes=1 << 20,
+                                shaper_names=tuple(shaper_names()))
 UNCHANGED = ("state", "shaper", "hysteresis_compensation", "model", "limits", "run")
 
 
@@ -262,8 +262,9 @@ def random_valid(rng: np.random.Generator, lo: float, hi: float) -> dict:
     if kind == "step":
         return {"type": "step", "target_um": float(rng.uniform(lo, hi))}
     if kind == "sine":
-        a = float(rng.uniform(0, (hi - lo) / 4))
-        return {"type": "sine", "amplitude_um": a, "frequency_hz": float(rng.uniform(1, 2000)),
+        f = float(rng.uniform(1, 2000))
+        a = float(rng.uniform(0, (hi - lo) / 4)) / max(1.0, mode_gain(f, *LIMITS.dynamics))  # what the mode allows
+        return {"type": "sine", "amplitude_um": a, "frequency_hz": f,
                 "offset_um": float(rng.uniform(lo + a, hi - a)), "cycles": float(rng.uniform(0.5, 5))}
     if kind == "trajectory":
         return {"type": "trajectory", "points_um": rng.uniform(lo, hi, int(rng.integers(2, 50))).tolist(),

@@ -32,7 +32,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from drivers.sim import create as create_sim
-from piezo_hil.commands import mode_gain, parse_command
+from piezo_hil.commands import mode_gain, overshoot_fraction, parse_command
 from piezo_hil.config import config_from_dict
 from piezo_hil.errors import CommandError
 from piezo_hil.loop import ControlLoop, NullSink
@@ -108,7 +108,7 @@ def _sines(draw):
     offset = draw(_edge(LO, HI))
     g = mode_gain(f, MODEL.dynamics.omega_n, MODEL.dynamics.zeta)
     room = min(offset - LO, HI - offset)
-    largest = min(room, (room + 0.02 * (HI - LO) / 2.0) / g)
+    largest = min(room, (room + overshoot_fraction(MODEL.dynamics.zeta) * (HI - LO)) / g)
     amplitude = largest * draw(st.one_of(st.just(1.0), st.floats(0.0, 1.0)))
     samples = draw(st.integers(1, 4000))
     return {"type": "sine", "amplitude_um": amplitude, "frequency_hz": f, "offset_um": offset,

@@ -196,7 +196,7 @@ def test_shaper_at_the_edges_of_its_bounds_is_accepted(fields):
         ({"type": "sine", "amplitude_um": 5, "frequency_hz": 492, "cycles": 10},
          r"amplitude_um = 5.0 um at 492.0 Hz: the model's mode \(omega_n = 3092 rad/s, zeta = 0.029\) amplifies it "
          r"17.2 times to 86.\d+ um around offset_um = 0.0, beyond the identified output range \[-15.0, 15.0\] um "
-         r"\(\+2% of its half-width\); at most 0.8\d+ um at this frequency"),
+         r"widened by a full-range step's overshoot \(27.39 um\); at most 2.458 um at this frequency"),
         ({"type": "trajectory", "points_um": [0, 1], "dt_s": 1e-300},
          r"dt_s = 1e-300 s: points closer than the loop's sample period 5e-05 s"),
         ({"type": "trajectory", "points_um": [0, 1], "sample_rate_hz": 1e300},
@@ -214,7 +214,7 @@ def test_absurd_references_are_refused_naming_field_value_and_bound(obj, match):
 @pytest.mark.parametrize(
     "obj",
     [
-        {"type": "sine", "amplitude_um": 0.85, "frequency_hz": 492.0, "cycles": 10},  # at resonance: small
+        {"type": "sine", "amplitude_um": 2.45, "frequency_hz": 492.0, "cycles": 10},  # at resonance: small
         {"type": "sine", "amplitude_um": 7.5, "frequency_hz": 10.0, "offset_um": 7.5, "cycles": 1},  # edge, slow
         {"type": "sine", "amplitude_um": 1e-300, "frequency_hz": 9999.0, "cycles": 1},
         {"type": "sine", "amplitude_um": 1.0, "frequency_hz": 20_000.0 / 1_200_000, "cycles": 1},
