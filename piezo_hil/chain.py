@@ -162,8 +162,8 @@ def compensate_block(reference: ReferenceGenerator, shaper: ShaperStage, compens
     """
     pa = _NO_PI if compensator is None else compensator.kernel_args
     bad = chain_kernel(*reference.kernel_args, first_sample - reference.start_sample, base_flags,
-                 *shaper.kernel_args, compensator is not None, *pa, inv_gain,
-                 *limiter.kernel_args, *tracker.kernel_args, ref, shaped, volt, flags, scratch)
+                       *shaper.kernel_args, compensator is not None, *pa, inv_gain,
+                       *limiter.kernel_args, *tracker.kernel_args, ref, shaped, volt, flags, scratch)
     reference.last_um = ref[-1]
     return bad
 

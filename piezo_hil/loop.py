@@ -469,7 +469,8 @@ class ControlLoop:
             shaper_names=tuple(shaper_names()),
         )
         # every shaper stage has this ring: the longest shaper's delays (a split tap adds one) fit
-        self._shaper_history = int(math.floor(self.command_limits.max_shaper_delay_s * (1.0 + 1e-9) * self._fs)) + 2
+        longest = self.command_limits.max_shaper_delay_s * (1.0 + 1e-9) * self._fs
+        self._shaper_history = int(math.floor(longest)) + 2
 
     def _design_shaper(self, name: str, omega_n: float | None, zeta: float | None, dynamics=None) -> Shaper:
         dyn = self._model.dynamics if dynamics is None else dynamics
