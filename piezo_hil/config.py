@@ -173,6 +173,10 @@ class CompensationConfig(_Section):
     reference fades out over this time as a raised cosine (:mod:`piezo_hil.chain`); 20 ms is
     ten periods of the shipped model's resonance, leaving under 1 % of the difference as
     vibration.
+    ``omega_n_rad_s`` / ``zeta`` override the model's dynamics for the shaper design (within
+    the bounds of a shaper command: :meth:`piezo_hil.commands.CommandLimits.for_model`).
+    ``max_shaper_delay_ms`` bounds every shaper's duration, and sizes its input history;
+    default 8 periods of the model's resonance (16 ms at 492 Hz).
     """
 
     shaper: str = Field("zvd", min_length=1)
@@ -180,6 +184,7 @@ class CompensationConfig(_Section):
     zeta: float | None = Field(None, ge=0, lt=1)
     hysteresis_compensation: bool = True
     transfer_ms: float = Field(20.0, gt=0, le=10_000)
+    max_shaper_delay_ms: float | None = Field(None, gt=0, le=1000)
 
 
 class CommandsConfig(_Section):
