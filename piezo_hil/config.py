@@ -101,11 +101,18 @@ class SensorConfig(_Section):
     stuck_samples : int
         Consecutive bit-identical samples that mean a stuck sensor while armed (0: off;
         only meaningful with a noisy sensor).
+    limit_um : float or None
+        The deflection envelope: one valid sample with a larger magnitude while armed faults
+        the loop at once (``kind: "deflection_limit"``) and ramps to 0 V. Default (None): twice
+        the largest magnitude of the model's identified output range (30 um for the shipped
+        model), so no accepted command reaches it while the model holds, and a path that
+        excites the resonance (or a model that no longer fits) is stopped.
     """
 
     range_um: tuple[float, float] = (-200.0, 200.0)
     max_invalid_samples: int = Field(20, ge=0)
     stuck_samples: int = Field(0, ge=0)
+    limit_um: float | None = Field(None, gt=0, le=1e4)
 
     @field_validator("range_um")
     @classmethod

@@ -189,12 +189,13 @@ def _idle_kernel_py(v0, j0, n_ramp, ref_value, shaped_value, base_flags, ramp_fl
         shaped[i] = shaped_value
 
 
-def _sensor_kernel_py(x, lo, hi, max_invalid, stuck_limit, state, invalid_flag, flags):
+def _sensor_kernel_py(x, lo, hi, limit, max_invalid, stuck_limit, state, invalid_flag, flags):
     """Check one block of sensor samples.
 
     ``state`` = ``[consecutive invalid, consecutive identical, last valid value, total
     invalid]``, carried across blocks. Invalid (nan or outside ``[lo, hi]``) samples get
-    ``invalid_flag``. Returns 1 if the invalid run exceeded ``max_invalid``, 2 if the
+    ``invalid_flag``. Returns 3 if a valid sample's magnitude exceeds ``limit`` (the rig's
+    deflection envelope), else 1 if the invalid run exceeded ``max_invalid``, 2 if the
     identical run exceeded ``stuck_limit`` (when > 0), else 0.
     """
     bad = state[0]
@@ -211,11 +212,15 @@ def _sensor_kernel_py(x, lo, hi, max_invalid, stuck_limit, state, invalid_flag, 
             else:
                 same = 0.0
             last = v
+            if abs(v) > limit:
+                code = 3
         else:
             bad += 1.0
             total += 1.0
             flags[i] |= invalid_flag
-        if bad > max_invalid:
+        if code == 3:
+            pass
+        elif bad > max_invalid:
             code = 1
         elif stuck_limit > 0 and same >= stuck_limit and code == 0:
             code = 2
@@ -481,6 +486,8 @@ class ControlLoop:
         self._hold_ref = self._hold_shaped = min(max(self._tracker.output(), lo), hi)
         self._refgen.start(hold_program(self._hold_ref), self._sample)
         self.command_limits, self._shaper_history = self._limits_for(model)
+        limit = self.config.sensor.limit_um
+        self._deflection_limit = float(2.0 * max(abs(lo), abs(hi)) if limit is None else limit)
 
     def _limits_for(self, model: CompensationModel) -> tuple[CommandLimits, int]:
         """The command bounds for ``model`` and the input history every shaper stage then has."""
@@ -825,7 +832,7 @@ class ControlLoop:
                          x, out, out2, flags, scratch)
         _idle_kernel(0.0, 0, self._ramp_n, 0.0, 0.0, 0, T.FLAG_RAMPING, x, out, out2, flags)
         output_block(limiter, tracker, x, out, flags, scratch)
-        _sensor_kernel(out3, -1.0, 1.0, 1.0, 0.0, np.zeros(4), T.FLAG_SENSOR_INVALID, flags)
+        _sensor_kernel(out3, -1.0, 1.0, 1.0, 1.0, 0.0, np.zeros(4), T.FLAG_SENSOR_INVALID, flags)
 
     def _block(self, k: int, late_flag: int) -> None:
         if self._inbox or self._deferred:
@@ -875,10 +882,14 @@ class ControlLoop:
         io = time.monotonic() - t_io
         if io > self._io_max_s:
             self._io_max_s = io
-        code = _sensor_kernel(defl, self._sensor_lo, self._sensor_hi, self._max_invalid, self._stuck,
-                              self._sensor_state, T.FLAG_SENSOR_INVALID, flags)
+        code = _sensor_kernel(defl, self._sensor_lo, self._sensor_hi, self._deflection_limit, self._max_invalid,
+                              self._stuck, self._sensor_state, T.FLAG_SENSOR_INVALID, flags)
         if self._armed:
-            if code == 1:
+            if code == 3:
+                worst = float(np.max(np.abs(np.where(np.isfinite(defl), defl, 0.0))))
+                self._fault_now(k, "deflection_limit", f"deflection {worst:.4g} um at sample {k + self._n - 1} is beyond "
+                                f"sensor.limit_um = {self._deflection_limit:.4g} um", k + self._n)
+            elif code == 1:
                 self._fault_now(k, "sensor", f"{int(self._sensor_state[0])} consecutive invalid sensor samples "
                                 f"(nan or outside {list(self.config.sensor.range_um)} um) at sample {k + self._n - 1}, "
                                 f"more than sensor.max_invalid_samples = {self.config.sensor.max_invalid_samples}",

@@ -84,12 +84,16 @@ def test_sensor_kernel_counts_runs_across_blocks():
     for kern in (_sensor_kernel, _sensor_kernel_py):
         state = np.array([0.0, 0.0, np.nan, 0.0])
         flags = np.zeros(4, np.uint8)
-        assert kern(np.array([1.0, np.nan, np.nan, 200.0]), -100.0, 100.0, 3.0, 0.0, state, 16, flags) == 0
+        assert kern(np.array([1.0, np.nan, np.nan, 200.0]), -100.0, 100.0, 30.0, 3.0, 0.0, state, 16, flags) == 0
         assert flags.tolist() == [0, 16, 16, 16] and state[0] == 3
         flags[:] = 0
-        assert kern(np.array([np.nan, 2.0, 2.0, 2.0]), -100.0, 100.0, 3.0, 3.0, state, 16, flags) == 1
+        assert kern(np.array([np.nan, 2.0, 2.0, 2.0]), -100.0, 100.0, 30.0, 3.0, 3.0, state, 16, flags) == 1
         assert state[0] == 0 and state[3] == 4 and flags.tolist() == [16, 0, 0, 0]
-        assert kern(np.array([2.0, 3.0]), -100.0, 100.0, 3.0, 3.0, state, 16, flags[:2]) == 2  # 2.0 four times
+        assert kern(np.array([2.0, 3.0]), -100.0, 100.0, 30.0, 3.0, 3.0, state, 16, flags[:2]) == 2  # 2.0 four times
+        # a valid sample beyond the envelope wins over both, and is not an invalid sample
+        flags[:] = 0
+        assert kern(np.array([1.0, -30.5, 1.0, 2.0]), -100.0, 100.0, 30.0, 3.0, 0.0, state, 16, flags) == 3
+        assert flags.tolist() == [0, 0, 0, 0]
 
 
 # ----------------------------------------------------------------------------- the chain
@@ -810,3 +814,32 @@ def test_a_non_finite_chain_output_faults_and_ramps_to_zero_from_that_block():
     assert np.all(v[i_f + ramp_n - 1:i_f + ramp_n + 500] == 0.0), "0 V within the configured ramp time"
     assert np.all(sig["flags"][i_f:i_f + ramp_n] & T.FLAG_RAMPING) and np.all(sig["flags"][i_f:] & T.FLAG_FAULT)
     np.testing.assert_array_equal(sig["shaped_um"][i_f:], sig["reference_um"][i_f:])
+
+
+def test_a_path_that_excites_the_resonance_faults_at_the_deflection_envelope():
+    """Issue 9: a trajectory switching +-15 um every half resonance period with shaper none was accepted
+    and drove the deflection past +-100 um, each out-of-range run too short for the invalid-sample count."""
+    loop, sink = make_loop({"safety": {"ramp_ms": 10.0}})
+    limit = 2.0 * max(abs(x) for x in loop.model.output_range_um)
+    half = round(FS * np.pi / loop.model.dynamics.omega_n) / FS  # half a resonance period, on the sample grid
+    points = [15.0 * (-1) ** i for i in range(400)]
+    with running(loop):
+        send(loop, {"type": "arm"})
+        send(loop, {"type": "shaper", "name": "none"})
+        k0 = send(loop, {"type": "trajectory", "points_um": points, "dt_s": half})["sample"]
+        deadline = time.monotonic() + 20
+        while loop.state != "fault" and time.monotonic() < deadline:
+            time.sleep(0.002)
+        assert loop.state == "fault"
+        fault = sink.faults[0]
+        sink.wait_for_sample(fault["sample"] + 2000)
+    assert fault["kind"] == "deflection_limit", fault
+    assert f"sensor.limit_um = {limit:.4g} um" in fault["cause"]
+    sig = sink.signals()
+    assert_within_limits(sig)
+    i_f = int(np.searchsorted(sig["sample"], fault["sample"]))
+    assert fault["sample"] > k0
+    first = int(np.argmax(np.abs(sig["deflection_um"]) > limit))
+    assert i_f <= first < i_f + N, "it faults in the block that crossed"
+    assert np.max(np.abs(sig["deflection_um"])) < 100.0, "stopped well inside the sensor's range"
+    assert np.all(sig["voltage_v"][-500:] == 0.0)
