@@ -853,8 +853,9 @@ def run_calibrate(args: argparse.Namespace) -> int:
     except ModelError as err:
         say(f"error: {err}")
         return EXIT_NO_DAEMON
-    client = Client(args.rig, args.connect or [DEFAULT_ENDPOINT])
+    client = None
     try:
+        client = Client(args.rig, args.connect or [DEFAULT_ENDPOINT])  # CommandError, DaemonUnreachable
         if not client.wait_alive(args.timeout):
             raise DaemonUnreachable(f"no daemon alive on piezo/{args.rig}/alive within {args.timeout:g} s "
                                     f"({client._where()}); is `piezo-hil serve --rig {args.rig}` running there?")
@@ -869,7 +870,8 @@ def run_calibrate(args: argparse.Namespace) -> int:
         say("interrupted; the daemon was disarmed and its model and settings restored (warnings above if not)")
         return EXIT_FAILED
     finally:
-        client.close()
+        if client is not None:
+            client.close()
     fig = result.figures
     if args.report is not None:
         try:

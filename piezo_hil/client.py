@@ -33,7 +33,7 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 from .errors import CommandError, PiezoHilError
-from .zenoh_session import key, open_session
+from .zenoh_session import key, open_session, rig_problem
 
 __all__ = [
     "Client",
@@ -80,35 +80,62 @@ class Client:
     Parameters
     ----------
     rig : str
-        Key prefix ``piezo/<rig>`` (the daemon's ``--rig``).
+        Key prefix ``piezo/<rig>`` (the daemon's ``--rig``); a rig name, never a wildcard
+        (:data:`~piezo_hil.zenoh_session.RIG_PATTERN`).
     connect : str or sequence of str, optional
         Endpoints to connect to (default :data:`DEFAULT_ENDPOINT`, the daemon's default
         ``listen``); ``()`` with ``listen`` given to wait for the daemon to connect.
     listen : str or sequence of str, optional
-        Endpoints to listen on.
-    mode : {"peer", "client"}
-        Zenoh session mode.
+        Endpoints to listen on (none by default: the session opens no listening socket).
+    mode : {"client", "peer"}, optional
+        Zenoh session mode. Default ``"client"``: the session connects to the first
+        reachable ``connect`` endpoint and neither listens nor routes, so a client never
+        links two daemons. ``"peer"`` when ``listen`` is given.
     zenoh_options : dict, optional
         Extra Zenoh config ``path -> value``.
     user, password : str, optional
         Credentials for a daemon with ``[security]`` enabled (Zenoh user/password
         authentication, :mod:`piezo_hil.security`).
+
+    Raises
+    ------
+    CommandError
+        ``rig`` is not a rig name, or a client-mode session has no ``connect`` endpoint.
+    DaemonUnreachable
+        A client-mode session reached none of the ``connect`` endpoints.
     """
 
     def __init__(self, rig: str = "sim", connect: str | Sequence[str] | None = DEFAULT_ENDPOINT,
-                 listen: str | Sequence[str] | None = None, *, mode: str = "peer",
+                 listen: str | Sequence[str] | None = None, *, mode: str | None = None,
                  zenoh_options: dict[str, Any] | None = None, user: str | None = None,
                  password: str | None = None) -> None:
+        self._session = None
+        problem = rig_problem(rig)
+        if problem is not None:
+            raise CommandError(problem)
         self.rig = rig
         self.connect = [connect] if isinstance(connect, str) else list(connect or [])
         self.listen = [listen] if isinstance(listen, str) else list(listen or [])
         self.user = user
+        mode = mode or ("peer" if self.listen else "client")
+        if mode == "client" and not self.connect:
+            raise CommandError("a client session needs a connect endpoint (the daemon's listen, "
+                               f"default {DEFAULT_ENDPOINT}), or listen endpoints for the daemon to connect to")
         options = dict(zenoh_options or {})
         if user is not None or password is not None:
             from .security import client_options
 
             options.update(client_options(user or "", password or ""))
-        self._session = open_session(self.listen or None, self.connect or None, mode, options or None)
+        try:
+            self._session = open_session(self.listen or None, self.connect or None, mode, options or None)
+        except Exception as err:
+            if mode != "client":
+                raise
+            text = str(err).split(" at /", 1)[0].strip().rstrip("!.")  # Zenoh appends its source location
+            auth = (f", and does it accept user {user!r} with this password?" if user else
+                    "? (a daemon with [security] enabled refuses sessions without --user/--password-file)")
+            raise DaemonUnreachable(f"no daemon reachable at {self.connect} ({text}): is `piezo-hil serve "
+                                    f"--rig {rig}` running there{auth}") from None
 
     def __enter__(self) -> "Client":
         return self
@@ -276,10 +303,13 @@ def parse_fields(fields: Sequence[str]) -> dict[str, Any]:
 
 
 def _connection_args(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--rig", default="sim", help="daemon rig: key prefix piezo/<rig> (default: sim)")
+    parser.add_argument("--rig", default="sim", help="daemon rig: key prefix piezo/<rig>, a name, no wildcard "
+                                                     "(default: sim)")
     parser.add_argument("--connect", action="append", metavar="ENDPOINT",
                         help=f"Zenoh endpoint of the daemon, repeatable (default {DEFAULT_ENDPOINT})")
-    parser.add_argument("--listen", action="append", metavar="ENDPOINT", help="Zenoh endpoint to listen on")
+    parser.add_argument("--listen", action="append", metavar="ENDPOINT",
+                        help="Zenoh endpoint to listen on, for a daemon that connects to this client (the session "
+                             "is then a peer; without --listen it is a Zenoh client that opens no port)")
     parser.add_argument("--timeout", type=float, default=5.0, metavar="S", help="seconds to wait (default 5)")
     parser.add_argument("--user", metavar="NAME",
                         help="user name for a daemon with access control (default: $PIEZO_HIL_USER)")

@@ -1,7 +1,8 @@
 """The daemon's configuration: one pydantic model, read from TOML, checked before the loop runs.
 
-Every section rejects unknown keys and non-finite numbers, and every error names the
-field, the value and the bound. Cross-field checks that keep the actuator safe live
+Every section rejects unknown keys, non-finite numbers and values of the wrong type
+(strict: ``"no"`` is not a bool nor ``"45"`` a number; an integer is a valid float), and
+every error names the field, the value and the bound or the expected type. Cross-field checks that keep the actuator safe live
 here too (0 V inside the voltage range, a fault ramp the slew limit can follow, a
 buffer at least one block deep), so a config that loads is one the loop can run.
 
@@ -13,12 +14,14 @@ from __future__ import annotations
 
 import tomllib
 from pathlib import Path
+from collections.abc import Mapping
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from .errors import ConfigError
 from .paths import config_path
+from .zenoh_session import RIG_PATTERN
 
 __all__ = [
     "DaemonConfig",
@@ -38,16 +41,55 @@ __all__ = [
     "load_config",
     "config_from_dict",
     "format_validation_error",
+    "redact_secrets",
+    "REDACTED",
 ]
 
 DEFAULT_CONFIG = config_path("daemon_sim.toml")
 """The shipped default: the simulated cantilever."""
 
-_RIG_PATTERN = r"^[A-Za-z0-9_.-]{1,64}$"
+REDACTED = "<redacted>"
+"""What a secret's value becomes in run files (see :func:`redact_secrets`)."""
+
+_SECRET_WORDS = ("auth", "usrpwd", "password", "secret", "key")
+
+
+def redact_secrets(config: Mapping[str, Any]) -> dict[str, Any]:
+    """A copy of a config dict without secrets, for run files and anything else written.
+
+    In ``zenoh.options`` and ``driver.options`` (free-form settings that may log in to a
+    router or a plant) every value whose key path contains ``auth``, ``usrpwd``,
+    ``password``, ``secret`` or ``key`` becomes :data:`REDACTED`. The ``[security]`` section
+    holds only file names and user names, never a password.
+
+    Examples
+    --------
+    >>> redact_secrets({"zenoh": {"options": {"transport/auth/usrpwd": {"user": "u", "password": "p"}}}})
+    {'zenoh': {'options': {'transport/auth/usrpwd': '<redacted>'}}}
+    """
+    out = dict(config)
+    for section in ("zenoh", "driver"):
+        part = out.get(section)
+        if isinstance(part, Mapping) and isinstance(part.get("options"), Mapping):
+            out[section] = {**part, "options": _redact(part["options"], section + "/options")}
+    return out
+
+
+def _redact(value: Any, path: str) -> Any:
+    if isinstance(value, Mapping):
+        out = {}
+        for k, v in value.items():
+            sub = f"{path}/{k}"
+            out[k] = REDACTED if any(w in sub.lower() for w in _SECRET_WORDS) else _redact(v, sub)
+        return out
+    if isinstance(value, (list, tuple)):
+        return [_redact(v, path) for v in value]
+    return value
 
 
 class _Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True, validate_default=True)
+    # strict: a TOML string is never taken for a bool or a number (an int is a valid float)
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True, validate_default=True, strict=True)
 
 
 class DriverConfig(_Section):
@@ -106,6 +148,11 @@ class SensorConfig(_Section):
     range_um: tuple[float, float] = (-200.0, 200.0)
     max_invalid_samples: int = Field(20, ge=0)
     stuck_samples: int = Field(0, ge=0)
+
+    @field_validator("range_um", mode="before")
+    @classmethod
+    def _pair(cls, v: Any) -> Any:
+        return tuple(v) if isinstance(v, list) else v  # TOML and JSON have lists, no tuples
 
     @field_validator("range_um")
     @classmethod
@@ -242,16 +289,18 @@ class SecurityConfig(_Section):
         (True), or only the operators.
     user, password_file : str, Path, optional
         The daemon's own credentials, presented when it connects to a router or peer
-        that requires authentication (``password_file``: first line, relative to the
-        config file's folder).
+        that requires authentication, with or without ``enabled`` (``password_file``:
+        first line, relative to the config file's folder; like ``dictionary_file`` it
+        must not be readable by other users). This is the place for router credentials:
+        they never reach a run file, unlike ``zenoh.options``, whose secrets are redacted.
     """
 
     enabled: bool = False
-    dictionary_file: Path | None = None
+    dictionary_file: Path | None = Field(None, strict=False)
     operators: list[str] = Field(default_factory=list)
     observers_read: bool = True
     user: str | None = Field(None, min_length=1)
-    password_file: Path | None = None
+    password_file: Path | None = Field(None, strict=False)
 
     @model_validator(mode="after")
     def _complete(self) -> SecurityConfig:
@@ -272,7 +321,8 @@ class DaemonConfig(_Section):
     Attributes
     ----------
     rig : str
-        Zenoh key prefix ``piezo/<rig>``; letters, digits, ``_ . -``.
+        Zenoh key prefix ``piezo/<rig>``; 1 to 64 letters, digits, ``_ . -``, starting
+        with a letter or digit (no wildcard).
     sample_rate_hz : float
         Loop sample rate, 1 to 100 kHz.
     block_size : int
@@ -283,11 +333,11 @@ class DaemonConfig(_Section):
         Folder for run files (MCAP).
     """
 
-    rig: str = Field("sim", pattern=_RIG_PATTERN)
+    rig: str = Field("sim", pattern=RIG_PATTERN)
     sample_rate_hz: float = Field(20_000.0, ge=1_000.0, le=100_000.0)
     block_size: int = Field(20, ge=1, le=65_536)
-    model: Path | None = None
-    runs_dir: Path = Path("runs")
+    model: Path | None = Field(None, strict=False)
+    runs_dir: Path = Field(Path("runs"), strict=False)
     driver: DriverConfig = DriverConfig()
     limits: LimitsConfig = LimitsConfig()
     safety: SafetyConfig = SafetyConfig()
@@ -341,8 +391,8 @@ class DaemonConfig(_Section):
         return max(1, int(round(self.safety.ramp_ms * self.sample_rate_hz / 1000.0)))
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-ready dict of the full config (recorded in every run)."""
-        return self.model_dump(mode="json")
+        """JSON-ready dict of the full config, secrets redacted (recorded in every run)."""
+        return redact_secrets(self.model_dump(mode="json"))
 
 
 def format_validation_error(err: ValidationError, source: str) -> str:

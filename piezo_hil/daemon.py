@@ -9,7 +9,9 @@ One process serves one rig under the Zenoh key prefix ``piezo/<rig>``:
   :data:`~piezo_hil.batch.BATCH_SAMPLES` consecutive samples per message with ``--no-pace``
   (:func:`piezo_hil.telemetry.encode_block`; each block carries its ``first_sample``);
 - ``status``: JSON, ``status.rate_hz`` times a second and on every state change;
-- ``alive``: a liveliness token while the loop runs.
+- ``alive``: a liveliness token while the loop runs. A daemon refuses to start when that
+  token is already alive on the network it joins, and faults to 0 V (refusing ``arm``) while
+  another session holds a token for its rig: two daemons must never answer for one rig.
 
 While armed every sample goes into one MCAP run file (:class:`~piezo_hil.recording.RunWriter`)
 with every command and reply, every fault, the loop statistics, the config and the model.
@@ -52,6 +54,9 @@ from .telemetry import encode_block
 from .zenoh_session import key, open_session
 
 __all__ = ["configure_serve", "run_serve", "Daemon", "DaemonSink"]
+
+ALIVE_QUERY_S = 1.0
+"""Longest wait (s) for the start-up liveliness query: is the rig already served?"""
 
 
 class DaemonSink:
@@ -234,6 +239,7 @@ class Daemon:
         self._io_thread: threading.Thread | None = None
         self._session = None
         self._token = None
+        self._alive_sub = None
         self._started = threading.Event()
         self.prefix = f"piezo/{config.rig}"
 
@@ -275,6 +281,11 @@ class Daemon:
                   file=sys.stderr)
             return 1
         self._session = session
+        in_use = self._rig_in_use(session)
+        if in_use is not None:
+            print(f"piezo-hil serve: {in_use}", file=sys.stderr, flush=True)
+            session.close()
+            return 1
         rig = self.config.rig
         json_enc = zenoh.Encoding.APPLICATION_JSON
         status_pub = session.declare_publisher(key(rig, "status"), encoding=json_enc)
@@ -299,6 +310,8 @@ class Daemon:
         finally:
             for sig, handler in previous.items():
                 signal.signal(sig, handler)
+            if self._alive_sub is not None:
+                self._alive_sub.undeclare()
             if self._token is not None:
                 self._token.undeclare()
             queryable.undeclare()
@@ -315,8 +328,24 @@ class Daemon:
               f"{stats['late_blocks']} late, {stats['lost_samples']} samples lost", flush=True)
         return rc
 
+    def _rig_in_use(self, session) -> str | None:
+        """Why this daemon must not serve: ``piezo/<rig>/alive`` is already alive (None if free)."""
+        alive = key(self.config.rig, "alive")
+        z = self.config.zenoh
+        try:
+            found = any(r.ok is not None for r in session.liveliness().get(alive, timeout=ALIVE_QUERY_S))
+        except Exception as err:
+            return f"cannot check whether rig {self.config.rig!r} is already served ({alive}): {err}"
+        if not found:
+            return None
+        return (f"rig {self.config.rig!r} is already served on this network: the liveliness token {alive} is "
+                f"alive (listen {z.listen}, connect {z.connect}); stop that daemon or choose another --rig")
+
     def _on_started(self) -> None:
-        self._token = self._session.liveliness().declare_token(key(self.config.rig, "alive"))
+        alive = key(self.config.rig, "alive")
+        self._token = self._session.liveliness().declare_token(alive)
+        # declared after the own token and without history: it sees only other sessions' tokens
+        self._alive_sub = self._session.liveliness().declare_subscriber(alive, self._on_alive)
         z = self.config.zenoh
         where = []
         if z.listen:
@@ -330,6 +359,22 @@ class Daemon:
               f"{self.config.block_size}-sample blocks, pacing {stats['pacing']}; runs in {self.config.runs_dir}",
               flush=True)
         self._started.set()
+
+    def _on_alive(self, sample) -> None:
+        """Another session's token for this rig appeared (fault, refuse arm) or went (Zenoh thread)."""
+        import zenoh
+
+        alive = key(self.config.rig, "alive")
+        if sample.kind == zenoh.SampleKind.PUT:
+            cause = (f"another session declared the liveliness token {sample.key_expr} while this daemon serves "
+                     f"{alive}: a second daemon for rig {self.config.rig!r} on this network; the output ramps to "
+                     "0 V and arm is refused until that token is gone")
+            self.loop.external_fault(cause, kind="duplicate_rig")
+            print(f"piezo-hil serve: fault: {cause}", file=sys.stderr, flush=True)
+        else:
+            self.loop.external_fault(None)
+            print(f"piezo-hil serve: the other token on {alive} is gone; arm clears the fault", file=sys.stderr,
+                  flush=True)
 
     def _on_signal(self, signum, frame) -> None:
         self.loop.request_stop(signal.Signals(signum).name)

@@ -403,6 +403,7 @@ class ControlLoop:
         self._ramp_start = 0
         self._fault: dict[str, Any] | None = None
         self._last_fault: dict[str, Any] | None = None
+        self._external: tuple[str, str] | None = None  # (kind, cause): see external_fault
         self._run: dict[str, Any] | None = None
         self._session_label = "run"
         self._stop_requested = False
@@ -591,6 +592,17 @@ class ControlLoop:
         token = prepare(label, {"compensation": model_to_dict(model)})
         return None if token is None else _PreparedRun(token, label, model)
 
+    def external_fault(self, cause: str | None, kind: str = "external") -> None:
+        """Fault the loop for a reason found outside it (any thread); ``cause=None`` lifts it.
+
+        While a cause is set the loop is in the fault state from its next block on (an armed
+        output ramps to 0 V; the fault, with ``kind`` and ``cause``, shows in status and in the
+        run) and ``arm`` is refused naming the cause. Lifting it leaves the fault state as is:
+        the next ``arm`` clears it.
+        """
+        self._external = None if cause is None else (str(kind), str(cause))
+        self._publish_now = True
+
     def request_stop(self, reason: str = "stop requested") -> None:
         """Ask the loop to ramp to 0 V, close the run and return from :meth:`run` (signal-safe)."""
         self._stop_reason = reason
@@ -745,6 +757,9 @@ class ControlLoop:
     def _block(self, k: int, late_flag: int) -> None:
         if self._inbox or self._deferred:
             self._apply_commands(k)
+        external = self._external
+        if external is not None and self.state != "fault":
+            self._fault_now(k, external[0], external[1], k)
         batch = self._batch
         slot = batch.blocks
         self._cur = rows = batch.rows[slot]
@@ -1103,6 +1118,8 @@ class ControlLoop:
     def _arm(self, label: str, k: int, prepared: _PreparedRun | None = None) -> dict[str, Any]:
         if self._armed:
             return {"state": "armed", "run": self._run["path"] if self._run else None, "note": "already armed"}
+        if self._external is not None:
+            raise CommandError(f"refused: {self._external[1]}")
         if self._io_error is not None:
             raise CommandError(f"refused: the driver failed on the last block ({self._io_error})")
         if self._ramping:

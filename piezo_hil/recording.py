@@ -52,6 +52,7 @@ import numpy as np
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, IndexType, Writer
 
 from . import __version__
+from .config import redact_secrets
 from .errors import RecordingError
 from .telemetry import SAMPLE_BLOCK_MSGDEF, SAMPLE_BLOCK_SCHEMA_NAME, TelemetryError, block_size_bytes, encode_block
 
@@ -269,7 +270,8 @@ class RunWriter:
         Loop sample rate (Hz), > 0.
     config : dict
         The daemon's configuration (JSON-serialisable; pydantic models,
-        numpy values and paths are converted).
+        numpy values and paths are converted). Recorded without secrets
+        (:func:`piezo_hil.config.redact_secrets`).
     models : dict
         Compensation models in use, name -> JSON-serialisable model.
     message_samples : int, optional
@@ -358,7 +360,7 @@ class RunWriter:
             "message_samples": message_samples,
             "start_time_ns": self._start_time_ns,
         }
-        config_json = json_dumps(dict(config), "config")
+        config_json = json_dumps(redact_secrets(json.loads(json_dumps(dict(config), "config"))), "config")
         models_json = {str(k): json_dumps(v, f"models[{k!r}]") for k, v in dict(models).items()}
         config_message = json_dumps(
             {**run, "config": json.loads(config_json), "models": {k: json.loads(v) for k, v in models_json.items()}},

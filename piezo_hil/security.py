@@ -60,6 +60,19 @@ PASSWORD_ENV = "PIEZO_HIL_PASSWORD"
 
 _OBSERVE_IN = ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"]
 _OBSERVE_OUT = ["put", "liveliness_token"]
+_CLAIMS = ["liveliness_token", "liveliness_query", "declare_liveliness_subscriber"]
+
+
+def _read_secret(p: Path, what: str) -> str:
+    """The text of a file holding secrets; refused if other users may read or write it."""
+    try:
+        mode = p.stat().st_mode
+        if mode & 0o077:
+            raise ConfigError(f"{what} {p}: mode {mode & 0o777:04o} lets other users read or write it; "
+                              f"it holds passwords: chmod 600 {p}")
+        return p.read_text()
+    except OSError as err:
+        raise ConfigError(f"{what} {p}: cannot read ({err.strerror or err})") from None
 
 
 def read_dictionary(path: str | os.PathLike) -> dict[str, str]:
@@ -68,14 +81,12 @@ def read_dictionary(path: str | os.PathLike) -> dict[str, str]:
     Raises
     ------
     ConfigError
-        If the file cannot be read, a line has no ``:`` or an empty user or password,
-        a user appears twice, or there is no user at all.
+        If the file cannot be read or other users may read or write it (any of the mode
+        bits ``0o077``), a line has no ``:`` or an empty user or password, a user appears
+        twice, or there is no user at all.
     """
     p = Path(path)
-    try:
-        text = p.read_text()
-    except OSError as err:
-        raise ConfigError(f"security.dictionary_file {p}: cannot read ({err.strerror or err})") from None
+    text = _read_secret(p, "security.dictionary_file")
     users: dict[str, str] = {}
     for n, line in enumerate(text.splitlines(), 1):
         line = line.strip()
@@ -98,13 +109,11 @@ def read_password(path: str | os.PathLike, what: str = "password file") -> str:
     Raises
     ------
     ConfigError
-        If the file cannot be read or its first line is empty.
+        If the file cannot be read, other users may read or write it (any of the mode
+        bits ``0o077``), or its first line is empty.
     """
     p = Path(path)
-    try:
-        text = p.read_text()
-    except OSError as err:
-        raise ConfigError(f"{what} {p}: cannot read ({err.strerror or err})") from None
+    text = _read_secret(p, what)
     password = text.splitlines()[0].strip() if text.strip() else ""
     if not password:
         raise ConfigError(f"{what} {p}: the first line (the password) is empty")
@@ -130,6 +139,9 @@ def access_control(rig: str, operators: Sequence[str], observers_read: bool = Tr
     rules = [
         {"id": "observe-in", "permission": "allow", "flows": ["ingress"], "messages": _OBSERVE_IN,
          "key_exprs": [f"{prefix}/**"]},
+        # another daemon's token for this rig must reach this one (it faults: piezo_hil.daemon)
+        {"id": "rig-claims", "permission": "allow", "flows": ["ingress", "egress"], "messages": _CLAIMS,
+         "key_exprs": [f"{prefix}/alive"]},
         {"id": "observe-out", "permission": "allow", "flows": ["egress"], "messages": _OBSERVE_OUT,
          "key_exprs": [f"{prefix}/telemetry", f"{prefix}/status", f"{prefix}/alive"]},
         {"id": "command-in", "permission": "allow", "flows": ["ingress"], "messages": ["query"],
@@ -147,7 +159,7 @@ def access_control(rig: str, operators: Sequence[str], observers_read: bool = Tr
         "default_permission": "deny",
         "rules": rules,
         "subjects": subjects,
-        "policies": [{"rules": ["observe-in", "observe-out"], "subjects": observers},
+        "policies": [{"rules": ["observe-in", "observe-out", "rig-claims"], "subjects": observers},
                      {"rules": ["command-in", "command-out"], "subjects": ["operators"]}],
     }
 
@@ -158,34 +170,38 @@ def session_options(config) -> dict[str, Any]:
     Parameters
     ----------
     config : DaemonConfig
-        With ``security.enabled`` the dictionary file is read (every operator must be in
-        it) and, if ``security.user`` is set, the daemon's own password file, presented
-        when the daemon connects to a router or peer that requires authentication.
+        If ``security.user`` is set, its password file is read: the daemon presents these
+        credentials when it connects to a router or peer that requires authentication,
+        with or without ``security.enabled``. With ``security.enabled`` the dictionary
+        file is read too (every operator must be in it) and access control is applied.
 
     Raises
     ------
     ConfigError
-        Unreadable or malformed files, an operator missing from the dictionary, or
-        ``zenoh.options`` setting the same paths.
+        Unreadable or malformed files, files other users may read, an operator missing
+        from the dictionary, or ``zenoh.options`` setting the same paths.
     """
     options = dict(config.zenoh.options)
     sec = config.security
-    if not sec.enabled:
-        return options
-    for path in ("transport/auth/usrpwd", "access_control"):
+    owned = (["transport/auth/usrpwd"] if sec.enabled or sec.user is not None else []) + \
+        (["access_control"] if sec.enabled else [])
+    for path in owned:
         if any(k == path or k.startswith(path + "/") for k in options):
             raise ConfigError(f"zenoh.options: {path} is set by [security]; remove it from zenoh.options")
-    users = read_dictionary(sec.dictionary_file)
-    missing = [u for u in sec.operators if u not in users]
-    if missing:
-        raise ConfigError(f"security.operators: {missing} not in security.dictionary_file {sec.dictionary_file} "
-                          f"(users there: {sorted(users)})")
-    auth: dict[str, Any] = {"dictionary_file": str(Path(sec.dictionary_file).resolve())}
+    auth: dict[str, Any] = {}
+    if sec.enabled:
+        users = read_dictionary(sec.dictionary_file)
+        missing = [u for u in sec.operators if u not in users]
+        if missing:
+            raise ConfigError(f"security.operators: {missing} not in security.dictionary_file "
+                              f"{sec.dictionary_file} (users there: {sorted(users)})")
+        auth["dictionary_file"] = str(Path(sec.dictionary_file).resolve())
+        options["access_control"] = access_control(config.rig, sec.operators, sec.observers_read)
     if sec.user is not None:
         auth["user"] = sec.user
         auth["password"] = read_password(sec.password_file, "security.password_file")
-    options["transport/auth/usrpwd"] = auth
-    options["access_control"] = access_control(config.rig, sec.operators, sec.observers_read)
+    if auth:
+        options["transport/auth/usrpwd"] = auth
     return options
 
 

@@ -1,18 +1,36 @@
 """One place that builds Zenoh sessions, so daemon, clients and plant agree.
 
-Sessions are peers with multicast scouting off: on loopback they find each
-other only through explicit ``listen`` / ``connect`` endpoints, so several
-daemons and test runs share a machine without crosstalk. A zenohd router is
-used by giving its endpoint as ``connect``.
+Multicast scouting is off and a session listens only on the ``listen`` endpoints it
+is given (none by default: Zenoh's own default, a peer listening on ``tcp/[::]:0``,
+is never used), so sessions find each other only through explicit ``listen`` /
+``connect`` endpoints and several daemons and test runs share a machine without
+crosstalk. Daemons and the plant are peers; clients are Zenoh clients (they neither
+listen nor route, so a client connected to two daemons never links them). A zenohd
+router is used by giving its endpoint as ``connect``.
 """
 
 from __future__ import annotations
 
 import json
+import re
 from collections.abc import Sequence
 from typing import Any
 
-__all__ = ["session_config", "open_session", "key"]
+__all__ = ["session_config", "open_session", "key", "RIG_PATTERN", "rig_problem"]
+
+RIG_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$"
+"""A rig name: 1 to 64 letters, digits, ``_ . -``, starting with a letter or digit. No Zenoh
+wildcard or separator (``* $ / ? #``) can appear, so ``piezo/<rig>`` names exactly one rig."""
+
+_RIG = re.compile(RIG_PATTERN)
+
+
+def rig_problem(rig: Any) -> str | None:
+    """Why ``rig`` is not a valid rig name (:data:`RIG_PATTERN`), or None if it is."""
+    if isinstance(rig, str) and _RIG.fullmatch(rig):
+        return None
+    return (f"rig {rig!r} is not a rig name: 1 to 64 letters, digits, '_', '.', '-', starting with a letter "
+            "or digit (no Zenoh wildcard or separator such as '*', '$', '/', '?', '#')")
 
 
 def key(rig: str, leaf: str) -> str:
@@ -31,7 +49,8 @@ def session_config(
     Parameters
     ----------
     listen, connect : sequence of str, optional
-        Zenoh endpoints such as ``"tcp/127.0.0.1:7447"``.
+        Zenoh endpoints such as ``"tcp/127.0.0.1:7447"``; without ``listen`` the session
+        opens no listening socket.
     mode : {"peer", "client"}
         Session mode; ``"client"`` requires ``connect``.
     extra : dict, optional
@@ -43,8 +62,7 @@ def session_config(
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
-    if listen:
-        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    conf.insert_json5("listen/endpoints", json.dumps(list(listen or [])))
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
     for path, value in (extra or {}).items():

@@ -31,11 +31,18 @@ from tests.conftest import ROOT, DaemonProcess, Observer, daemon_config, free_po
 USERS = {"operator": "s3cret-op", "viewer": "look-only"}
 
 
+def secret_file(path, text: str):
+    """Write a users or password file readable by its owner only (others are refused)."""
+    path.write_text(text)
+    path.chmod(0o600)
+    return path
+
+
 @pytest.fixture(scope="module")
 def secured(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("secure")
-    (tmp / "users.txt").write_text("".join(f"{u}:{p}\n" for u, p in USERS.items()))
-    (tmp / "operator.pw").write_text(USERS["operator"] + "\n")
+    secret_file(tmp / "users.txt", "".join(f"{u}:{p}\n" for u, p in USERS.items()))
+    secret_file(tmp / "operator.pw", USERS["operator"] + "\n")
     port = free_port()
     rig = f"ac{port}"
     cfg = daemon_config(tmp, rig, port, {"security": {"enabled": True, "dictionary_file": str(tmp / "users.txt"),
@@ -75,14 +82,9 @@ def test_an_operator_is_accepted(secured):
                          ids=["unauthenticated", "wrong-password", "unknown-user"])
 def test_sessions_without_valid_credentials_cannot_connect(secured, creds):
     _, port, rig, _ = secured
-    obs, alive = observe(port, rig, **creds)
-    try:
-        assert not alive, "the liveliness token is visible without authentication"
-        with pytest.raises(DaemonUnreachable, match="no Zenoh peer is connected"):
-            obs.send({"type": "arm"}, timeout=1.0)
-        assert obs.statuses == [] and obs.telemetry == [], "data reached an unauthenticated session"
-    finally:
-        obs.close()
+    hint = "does it accept user" if creds else r"refuses sessions without --user/--password-file"
+    with pytest.raises(DaemonUnreachable, match=rf"no daemon reachable at .*{hint}"):
+        Client(rig, f"tcp/127.0.0.1:{port}", **creds)  # the transport does not open: no data, no command
 
 
 def test_an_observer_reads_but_its_commands_are_refused(secured):
@@ -123,7 +125,7 @@ def test_piezo_hil_send_takes_credentials_from_options_or_environment(secured):
     usage = run("--password-file", str(tmp / "operator.pw"), "status")
     assert usage.returncode == 2 and "--password-file without --user" in usage.stderr
     # a read-only user watches the status publications (the status *command* is a command)
-    (tmp / "viewer.pw").write_text(USERS["viewer"] + "\n")
+    secret_file(tmp / "viewer.pw", USERS["viewer"] + "\n")
     watch = subprocess.run([sys.executable, "-m", "piezo_hil.cli", "status", "--rig", rig, "--connect",
                             f"tcp/127.0.0.1:{port}", "--watch", "--count", "1", "--timeout", "5"], cwd=ROOT,
                            capture_output=True, text=True, timeout=60,
@@ -137,8 +139,7 @@ def test_piezo_hil_send_takes_credentials_from_options_or_environment(secured):
 
 
 def test_security_config_is_checked_before_the_daemon_starts(tmp_path):
-    users = tmp_path / "users.txt"
-    users.write_text("alice:pw\nbob:pw2\n")
+    users = secret_file(tmp_path / "users.txt", "alice:pw\nbob:pw2\n")
     base = {"rig": "lab", "security": {"enabled": True, "dictionary_file": str(users), "operators": ["alice"]}}
     from piezo_hil.config import config_from_dict
 
@@ -165,7 +166,7 @@ def test_security_config_is_checked_before_the_daemon_starts(tmp_path):
 def test_the_shipped_secure_config_loads_with_its_users_file(tmp_path):
     shutil.copy(ROOT / "configs" / "daemon_secure.toml", tmp_path / "daemon_secure.toml")
     shutil.copy(ROOT / "configs" / "model_sim.json", tmp_path / "model_sim.json")
-    (tmp_path / "users.txt").write_text("operator:x\n")
+    secret_file(tmp_path / "users.txt", "operator:x\n")
     cfg = load_config(tmp_path / "daemon_secure.toml")
     assert cfg.security.enabled and cfg.security.dictionary_file == (tmp_path / "users.txt").resolve()
     opts = session_options(cfg)

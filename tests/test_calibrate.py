@@ -224,7 +224,7 @@ def test_no_daemon_is_a_clear_error_exit_2(capsys):
                "--json"])
     out, err = capsys.readouterr()
     assert rc == 2 and json.loads(out)["passed"] is False
-    assert f"no daemon alive on piezo/nobody{port}/alive within 0.5 s" in err
+    assert f"no daemon reachable at ['tcp/127.0.0.1:{port}']" in err
 
 
 def test_bad_arguments_exit_2(capsys):

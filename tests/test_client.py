@@ -145,11 +145,18 @@ def test_client_command_status_alive(daemon):
 
 def test_client_without_daemon():
     port = _free_port()
-    with Client("nobody", f"tcp/127.0.0.1:{port}") as c:
-        assert c.alive(timeout=0.2) is False
-        assert c.wait_alive(timeout=0.2) is False
-        with pytest.raises(DaemonUnreachable, match=rf"piezo/nobody/cmd within 0.5 s \(connect=\['tcp/127.0.0.1:{port}'\]\)"):
-            c.command({"type": "arm"}, timeout=0.5)
+    with pytest.raises(DaemonUnreachable, match=rf"no daemon reachable at \['tcp/127.0.0.1:{port}'\] "
+                                                r"\(Unable to connect .*\): is `piezo-hil serve --rig nobody`"):
+        Client("nobody", f"tcp/127.0.0.1:{port}")
+    other = Responder("other")
+    try:
+        with Client("nobody", other.endpoint) as c:  # connected, but no daemon serves that rig
+            assert c.alive(timeout=0.2) is False
+            assert c.wait_alive(timeout=0.2) is False
+            with pytest.raises(DaemonUnreachable, match=r"piezo/nobody/cmd within 0.5 s \(connect=\['tcp/127.0.0.1:"):
+                c.command({"type": "arm"}, timeout=0.5)
+    finally:
+        other.close()
 
 
 def test_subscribe_status_and_telemetry(daemon):
@@ -223,7 +230,7 @@ def test_send_no_daemon_exits_2(capsys):
     rc, out, err = _cli(capsys, "send", "--rig", "nobody", "--connect", f"tcp/127.0.0.1:{port}",
                         "--timeout", "0.5", "arm")
     assert rc == 2 and out == ""
-    assert "no daemon answered on piezo/nobody/cmd within 0.5 s" in err
+    assert f"no daemon reachable at ['tcp/127.0.0.1:{port}']" in err and "running there?" in err
 
 
 def test_status_once_and_watch(daemon, capsys):
@@ -239,10 +246,19 @@ def test_status_once_and_watch(daemon, capsys):
 def test_status_no_daemon_exits_2(capsys):
     port = _free_port()
     rc, _, err = _cli(capsys, "status", "--rig", "nobody", "--connect", f"tcp/127.0.0.1:{port}", "--timeout", "0.3")
-    assert rc == 2 and "no daemon answered" in err
+    assert rc == 2 and "no daemon reachable" in err
     rc, _, err = _cli(capsys, "status", "--rig", "nobody", "--connect", f"tcp/127.0.0.1:{port}", "--timeout", "0.3",
                       "--watch")
-    assert rc == 2 and "no daemon alive on piezo/nobody/alive" in err
+    assert rc == 2 and "no daemon reachable" in err
+    other = Responder("other")  # reachable, but no daemon serves that rig
+    try:
+        rc, _, err = _cli(capsys, "status", "--rig", "nobody", "--connect", other.endpoint, "--timeout", "0.3")
+        assert rc == 2 and "no daemon answered" in err
+        rc, _, err = _cli(capsys, "status", "--rig", "nobody", "--connect", other.endpoint, "--timeout", "0.3",
+                          "--watch")
+        assert rc == 2 and "no daemon alive on piezo/nobody/alive" in err
+    finally:
+        other.close()
 
 
 def test_runs_empty_folder(tmp_path, capsys):
