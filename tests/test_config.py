@@ -79,3 +79,42 @@ def test_relative_model_path_is_resolved_against_the_config_folder(tmp_path):
     assert load_config(f).model == (tmp_path / "sub" / "models" / "m.json").resolve()
     absolute = config_from_dict({"model": "/abs/m.json"}, base_dir=tmp_path)
     assert absolute.model == Path("/abs/m.json")
+
+
+# ----------------------------------------------------------------------------- strict types (issue 9, finding 11)
+
+
+@pytest.mark.parametrize(
+    "toml, match",
+    [
+        ('[pacing]\nenabled = "no"\n', r"pacing.enabled: Input should be a valid boolean \(got 'no'\)"),
+        ('[limits]\nv_max = "45"\n', r"limits.v_max: Input should be a valid number \(got '45'\)"),
+        ('[security]\nenabled = "true"\n', r"security.enabled: Input should be a valid boolean \(got 'true'\)"),
+        ("[pacing]\nenabled = 1\n", r"pacing.enabled: Input should be a valid boolean \(got 1\)"),
+        ("block_size = 20.0\n", r"block_size: Input should be a valid integer \(got 20.0\)"),
+        ('sample_rate_hz = "20000"\n', r"sample_rate_hz: Input should be a valid number \(got '20000'\)"),
+        ('[commands]\nqueue_size = "64"\n', r"commands.queue_size: Input should be a valid integer \(got '64'\)"),
+        ('[compensation]\nhysteresis_compensation = "off"\n',
+         r"compensation.hysteresis_compensation: Input should be a valid boolean \(got 'off'\)"),
+        ("rig = 7\n", r"rig: Input should be a valid string \(got 7\)"),
+        ('[sensor]\nrange_um = ["-100", 100.0]\n', r"sensor.range_um.0: Input should be a valid number \(got '-100'\)"),
+    ],
+    ids=["pacing-enabled-no", "v_max-string", "security-enabled-true", "bool-int", "block_size-float",
+         "sample_rate-string", "queue_size-string", "hysteresis-off", "rig-int", "range-string"],
+)
+def test_config_types_are_strict(tmp_path, toml, match):
+    path = tmp_path / "typed.toml"
+    path.write_text(toml)
+    with pytest.raises(ConfigError, match=rf"config file {path}: {match}"):
+        load_config(path)
+
+
+def test_integers_are_floats_and_every_shipped_config_loads(tmp_path):
+    cfg = config_from_dict({"sample_rate_hz": 20000, "limits": {"v_min": -45, "v_max": 45, "slew_v_per_s": 400000},
+                            "sensor": {"range_um": [-100, 100]}, "runs_dir": str(tmp_path)})
+    assert cfg.limits.v_max == 45.0 and isinstance(cfg.limits.v_max, float) and cfg.sensor.range_um == (-100.0, 100.0)
+    assert cfg.runs_dir == tmp_path
+    shipped = sorted(p for p in DEFAULT_CONFIG.parent.glob("daemon_*.toml"))
+    assert len(shipped) >= 3
+    for path in shipped:
+        assert load_config(path).sample_rate_hz == 20_000.0, path

@@ -155,7 +155,7 @@ def test_serve_refuses_a_world_readable_users_file(tmp_path):
         assert daemon.proc.wait(90) == 2
     finally:
         daemon.kill()
-    assert f"security.dictionary_file {users}: mode 0644" in "".join(daemon.stderr)
+    wait_for(lambda: f"security.dictionary_file {users}: mode 0644" in "".join(daemon.stderr), 10, "the message")
 
 
 def test_users_and_password_files_are_git_ignored(tmp_path):
