@@ -400,14 +400,20 @@ class _Daemon:
 
 
 def _client(d: _Daemon):
-    from .client import Client
+    from .client import Client, DaemonUnreachable
 
-    c = Client(d.rig, d.endpoint)
     deadline = time.monotonic() + 90.0
-    while not c.alive(0.5):
+    c = None
+    while c is None or not c.alive(0.5):
         if d.proc.poll() is not None or time.monotonic() > deadline:
-            c.close()
+            if c is not None:
+                c.close()
             raise RuntimeError(f"daemon {d.rig} did not come alive (exit status {d.proc.poll()}):\n{d.log_tail()}")
+        if c is None:
+            try:
+                c = Client(d.rig, d.endpoint)
+            except DaemonUnreachable:  # not listening yet
+                pass
         time.sleep(0.05)
     return c
 

@@ -480,7 +480,7 @@ def test_a_run_recorded_by_the_daemon_on_the_simulated_cantilever(tmp_path):
     import socket
     import time
 
-    from piezo_hil.client import Client
+    from piezo_hil.client import Client, DaemonUnreachable
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -492,7 +492,15 @@ def test_a_run_recorded_by_the_daemon_on_the_simulated_cantilever(tmp_path):
                              str(tmp_path / "runs"), "--listen", endpoint, "--no-pace"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
-        with Client(rig, connect=endpoint) as c:
+        deadline = time.monotonic() + 90.0
+        while True:  # a client session needs the daemon listening
+            try:
+                client = Client(rig, connect=endpoint)
+                break
+            except DaemonUnreachable:
+                assert time.monotonic() < deadline and proc.poll() is None, "the daemon did not come up"
+                time.sleep(0.1)
+        with client as c:
             assert c.wait_alive(timeout=90.0), "the daemon did not come up"
             send = lambda cmd: c.command(cmd, timeout=10.0)  # noqa: E731
 
