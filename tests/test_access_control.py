@@ -26,6 +26,7 @@ from piezo_hil.client import Client, DaemonUnreachable
 from piezo_hil.config import load_config
 from piezo_hil.errors import ConfigError
 from piezo_hil.security import access_control, client_credentials, read_dictionary, session_options
+from piezo_hil.zenoh_session import open_session
 from tests.conftest import ROOT, DaemonProcess, Observer, daemon_config, free_port, wait_for
 
 USERS = {"operator": "s3cret-op", "viewer": "look-only"}
@@ -133,6 +134,34 @@ def test_piezo_hil_send_takes_credentials_from_options_or_environment(secured):
     assert watch.returncode == 0 and '"state": "disarmed"' in watch.stdout, watch.stderr
     refused = run("--user", "viewer", "--password-file", str(tmp / "viewer.pw"), "status")
     assert refused.returncode == 2 and "security.operators" in refused.stderr
+
+
+def test_a_duplicate_rig_is_seen_through_access_control(secured, tmp_path):
+    """The access rules let another daemon's token and start-up query through on piezo/<rig>/alive."""
+    _, port, rig, tmp = secured
+    endpoint = f"tcp/127.0.0.1:{port}"
+    second = DaemonProcess(daemon_config(tmp_path, rig, free_port(), {
+        "security": {"enabled": True, "dictionary_file": str(tmp / "users.txt"), "operators": ["operator"],
+                     "user": "operator", "password_file": str(tmp / "operator.pw")},
+        "zenoh": {"connect": [endpoint]}}))
+    try:
+        assert second.proc.wait(90) == 1
+    finally:
+        second.kill()
+    wait_for(lambda: "is already served on this network" in "".join(second.stderr), 10, "the refusal")
+    with Client(rig, endpoint, user="operator", password=USERS["operator"]) as op:
+        assert op.status()["state"] == "disarmed"
+        viewer = open_session(None, [endpoint], "client",
+                              {"transport/auth/usrpwd": {"user": "viewer", "password": USERS["viewer"]}})
+        token = viewer.liveliness().declare_token(f"piezo/{rig}/alive")
+        try:
+            wait_for(lambda: (op.status()["fault"] or {}).get("kind") == "duplicate_rig", what="the fault")
+        finally:
+            token.undeclare()
+            viewer.close()
+        wait_for(lambda: op.command({"type": "arm"})["ok"], what="arm once the token is gone")
+        assert op.command({"type": "disarm"})["ok"]
+        wait_for(lambda: op.status()["state"] == "disarmed" and not op.status()["ramping"], what="disarmed")
 
 
 # ----------------------------------------------------------------------------- configuration
