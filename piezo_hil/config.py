@@ -2,9 +2,10 @@
 
 Every section rejects unknown keys, non-finite numbers and values of the wrong type
 (strict: ``"no"`` is not a bool nor ``"45"`` a number; an integer is a valid float), and
-every error names the field, the value and the bound or the expected type. Cross-field checks that keep the actuator safe live
-here too (0 V inside the voltage range, a fault ramp the slew limit can follow, a
-buffer at least one block deep), so a config that loads is one the loop can run.
+every error names the field, the value and the bound or the expected type. Cross-field
+checks that keep the actuator safe live here too (0 V inside the voltage range, a fault
+ramp the slew limit can follow, a buffer at least one block deep), so a config that
+loads is one the loop can run.
 
 Paths: ``model`` is resolved relative to the config file's folder; ``runs_dir`` is
 relative to the working directory (like ``--runs``).
@@ -13,8 +14,8 @@ relative to the working directory (like ``--runs``).
 from __future__ import annotations
 
 import tomllib
-from pathlib import Path
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator

@@ -19,6 +19,10 @@ sessions that connect to the daemon's ``listen`` endpoints. Behind a zenohd rout
 daemon sees only the router, so there the router's own configuration must hold the rules
 (:func:`access_control` builds the same block for it).
 
+The daemon's own credentials (``security.user`` / ``password_file``), for a router or
+peer that requires them, are used with or without ``security.enabled``. Dictionary and
+password files that other users may read or write are refused.
+
 Clients pass their credentials with :func:`client_options` (``Client(user=..., password=...)``,
 ``piezo-hil send --user NAME --password-file FILE``, or the environment variables
 :data:`USER_ENV`, :data:`PASSWORD_FILE_ENV`, :data:`PASSWORD_ENV`).
@@ -183,8 +187,8 @@ def session_options(config) -> dict[str, Any]:
     """
     options = dict(config.zenoh.options)
     sec = config.security
-    owned = (["transport/auth/usrpwd"] if sec.enabled or sec.user is not None else []) + \
-        (["access_control"] if sec.enabled else [])
+    owned = (["transport/auth/usrpwd"] if sec.enabled or sec.user is not None else []) + (
+        ["access_control"] if sec.enabled else [])
     for path in owned:
         if any(k == path or k.startswith(path + "/") for k in options):
             raise ConfigError(f"zenoh.options: {path} is set by [security]; remove it from zenoh.options")
