@@ -120,6 +120,35 @@ class DaemonProcess:
                 return line
         raise AssertionError("the daemon did not start serving")
 
+    def client(self, timeout_s: float = 90.0, **options: Any):
+        """A :class:`piezo_hil.client.Client` of this daemon once it is listening and alive.
+
+        A client session (Zenoh client mode) needs the daemon's endpoint open, so this retries
+        until it is. ``options`` go to ``Client``.
+
+        Raises
+        ------
+        RuntimeError
+            If the daemon exits first or ``timeout_s`` passes (with the tail of its output).
+        """
+        from .client import Client, DaemonUnreachable
+
+        deadline = time.monotonic() + timeout_s
+        c = None
+        while c is None or not c.alive(0.5):
+            if self.proc.poll() is not None or time.monotonic() > deadline:
+                if c is not None:
+                    c.close()
+                raise RuntimeError(f"daemon {self.rig} did not come alive (exit status {self.proc.poll()}):\n"
+                                   f"{self.log_tail()}")
+            if c is None:
+                try:
+                    c = Client(self.rig, self.endpoint, **options)
+                except DaemonUnreachable:  # not listening yet
+                    pass
+            time.sleep(0.05)
+        return c
+
     def stop(self, timeout_s: float = 30.0, *, check: bool = True) -> int:
         """SIGTERM and wait; the exit status.
 

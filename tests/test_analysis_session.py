@@ -478,7 +478,6 @@ def test_a_run_recorded_by_the_daemon_on_the_simulated_cantilever(tmp_path):
     settling, < 2 % compensated hysteresis)."""
     import time
 
-    from piezo_hil.client import Client
     from piezo_hil.testing import DaemonProcess, free_port
 
     port = free_port()
@@ -487,7 +486,8 @@ def test_a_run_recorded_by_the_daemon_on_the_simulated_cantilever(tmp_path):
     # --no-pace: a stall of this shared machine cannot fault the loop (overrun) and cut the sine
     proc = DaemonProcess(None, "--no-pace", rig=rig, runs=tmp_path / "runs", listen=endpoint)
     try:
-        with Client(rig, connect=endpoint) as c:
+        client = proc.client()
+        with client as c:
             assert c.wait_alive(timeout=90.0), "the daemon did not come up"
             send = lambda cmd: c.command(cmd, timeout=10.0)  # noqa: E731
 

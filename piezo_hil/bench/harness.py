@@ -25,16 +25,7 @@ def _daemon(workdir: Path, rig: str, *, no_pace: bool = False, connect: str | No
 
 
 def _client(d: DaemonProcess):
-    from ..client import Client
-
-    c = Client(d.rig, d.endpoint)
-    deadline = time.monotonic() + 90.0
-    while not c.alive(0.5):
-        if d.proc.poll() is not None or time.monotonic() > deadline:
-            c.close()
-            raise RuntimeError(f"daemon {d.rig} did not come alive (exit status {d.proc.poll()}):\n{d.log_tail()}")
-        time.sleep(0.05)
-    return c
+    return d.client()
 
 
 def _command(c, cmd: dict[str, Any]) -> dict[str, Any]:
