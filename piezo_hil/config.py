@@ -275,7 +275,7 @@ class CommandsConfig(_Section):
     max_trajectory_samples: int = Field(1_200_000, ge=2)
     reply_timeout_s: float = Field(2.0, gt=0, le=600)
     max_rate_hz: float = Field(500.0, gt=0)
-    model_dir: Path | None = None
+    model_dir: Path | None = Field(None, strict=False)
     max_model_bytes: int = Field(1 << 16, ge=1024, le=1 << 24)
 
 
