@@ -24,7 +24,14 @@ Commands come from other threads through :meth:`ControlLoop.submit`, which prepa
 off the loop thread (programs, shaper designs, model files), queues them (bounded; the
 excess is shed with a counted reason), and blocks until the loop applies them at a block
 boundary; the reply's ``sample`` is the first sample they affect. A bad command changes
-nothing.
+nothing. Commands apply in the order they arrived (their :meth:`~ControlLoop.ticket`);
+``arm`` while the output ramps to 0 V is refused.
+
+``disarm`` is the emergency stop: never shed, never queued behind other commands. It
+bypasses the queue (a flag the loop checks at every block boundary and while it sleeps),
+is applied at the next boundary whatever waits, and is final: every command that arrived
+before it and is not applied yet (queued, or still being prepared) is cancelled with
+``{"ok": false, "error": "cancelled by disarm: ...", "cancelled": "disarm"}``.
 
 Timing: a driver with ``self_clocked = True`` paces the loop; otherwise a software clock
 releases block ``k`` when its last sample is due, ``t0 + (k + n) / fs`` (sleep, then a
@@ -40,6 +47,7 @@ from __future__ import annotations
 
 import collections
 import gc
+import itertools
 import math
 import sys
 import threading
@@ -254,12 +262,14 @@ class PendingCommand:
     it must be quick (e.g. hand the reply to another thread).
     """
 
-    __slots__ = ("command", "prepared", "reply", "_event", "_lock", "_cancelled", "_on_done")
+    __slots__ = ("command", "prepared", "reply", "ticket", "_event", "_lock", "_cancelled", "_on_done")
 
-    def __init__(self, command: Any, prepared: Any = None, reply: dict | None = None, on_done=None) -> None:
+    def __init__(self, command: Any, prepared: Any = None, reply: dict | None = None, on_done=None,
+                 ticket: int = 0) -> None:
         self.command = command
         self.prepared = prepared
         self.reply = reply
+        self.ticket = ticket
         self._event = threading.Event()
         self._lock = threading.Lock()
         self._cancelled = False
@@ -310,6 +320,11 @@ class PendingCommand:
 
 
 _STATUS_RECORD_KEYS = ("ok", "sample", "state")
+
+
+def _cancelled_reply(**fields: Any) -> dict[str, Any]:
+    return error_reply("cancelled by disarm: a disarm arrived after this command and before the loop applied it; "
+                       "nothing was changed", cancelled="disarm", **fields)
 
 
 class _PreparedRun:
@@ -416,12 +431,16 @@ class ControlLoop:
         self.waiting = False
         """True while the loop applies commands between blocks, with time to spare (reply callbacks
         may then do their I/O on the loop thread)."""
-        self._deferred: list[PendingCommand] = []
+        self._tickets = itertools.count(1)  # arrival order; next() is atomic under the GIL
+        self._disarms: list[PendingCommand] = []  # under the inbox lock, outside the queue
+        self._disarm_ticket = 0  # the latest disarm's ticket: commands that arrived before it are cancelled
+        self._disarm_pending = False  # read lock-free by the loop at every block boundary
         self._queue_size = cc.queue_size
         self._max_per_block = cc.max_per_block
         self._budget = cc.max_per_block
         # received / invalid / shed: submitting threads, under the inbox lock; the rest: the loop thread
-        self._counters = {"received": 0, "invalid": 0, "applied": 0, "refused": 0, "shed": 0, "timeouts": 0}
+        self._counters = {"received": 0, "invalid": 0, "applied": 0, "refused": 0, "shed": 0, "timeouts": 0,
+                          "cancelled": 0}
         self._shed_reasons: collections.Counter[str] = collections.Counter()
         # timing and statistics
         self._t_anchor = 0.0
@@ -504,11 +523,24 @@ class ControlLoop:
         pending = self.submit_nowait(command)
         return pending.wait(self.config.commands.reply_timeout_s if timeout_s is None else timeout_s)
 
-    def submit_nowait(self, command: Any, on_done=None) -> PendingCommand:
+    def ticket(self) -> int:
+        """An arrival ticket (thread-safe, increasing): take it when a command arrives, before
+        parsing it, and pass it to :meth:`submit_nowait`. A command whose ticket is older than
+        a disarm's is cancelled, whenever it reaches the loop."""
+        return next(self._tickets)
+
+    def submit_nowait(self, command: Any, on_done=None, ticket: int | None = None) -> PendingCommand:
         """Queue a parsed command; the returned :class:`PendingCommand` gets the reply.
 
         ``on_done(pending)`` is called when the reply exists (see :class:`PendingCommand`).
+        ``ticket`` (from :meth:`ticket`) is when the command arrived; default: now. A
+        :class:`~piezo_hil.commands.Disarm` is never shed and bypasses the queue (see the
+        module's notes).
         """
+        if ticket is None:
+            ticket = self.ticket()
+        if isinstance(command, Disarm):
+            return self._submit_disarm(command, on_done, ticket)
         try:
             prepared = self._prepare(command)
         except Exception as err:  # a bad command never reaches the loop
@@ -517,11 +549,16 @@ class ControlLoop:
             pending = PendingCommand(command, reply=reply, on_done=on_done)
             pending._notify()
             return pending
-        pending = PendingCommand(command, prepared, on_done=on_done)
+        pending = PendingCommand(command, prepared, on_done=on_done, ticket=ticket)
         shed = None
         with self._inbox_lock:
             self._counters["received"] += 1
-            if not self._running and self._stop_requested:
+            if ticket < self._disarm_ticket:  # a disarm arrived while this one was prepared
+                self._counters["cancelled"] += 1
+                pending.reply = _cancelled_reply()
+                pending._event.set()
+                shed = pending
+            elif not self._running and self._stop_requested:
                 shed = self._shed(pending, "stopping", "the daemon is shutting down")
             elif len(self._inbox) >= self._queue_size:
                 shed = self._shed(pending, "queue_full",
@@ -532,6 +569,24 @@ class ControlLoop:
         if shed is not None:
             self._discard_unused(shed)
             shed._notify()
+        return pending
+
+    def _submit_disarm(self, command: Disarm, on_done, ticket: int) -> PendingCommand:
+        pending = PendingCommand(command, on_done=on_done, ticket=ticket)
+        with self._inbox_lock:
+            self._counters["received"] += 1
+            self._disarm_ticket = max(self._disarm_ticket, ticket)
+            stopped = not self._running and self._stop_requested
+            if not stopped:  # the loop applies it at the next boundary, or when it drains at the end
+                self._disarms.append(pending)
+                self._disarm_pending = True
+                self._wake.set()
+        if stopped:  # run() ramped the output to 0 V before it returned
+            self._counters["applied"] += 1
+            pending.reply = {"ok": True, "sample": self._sample, "state": "disarmed", "previous_state": self.state,
+                             "note": "the loop has stopped; the output ramped to 0 V"}
+            pending._event.set()
+            pending._notify()
         return pending
 
     def record_refused(self, command: dict[str, Any], reply: dict[str, Any]) -> None:
@@ -719,7 +774,7 @@ class ControlLoop:
             if wait <= 0.0 or not wake.wait(wait):
                 return
             wake.clear()
-            if self._inbox and not self._stop_requested:
+            if (self._inbox or self._disarm_pending) and not self._stop_requested:
                 self.waiting = True
                 try:
                     self._apply_commands(k)
@@ -743,7 +798,7 @@ class ControlLoop:
         _sensor_kernel(out3, -1.0, 1.0, 1.0, 0.0, np.zeros(4), T.FLAG_SENSOR_INVALID, flags)
 
     def _block(self, k: int, late_flag: int) -> None:
-        if self._inbox or self._deferred:
+        if self._disarm_pending or self._inbox:
             self._apply_commands(k)
         batch = self._batch
         slot = batch.blocks
@@ -984,19 +1039,42 @@ class ControlLoop:
     def _drain_inbox(self, why: str) -> None:
         with self._inbox_lock:
             items, self._inbox = list(self._inbox), collections.deque()
-        for item in items + self._deferred:
+            disarms, self._disarms = self._disarms, []
+            self._disarm_pending = False
+        for item in disarms:  # never shed: the output is at 0 V (or the driver cannot output)
+            self._apply_one(item, self._sample)
+        for item in items:
             if item.reply is None and item._claim():
                 item._finish(error_reply(f"shed: {why}", shed="stopping"))
             self._discard_unused(item)
-        self._deferred = []
+
+    def _apply_disarms(self, k: int) -> None:
+        """Apply the disarms that arrived, before anything queued; cancel what arrived before them."""
+        with self._inbox_lock:
+            disarms, self._disarms = self._disarms, []
+            self._disarm_pending = False
+            last = self._disarm_ticket
+            before = [item for item in self._inbox if item.ticket < last and item.reply is None]
+            if before:
+                self._inbox = collections.deque(item for item in self._inbox
+                                                if not (item.ticket < last and item.reply is None))
+        for item in sorted(before + disarms, key=lambda item: item.ticket):  # recorded in arrival order
+            if isinstance(item.command, Disarm):
+                self._apply_one(item, k)
+                continue
+            if item._claim():
+                self._counters["cancelled"] += 1
+                item._finish(_cancelled_reply(sample=k))
+                self._safe_sink("on_command", {"command": item.command.to_dict(), "reply": item.reply, "sample": k})
+            else:
+                self._counters["timeouts"] += 1
+            self._discard_unused(item)
 
     def _apply_commands(self, k: int) -> None:
         if self._batch.blocks:  # a command's sample starts a telemetry block; a run cut is exact
             self._flush()
-        if self._deferred and not self._ramping:
-            deferred, self._deferred = self._deferred, []
-            for item in deferred:
-                self._apply_one(item, k)
+        if self._disarm_pending:
+            self._apply_disarms(k)
         while self._budget > 0 and self._inbox:
             self._budget -= 1
             item = self._inbox.popleft()
@@ -1006,9 +1084,6 @@ class ControlLoop:
                 continue
             if item.reply is not None:  # refused before reaching us: only recorded
                 self._safe_sink("on_command", {"command": item.command, "reply": item.reply, "sample": k})
-                continue
-            if self._ramping and self._io_error is None and isinstance(item.command, Arm):
-                self._deferred.append(item)  # takes effect when the ramp to 0 V ends
                 continue
             self._apply_one(item, k)
 
@@ -1106,7 +1181,8 @@ class ControlLoop:
         if self._io_error is not None:
             raise CommandError(f"refused: the driver failed on the last block ({self._io_error})")
         if self._ramping:
-            raise CommandError("refused: the output is still ramping to 0 V")
+            raise CommandError(f"refused: the output is still ramping to 0 V (until sample "
+                               f"{self._ramp_start + self._ramp_n}); send arm again once it is at 0 V")
         health = self._driver_health
         try:
             h = self.driver.health()
