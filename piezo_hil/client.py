@@ -153,7 +153,8 @@ class Client:
         """
         payload = cmd if isinstance(cmd, (str, bytes)) else json.dumps(cmd, allow_nan=False)
         k = key(self.rig, "cmd")
-        for reply in self._session.get(k, payload=payload, timeout=timeout):
+        # the attachment names this session: the daemon's rate limits are per session
+        for reply in self._session.get(k, payload=payload, attachment=str(self._session.zid()), timeout=timeout):
             if reply.ok is not None:
                 return _as_reply(reply.ok.payload.to_bytes())
             text = reply.err.payload.to_bytes().decode(errors="replace")

@@ -192,8 +192,10 @@ class CommandsConfig(_Section):
     reply_timeout_s : float
         How long a query waits for the loop before replying with an error.
     max_rate_hz : float
-        Commands accepted per second (token bucket, bursts up to ``queue_size``); the excess
-        is shed before parsing, so a flood costs the loop (which shares the interpreter) little.
+        Commands accepted per second from one client session (token bucket, bursts up to
+        ``queue_size``; all sessions together: 4 times that); the excess is shed before
+        parsing, so a flood costs the loop (which shares the interpreter) little. A disarm
+        is never shed.
     """
 
     queue_size: int = Field(64, ge=1, le=100_000)

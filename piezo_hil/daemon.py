@@ -14,6 +14,17 @@ One process serves one rig under the Zenoh key prefix ``piezo/<rig>``:
 While armed every sample goes into one MCAP run file (:class:`~piezo_hil.recording.RunWriter`)
 with every command and reply, every fault, the loop statistics, the config and the model.
 
+Rate limits are per client session: the query's attachment names the session (the
+:class:`~piezo_hil.client.Client` sends its Zenoh session id; queries without one share
+one bucket). Each session has a token bucket of ``commands.max_rate_hz`` (bursts up to
+``commands.queue_size``), at most :data:`MAX_SESSIONS` are tracked (least recently used
+forgotten), and all sessions together are held to :data:`GLOBAL_RATE_FACTOR` times that.
+The excess is shed before parsing. A valid ``disarm`` is never shed: it is recognised first
+and bypasses every limit (and the loop's queue, see :mod:`piezo_hil.loop`). The session
+id is what the client says: it separates honest clients (a flooding script does not starve
+the operator's commands); a client that lies about it can at most use up the global
+ceiling, and never delays a disarm.
+
 Threads: the loop runs on the main thread (SIGINT / SIGTERM ask it to ramp to 0 V, close
 the run and return; exit status 0). Zenoh's threads parse and validate commands and queue
 them to the loop without waiting; one I/O thread sends the replies and the status
@@ -32,6 +43,7 @@ Serve the simulated cantilever, then drive it from another terminal::
 from __future__ import annotations
 
 import argparse
+import collections
 import queue
 import signal
 import sys
@@ -40,7 +52,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from .commands import error_reply, parse_command
+from .commands import Disarm, error_reply, parse_command
 from .config import DEFAULT_CONFIG, DaemonConfig, load_config
 from .driver import Driver, load_driver
 from .errors import CommandError, ConfigError, PiezoHilError, RecordingError
@@ -51,7 +63,88 @@ from .security import session_options
 from .telemetry import encode_block
 from .zenoh_session import key, open_session
 
-__all__ = ["configure_serve", "run_serve", "Daemon", "DaemonSink"]
+__all__ = ["configure_serve", "run_serve", "Daemon", "DaemonSink", "RateLimits", "MAX_SESSIONS",
+           "GLOBAL_RATE_FACTOR"]
+
+MAX_SESSIONS = 1024
+"""Client sessions with a token bucket of their own; beyond, the least recently used is forgotten."""
+GLOBAL_RATE_FACTOR = 4.0
+"""All sessions together: this many times ``commands.max_rate_hz`` (and ``queue_size`` of burst)."""
+_SESSION_ID_MAX_BYTES = 64  # a longer attachment is not copied: it shares one bucket
+_DISARM_MAX_BYTES = 1024  # a valid disarm is one key; larger payloads are not looked at before the limits
+
+
+class RateLimits:
+    """Token buckets per client session, bounded in number, under a global ceiling.
+
+    Parameters
+    ----------
+    rate_hz : float
+        Refill rate of each session's bucket (commands per second).
+    burst : int
+        Capacity of each session's bucket; a new session starts full.
+    global_factor : float
+        The global bucket refills at ``global_factor * rate_hz`` and holds ``global_factor * burst``.
+    max_sessions : int
+        Buckets kept; the least recently used is dropped beyond (a dropped session starts full again).
+
+    Examples
+    --------
+    >>> limits = RateLimits(rate_hz=1.0, burst=2, global_factor=1.5)
+    >>> [limits.admit(b"a", now=0.0) for _ in range(3)]
+    [None, None, 'rate_limit']
+    >>> limits.admit(b"b", now=0.0), limits.admit(b"b", now=0.0)
+    (None, 'global_rate_limit')
+    """
+
+    def __init__(self, rate_hz: float, burst: int, global_factor: float = GLOBAL_RATE_FACTOR,
+                 max_sessions: int = MAX_SESSIONS) -> None:
+        self.rate_hz = float(rate_hz)
+        self.burst = float(burst)
+        self.global_rate_hz = global_factor * self.rate_hz
+        self.global_burst = global_factor * self.burst
+        self.max_sessions = int(max_sessions)
+        self._sessions: collections.OrderedDict[bytes, list[float]] = collections.OrderedDict()
+        self._global = [self.global_burst, -1.0]
+        self._lock = threading.Lock()
+
+    def __len__(self) -> int:
+        return len(self._sessions)
+
+    def admit(self, session: bytes, now: float | None = None) -> str | None:
+        """Take a token for one command of ``session``: None, or why it is shed
+        (``"rate_limit"``: this session's bucket is empty; ``"global_rate_limit"``: all
+        sessions together's). A shed command takes no token."""
+        now = time.monotonic() if now is None else now
+        with self._lock:
+            bucket = self._sessions.get(session)
+            if bucket is None:
+                bucket = self._sessions[session] = [self.burst, now]
+                if len(self._sessions) > self.max_sessions:
+                    self._sessions.popitem(last=False)
+            else:
+                self._sessions.move_to_end(session)
+                bucket[0] = min(self.burst, bucket[0] + (now - bucket[1]) * self.rate_hz)
+                bucket[1] = now
+            if bucket[0] < 1.0:
+                return "rate_limit"
+            g = self._global
+            if g[1] >= 0.0:
+                g[0] = min(self.global_burst, g[0] + (now - g[1]) * self.global_rate_hz)
+            g[1] = now
+            if g[0] < 1.0:
+                return "global_rate_limit"
+            g[0] -= 1.0
+            bucket[0] -= 1.0
+            return None
+
+
+def _session_of(query) -> bytes:
+    """The client session a query says it comes from (its attachment); b"" without one."""
+    att = query.attachment
+    if att is None:
+        return b""
+    return att.to_bytes() if len(att) <= _SESSION_ID_MAX_BYTES else b"<oversized>"
 
 
 class DaemonSink:
@@ -229,8 +322,8 @@ class Daemon:
         self._io: queue.SimpleQueue = queue.SimpleQueue()
         self._outstanding: dict[int, tuple[Any, PendingCommand, float]] = {}
         self._outstanding_lock = threading.Lock()
-        self._tokens = float(config.commands.queue_size)
-        self._token_time = time.monotonic()
+        cc = config.commands
+        self.rate_limits = RateLimits(cc.max_rate_hz, cc.queue_size)
         self._io_thread: threading.Thread | None = None
         self._session = None
         self._token = None
@@ -336,33 +429,40 @@ class Daemon:
 
     # -- commands (Zenoh threads) ----------------------------------------------------------
 
-    def _take_token(self) -> bool:
-        """Token bucket of ``commands.max_rate_hz`` (burst ``queue_size``)."""
-        with self._outstanding_lock:
-            now = time.monotonic()
-            cc = self.config.commands
-            self._tokens = min(float(cc.queue_size), self._tokens + (now - self._token_time) * cc.max_rate_hz)
-            self._token_time = now
-            if self._tokens < 1.0:
-                return False
-            self._tokens -= 1.0
-            return True
-
     def _on_query(self, query) -> None:
         try:
-            if not self._take_token():
-                rate = self.config.commands.max_rate_hz
-                self._answer(query, self.loop.shed("rate_limit", f"more than commands.max_rate_hz = {rate:g} "
-                                                   "commands per second; retry later"))
-                return
+            ticket = self.loop.ticket()  # arrival: a disarm that arrives later cancels this command
             size = len(query.payload) if query.payload is not None else 0
-            limit = self.config.commands.max_payload_bytes
+            payload = None
+            if size <= _DISARM_MAX_BYTES:
+                payload = query.payload.to_bytes() if size else b""
+                if b"disarm" in payload or b"\\u" in payload:  # the emergency stop is never shed
+                    try:
+                        cmd = parse_command(payload, self.loop.command_limits)
+                    except CommandError:
+                        cmd = None
+                    if isinstance(cmd, Disarm):
+                        self._submit(query, cmd, ticket)
+                        return
+            cc = self.config.commands
+            reason = self.rate_limits.admit(_session_of(query))
+            if reason is not None:
+                if reason == "rate_limit":
+                    text = (f"more than commands.max_rate_hz = {cc.max_rate_hz:g} commands per second from this "
+                            "client session; retry later")
+                else:
+                    text = (f"more than {self.rate_limits.global_rate_hz:g} commands per second from all client "
+                            f"sessions together ({GLOBAL_RATE_FACTOR:g} x commands.max_rate_hz); retry later")
+                self._answer(query, self.loop.shed(reason, text))
+                return
+            limit = cc.max_payload_bytes
             if size > limit:  # refused before copying: to_bytes() of 64 MiB holds the GIL ~40 ms
                 reply = error_reply(f"payload: {size} bytes exceeds commands.max_payload_bytes = {limit}")
                 self.loop.record_refused({"raw": f"<{size} bytes>"}, reply)
                 self._answer(query, reply)
                 return
-            payload = query.payload.to_bytes() if query.payload is not None else b""
+            if payload is None:
+                payload = query.payload.to_bytes()
             try:
                 cmd = parse_command(payload, self.loop.command_limits)
             except CommandError as err:
@@ -370,15 +470,18 @@ class Daemon:
                 self.loop.record_refused({"raw": _preview(payload)}, reply)
                 self._answer(query, reply)
                 return
-            pending = self.loop.submit_nowait(cmd, on_done=self._on_done)
-            deadline = time.monotonic() + self.config.commands.reply_timeout_s
-            with self._outstanding_lock:
-                if not pending.done():
-                    self._outstanding[id(pending)] = (query, pending, deadline)
-                    return
-            self._answer(query, pending.reply)  # refused or shed at once
+            self._submit(query, cmd, ticket)
         except Exception as err:  # never let a query die without a reply
             self._answer(query, error_reply(f"internal error: {type(err).__name__}: {err}"))
+
+    def _submit(self, query, cmd, ticket: int) -> None:
+        pending = self.loop.submit_nowait(cmd, on_done=self._on_done, ticket=ticket)
+        deadline = time.monotonic() + self.config.commands.reply_timeout_s
+        with self._outstanding_lock:
+            if not pending.done():
+                self._outstanding[id(pending)] = (query, pending, deadline)
+                return
+        self._answer(query, pending.reply)  # refused or shed at once
 
     def _on_done(self, pending: PendingCommand) -> None:
         """The loop has the reply (loop thread): answer now if the loop is waiting for its next
