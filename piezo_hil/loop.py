@@ -12,7 +12,10 @@ A paced loop hands every block to the sink at once; an unpaced one gathers up to
 before anything else reaches the sink (:mod:`piezo_hil.batch`).
 
 When not armed (disarmed, faulted, or ramping down) the chain is replaced by the ramp
-to 0 V, still through the limiter, so the slew limit holds on every path.
+to 0 V, still through the limiter, so the slew limit holds on every path. Arming starts
+the chain at the voltage on the actuator; switching the compensation or the shaper while
+armed does too, and fades the difference out over ``compensation.transfer_ms``
+(:func:`piezo_hil.chain.start_transfer`).
 
 States: ``disarmed`` (0 V), ``armed``, ``fault`` (0 V, waits for ``arm`` or ``disarm``).
 A fault (driver error, sensor invalid or stuck beyond the configured count, an overrun
@@ -53,6 +56,7 @@ import sys
 import threading
 import time
 import traceback
+from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
@@ -60,7 +64,7 @@ from numba import njit
 
 from . import telemetry as T
 from .batch import BlockBatch, batch_blocks
-from .chain import chain_scratch, compensate_block, output_block, undo_block
+from .chain import chain_scratch, compensate_block, output_block, start_transfer, undo_block
 from .commands import (
     Arm,
     CommandLimits,
@@ -75,6 +79,7 @@ from .commands import (
     Step,
     Trajectory,
     error_reply,
+    shaper_mode_error,
 )
 from .config import DaemonConfig
 from .driver import Driver
@@ -336,6 +341,15 @@ class _PreparedRun:
         self.token, self.label, self.model, self.used = token, label, model, False
 
 
+class _PreparedModel:
+    """A model file read and checked for ``reload_model``, with the shaper designed for it."""
+
+    __slots__ = ("model", "path", "stage", "shaper_key")
+
+    def __init__(self, model: CompensationModel, path: str, stage: ShaperStage, shaper_key: tuple) -> None:
+        self.model, self.path, self.stage, self.shaper_key = model, path, stage, shaper_key
+
+
 def _shaper_info(s: Shaper, stage: ShaperStage | None = None) -> dict[str, Any]:
     info: dict[str, Any] = {"name": s.name, "impulses": s.impulses, "omega_n_rad_s": s.omega_n, "zeta": s.zeta,
                             "duration_s": s.duration}
@@ -361,7 +375,7 @@ class ControlLoop:
     sink : LoopSink, optional
         Telemetry and recording (:class:`NullSink` by default).
     model_path : str, optional
-        Where the model came from (shown in status).
+        Where the model came from (shown in status; ``reload_model`` may read it again).
 
     Raises
     ------
@@ -398,15 +412,21 @@ class ControlLoop:
         comp = config.compensation
         self._shaper_override = (comp.omega_n_rad_s, comp.zeta)
         self._hyst = comp.hysteresis_compensation
+        self._transfer_n = max(1, int(round(comp.transfer_ms * fs / 1000.0)))
         self._sample = 0
         self._written = 0
         self._publish_now = False
         self._io_error: str | None = None
         self._install_model(model, model_path)
+        # reload_model reads only inside this folder, or the model the daemon started with
+        home = config.model if config.model is not None else model_path
+        self._model_home = Path(home).resolve() if home is not None else None
+        folder = config.commands.model_dir if config.commands.model_dir is not None else (
+            self._model_home.parent if self._model_home is not None else None)
+        self._model_dir = Path(folder).resolve() if folder is not None else None
         try:
-            design = self._design_shaper(comp.shaper, *self._shaper_override)
-            self._shaper_stage = ShaperStage(design, fs)
-        except ModelError as err:
+            self._shaper_stage = self._shaper_stage_for(comp.shaper, *self._shaper_override)
+        except (ModelError, CommandError) as err:
             raise ConfigError(f"compensation.shaper: {err}") from None
         self._shaper_stage.reset(self._hold_ref)
         self._pi: PIStage | None = None
@@ -479,18 +499,51 @@ class ControlLoop:
         self._refgen = ReferenceGenerator(self._fs, (lo, hi), T.FLAG_REFERENCE_LIMITED)
         self._hold_ref = self._hold_shaped = min(max(self._tracker.output(), lo), hi)
         self._refgen.start(hold_program(self._hold_ref), self._sample)
-        self.command_limits = CommandLimits(
-            output_range_um=(lo, hi),
-            sample_rate_hz=self._fs,
+        self.command_limits, self._shaper_history = self._limits_for(model)
+
+    def _limits_for(self, model: CompensationModel) -> tuple[CommandLimits, int]:
+        """The command bounds for ``model`` and the input history every shaper stage then has."""
+        lo, hi = float(model.output_range_um[0]), float(model.output_range_um[1])
+        delay_ms = self.config.compensation.max_shaper_delay_ms
+        limits = CommandLimits.for_model(
+            (lo, hi), float(model.dynamics.omega_n), float(model.dynamics.zeta), self._fs,
+            max_shaper_delay_s=None if delay_ms is None else delay_ms * 1e-3,
             max_trajectory_samples=self.config.commands.max_trajectory_samples,
             max_payload_bytes=self.config.commands.max_payload_bytes,
             shaper_names=tuple(shaper_names()),
         )
+        # the longest shaper's delays (a split tap adds one) fit in the ring
+        longest = limits.max_shaper_delay_s * (1.0 + 1e-9) * self._fs
+        return limits, int(math.floor(longest)) + 2
 
     def _design_shaper(self, name: str, omega_n: float | None, zeta: float | None, dynamics=None) -> Shaper:
         dyn = self._model.dynamics if dynamics is None else dynamics
         return shaper(name, float(dyn.omega_n if omega_n is None else omega_n),
                       float(dyn.zeta if zeta is None else zeta))
+
+    def _shaper_stage_for(self, name: str, omega_n: float | None, zeta: float | None,
+                          model: CompensationModel | None = None) -> ShaperStage:
+        """Design a shaper within the command bounds of ``model`` (default: the one in use) and build
+        its stage (allocates: never on the loop thread).
+
+        Raises
+        ------
+        CommandError
+            For a design mode or a duration out of bounds (naming the field, value and bound).
+        ModelError
+            For a design that fails.
+        """
+        limits, history = (self.command_limits, self._shaper_history) if model is None else self._limits_for(model)
+        error = shaper_mode_error(omega_n, zeta, limits)
+        if error is not None:
+            raise CommandError(error)
+        design = self._design_shaper(name, omega_n, zeta, dynamics=None if model is None else model.dynamics)
+        if not design.duration <= limits.max_shaper_delay_s * (1.0 + 1e-9):  # the band's edge designs fit
+            raise CommandError(
+                f"shaper {name!r} at omega_n_rad_s = {design.omega_n!r}, zeta = {design.zeta!r} lasts "
+                f"{design.duration * 1e3:.4g} ms, more than compensation.max_shaper_delay_ms = "
+                f"{limits.max_shaper_delay_s * 1e3:.4g} ms")
+        return ShaperStage(design, self._fs, history)
 
     @property
     def model(self) -> CompensationModel:
@@ -623,18 +676,49 @@ class ControlLoop:
             return sine_program(command.amplitude_um, command.frequency_hz, command.offset_um, command.cycles, self._fs)
         if isinstance(command, Trajectory):
             return trajectory_program(command.points_um, command.dt, self._fs)
-        if isinstance(command, ShaperCommand):
-            return self._design_shaper(command.name, command.omega_n_rad_s, command.zeta)
+        if isinstance(command, ShaperCommand):  # the loop thread only swaps it in
+            return self._shaper_stage_for(command.name, command.omega_n_rad_s, command.zeta)
         if isinstance(command, ReloadModel):
-            model = load_model(command.path)
-            model.pi.inverse()
-            return model
+            self._refuse_reload_unless_at_rest()  # before touching the file; checked again when applied
+            path = self._model_file(command.path)
+            model = load_model(path, max_bytes=self.config.commands.max_model_bytes,
+                               bound="commands.max_model_bytes", quiet=True, shown=command.path)
+            name, override = self._shaper_stage.shaper.name, self._shaper_override
+            stage = self._shaper_stage_for(name, *override, model=model)
+            return _PreparedModel(model, str(path), stage, (name, override))
         if isinstance(command, (Arm, RunStart, RunStop)):
             if self._armed == isinstance(command, Arm):
                 return None  # nothing to open (if the state changes first, the loop opens the file itself)
             label = command.label if isinstance(command, (Arm, RunStart)) else self._session_label
             return self._prepare_run(label)
         return None
+
+    def _model_file(self, text: str) -> Path:
+        """The file ``reload_model`` may read for ``text``: inside ``commands.model_dir`` once
+        every symlink is resolved (a relative path is taken from there), or the configured model.
+
+        Raises
+        ------
+        CommandError
+            Naming the field and the bound; nothing says whether a file exists.
+        """
+        if self._model_dir is None:
+            raise CommandError("path: no model folder is configured (commands.model_dir, or model); "
+                               "reload_model reads no file")
+        given = Path(text)
+        try:
+            path = (given if given.is_absolute() else self._model_dir / given).resolve()
+        except (OSError, RuntimeError):  # a symlink loop
+            raise CommandError(f"cannot read model file {text}") from None
+        if path == self._model_home or path.is_relative_to(self._model_dir):
+            return path
+        raise CommandError(f"path = {text!r} is outside commands.model_dir = {str(self._model_dir)!r} "
+                           "(symlinks resolved); reload_model reads model files from there only")
+
+    def _refuse_reload_unless_at_rest(self) -> None:
+        if self._armed or self._ramping:
+            raise CommandError(f"refused in state '{self.state}'" + (" while ramping" if self._ramping else "")
+                               + ": disarm first")
 
     def _prepare_run(self, label: str) -> Any:
         """The next run file, created on the caller's thread (the loop thread must not wait for
@@ -791,8 +875,9 @@ class ControlLoop:
         gen = ReferenceGenerator(self._fs, self._refgen.range_um, T.FLAG_REFERENCE_LIMITED)
         limiter, tracker = LimiterStage(-1.0, 1.0, 1.0, self._fs), PIStage(self._model.pi)
         scratch = chain_scratch(n, tracker)
-        compensate_block(gen, ShaperStage(self._shaper_stage.shaper, self._fs), PIStage(self._model.pi),
-                         self._inv_gain, limiter, tracker, 0, 0, x, out, out2, flags, scratch)
+        stage = ShaperStage(self._shaper_stage.shaper, self._fs, self._shaper_stage.history)
+        compensate_block(gen, stage, PIStage(self._model.pi), self._inv_gain, limiter, tracker, 0, 0,
+                         x, out, out2, flags, scratch)
         _idle_kernel(0.0, 0, self._ramp_n, 0.0, 0.0, 0, T.FLAG_RAMPING, x, out, out2, flags)
         output_block(limiter, tracker, x, out, flags, scratch)
         _sensor_kernel(out3, -1.0, 1.0, 1.0, 0.0, np.zeros(4), T.FLAG_SENSOR_INVALID, flags)
@@ -808,9 +893,11 @@ class ControlLoop:
         # the stages in one numba call (piezo_hil.chain); the tracker advances with the limiter,
         # and both are taken back if the driver refuses the block
         if self._armed:
-            compensate_block(self._refgen, self._shaper_stage, self._pi, self._inv_gain, self._limiter,
-                             self._tracker, k, T.FLAG_ARMED | late_flag, ref, shaped, volt, flags, scratch)
-        else:
+            bad = compensate_block(self._refgen, self._shaper_stage, self._pi, self._inv_gain, self._limiter,
+                                   self._tracker, k, T.FLAG_ARMED | late_flag, ref, shaped, volt, flags, scratch)
+            if bad >= 0:
+                self._non_finite(k, bad, rows)  # the block becomes the start of the ramp to 0 V
+        if not self._armed:
             base = late_flag | (T.FLAG_FAULT if self.state == "fault" else 0)
             _idle_kernel(self._ramp_v0, k - self._ramp_start, self._ramp_n, self._hold_ref, self._hold_shaped,
                          base, T.FLAG_RAMPING, ref, shaped, self._vcmd, flags)
@@ -869,6 +956,21 @@ class ControlLoop:
             self._flush()
         if self._ramping and self._sample >= self._ramp_start + self._ramp_n:
             self._end_ramp(self._sample)
+
+    def _non_finite(self, k: int, i: int, rows: tuple) -> None:
+        """A stage produced nan or inf at sample ``k + i``: fault, the ramp to 0 V starts at ``k``.
+
+        The block is taken back before anything is written (limiter and tracker as before
+        it), so the caller recomputes it as the first block of the ramp.
+        """
+        ref, shaped, volt = rows[0], rows[1], rows[2]
+        vcmd = self._scratch[1 + self._tracker.kernel_args[0].shape[1]:][i]
+        signal, value = next((name, float(x)) for name, x in (("shaped reference", shaped[i]),
+                              ("commanded voltage", vcmd), ("voltage", volt[i])) if not math.isfinite(x))
+        undo_block(self._limiter, self._tracker, self._scratch)
+        shaped[:] = ref  # what the ramp holds (the shaper's output is not to be trusted)
+        self._fault_now(k, "non_finite", f"{signal} = {value} at sample {k + i} (reference {float(ref[i])} um, "
+                        f"shaper {self._shaper_stage.shaper.name!r}); the output ramps to 0 V from sample {k}", k)
 
     def _move_block(self, src: tuple, dst: tuple) -> None:
         for a, b in zip(src, dst):
@@ -954,7 +1056,8 @@ class ControlLoop:
         self._armed = False
         self._pi = None
         self._hold_ref = self._refgen.last_um
-        self._hold_shaped = float(self._cur[1][-1])
+        shaped = float(self._cur[1][-1])
+        self._hold_shaped = shaped if math.isfinite(shaped) else self._hold_ref
         self._ramp_v0 = self._limiter.last_v
         self._ramp_start = start
         self._ramping = True
@@ -1133,20 +1236,31 @@ class ControlLoop:
         if isinstance(cmd, Disarm):
             return {**ok, **self._disarm(k)}
         if isinstance(cmd, ShaperCommand):
-            stage = self._shaper_stage.with_shaper(prepared)
-            if not self._armed:
+            stage = prepared  # built off the loop thread: no design, no allocation here
+            if self._armed:
+                stage.take_history(self._shaper_stage)  # bumpless: an in-place copy of the ring
+            else:
                 stage.reset(self._hold_ref)
             self._shaper_stage = stage
             self._shaper_override = (cmd.omega_n_rad_s, cmd.zeta)
-            info = _shaper_info(prepared, stage)
+            if self._armed:  # bumpless: the compensator's input goes on from its last value
+                self._bumpless(float(self._cur[1][-1]))
+            info = _shaper_info(stage.shaper, stage)
             self._event(k, "shaper", shaper=info)
             return {**ok, "shaper": info}
         if isinstance(cmd, HysteresisCompensation):
-            if self._armed:
-                self._pi = PIStage.inverse_of(self._model.pi, self._tracker.state) if cmd.enabled else None
+            transfer: dict[str, Any] = {}
+            if self._armed and cmd.enabled != self._hyst:
+                # bumpless: the new compensator's input starts where it gives the voltage on the
+                # actuator now (the inverse from the matched state maps the tracked deflection to
+                # it), then fades to the shaped reference (piezo_hil.chain)
+                pi = PIStage.inverse_of(self._model.pi, self._tracker.state) if cmd.enabled else None
+                now_um = self._tracker.output() if cmd.enabled else self._limiter.last_v * self._model.gain_um_per_v
+                self._pi = pi
+                transfer = self._bumpless(now_um)
             self._hyst = cmd.enabled
-            self._event(k, "hysteresis_compensation", enabled=cmd.enabled)
-            return {**ok, "enabled": cmd.enabled}
+            self._event(k, "hysteresis_compensation", enabled=cmd.enabled, **transfer)
+            return {**ok, "enabled": cmd.enabled, **transfer}
         if isinstance(cmd, (RunStart, RunStop)):
             self._refuse_unless_armed(cmd)
             if self._ramping:
@@ -1161,19 +1275,29 @@ class ControlLoop:
                 raise CommandError(f"cannot open the next run ({err}); the output ramps to 0 V") from None
             return {**ok, "run": path, "closed": closed, "label": label}
         if isinstance(cmd, ReloadModel):
-            if self._armed or self._ramping:
-                raise CommandError(f"refused in state '{self.state}'" + (" while ramping" if self._ramping else "")
-                                   + ": disarm first")
+            self._refuse_reload_unless_at_rest()  # the state may have changed since it was prepared
+            if prepared.shaper_key != (self._shaper_stage.shaper.name, self._shaper_override):
+                raise CommandError("refused: the shaper changed while the model file was read; send reload_model again")
             # what can fail comes first, so a refused reload changes nothing
-            stage = ShaperStage(self._design_shaper(self._shaper_stage.shaper.name, *self._shaper_override,
-                                                    dynamics=prepared.dynamics), self._fs)
-            state = _carry_play_state(self._model.pi.thresholds, self._tracker.state, prepared.pi.thresholds)
-            self._install_model(prepared, cmd.path, state)
-            self._shaper_stage = stage
+            model = prepared.model
+            state = _carry_play_state(self._model.pi.thresholds, self._tracker.state, model.pi.thresholds)
+            self._install_model(model, prepared.path, state)
+            self._shaper_stage = prepared.stage
             self._shaper_stage.reset(self._hold_ref)
-            self._event(k, "reload_model", path=cmd.path)
+            self._event(k, "reload_model", path=prepared.path)
             return {**ok, "model": self._model_info()}
         raise CommandError(f"unsupported command type {cmd.type!r}")
+
+    def _bumpless(self, input_um: float) -> dict[str, Any]:
+        """Start a bumpless transfer to the chain now installed: its compensator's input is
+        ``input_um`` at the next sample, fading to the shaped reference over ``compensation.transfer_ms``."""
+        stage = self._shaper_stage
+        shaped_um = float(np.dot(stage.weights, stage.state[-1 - stage.delays]))  # its last output
+        offset = input_um - shaped_um
+        if not math.isfinite(offset):
+            offset = 0.0
+        start_transfer(self._scratch, offset, self._transfer_n)
+        return {"transfer_offset_um": offset, "transfer_samples": self._transfer_n}
 
     def _arm(self, label: str, k: int, prepared: _PreparedRun | None = None) -> dict[str, Any]:
         if self._armed:
@@ -1204,6 +1328,7 @@ class ControlLoop:
         path = self._open_run(label, k, prepared)  # RecordingError: refused, nothing changed
         self._session_label = label
         self._pi = pi
+        start_transfer(self._scratch, 0.0, 0)  # the chain starts bumpless: no transfer left from before
         self._refgen.start(hold_program(start), k)
         self._shaper_stage.reset(start)
         self._sensor_state[1] = 0.0
@@ -1317,7 +1442,8 @@ class ControlLoop:
                           "value_um": float(self._refgen.last_um)},
             "output_v": lim.last_v,
             "limits": {"v_min": lim.v_min, "v_max": lim.v_max, "slew_v_per_s": lim.slew_v_per_s,
-                       "reference_range_um": list(self._refgen.range_um)},
+                       "reference_range_um": list(self._refgen.range_um),
+                       "model_dir": None if self._model_dir is None else str(self._model_dir)},
             "fault": self._fault,
             "last_fault": self._last_fault,
             "run": dict(self._run) if self._run else None,

@@ -11,11 +11,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import queue
-import signal
-import socket
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -29,66 +24,39 @@ from piezo_hil.errors import ModelError
 from piezo_hil.hysteresis import PIModel
 from piezo_hil.modelfile import load_model
 from piezo_hil.paths import config_path
+from piezo_hil.testing import DaemonProcess, free_port
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class Daemon:
-    """``python -m piezo_hil.cli serve --no-pace`` on the shipped default config."""
-
-    def __init__(self, runs: Path, port: int, rig: str) -> None:
-        cmd = [sys.executable, "-m", "piezo_hil.cli", "serve", "--rig", rig, "--runs", str(runs), "--no-pace",
-               "--listen", f"tcp/127.0.0.1:{port}"]
-        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        self.lines: queue.Queue[str] = queue.Queue()
-        threading.Thread(target=lambda: [self.lines.put(x) for x in self.proc.stdout], daemon=True).start()
-        self.endpoint, self.rig = f"tcp/127.0.0.1:{port}", rig
-
-    def wait_serving(self, timeout_s: float = 90.0) -> None:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            try:
-                if "serving" in self.lines.get(timeout=0.2):
-                    return
-            except queue.Empty:
-                if self.proc.poll() is not None:
-                    raise AssertionError(f"daemon exited with {self.proc.returncode}: {self.proc.stderr.read()}")
-        raise AssertionError("the daemon did not start serving")
-
-    def stop(self) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-        try:
-            return self.proc.wait(30)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            raise
+def Daemon(runs: Path, port: int, rig: str, model_dir: Path) -> DaemonProcess:
+    """``python -m piezo_hil.cli serve --no-pace`` on the shipped config, with a model folder holding the
+    tests' temporary files."""
+    config = runs.parent / "daemon.toml"
+    config.write_text(config_path("daemon_sim.toml").read_text().replace(
+        'model = "model_sim.json"', f'model = {json.dumps(str(config_path("model_sim.json")))}').replace(
+        "[commands]\n", f"[commands]\nmodel_dir = {json.dumps(str(model_dir))}\n"))
+    return DaemonProcess(config, "--no-pace", rig=rig, runs=runs, listen=f"tcp/127.0.0.1:{port}")
 
 
 @pytest.fixture(scope="module")
 def daemon(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("calibrate")
     port = free_port()
-    d = Daemon(tmp / "runs", port, f"cal{port}")
+    d = Daemon(tmp / "runs", port, f"cal{port}", tmp_path_factory.getbasetemp())
     try:
         d.wait_serving()
         yield d
     finally:
-        assert d.stop() == 0, d.proc.stderr.read()
+        assert d.stop() == 0, "".join(d.stderr)
 
 
-def status(d: Daemon) -> dict:
+def status(d: DaemonProcess) -> dict:
     from piezo_hil.client import Client
 
     with Client(d.rig, d.endpoint) as c:
         return c.status()
 
 
-def calibrate_cli(d: Daemon, capsys, *extra: str) -> tuple[int, dict | None, str]:
+def calibrate_cli(d: DaemonProcess, capsys, *extra: str) -> tuple[int, dict | None, str]:
     rc = main(["calibrate", "--rig", d.rig, "--connect", d.endpoint, "--json", *extra])
     out, err = capsys.readouterr()
     return rc, (json.loads(out) if out.strip() else None), err
@@ -218,6 +186,16 @@ def test_an_armed_daemon_is_refused_untouched(daemon, capsys):
             c.command({"type": "disarm"})
 
 
+def test_a_model_file_the_daemon_could_not_load_is_refused_before_any_experiment(daemon, capsys):
+    before = status(daemon)
+    rc, fig, err = calibrate_cli(daemon, capsys, "--out", "/nonexistent/x.json")
+    assert rc == 1 and fig["passed"] is False and fig["model"] is None
+    assert (f"--out /nonexistent/x.json is outside the daemon's model folder {before['limits']['model_dir']} "
+            "(commands.model_dir)") in fig["error"]
+    now = status(daemon)
+    assert now["sample"] > before["sample"] and now["run"] is None and now["model"] == before["model"]
+
+
 def test_no_daemon_is_a_clear_error_exit_2(capsys):
     port = free_port()
     rc = main(["calibrate", "--rig", f"nobody{port}", "--connect", f"tcp/127.0.0.1:{port}", "--timeout", "0.5",
@@ -282,12 +260,13 @@ def test_default_model_path_is_timestamped_in_configs():
 # ----------------------------------------------------------------------------- reload_model, as calibrate uses it
 
 
-def _loop(shaper_name: str = "zvd"):
+def _loop(shaper_name: str, model_dir: Path):
     from drivers.sim import create as create_sim
     from piezo_hil.config import config_from_dict
     from piezo_hil.loop import ControlLoop
 
-    cfg = config_from_dict({"pacing": {"enabled": False}, "compensation": {"shaper": shaper_name}})
+    cfg = config_from_dict({"pacing": {"enabled": False}, "compensation": {"shaper": shaper_name},
+                            "commands": {"model_dir": str(model_dir)}})
     return ControlLoop(cfg, create_sim({}), load_model(config_path("model_sim.json")))
 
 
@@ -305,11 +284,11 @@ def _wait(loop, k: int) -> None:
 
 
 @pytest.fixture
-def running_loop():
+def running_loop(tmp_path):
     loops = []
 
     def start(shaper_name: str = "zvd"):
-        loop = _loop(shaper_name)
+        loop = _loop(shaper_name, tmp_path)  # reload_model reads the test's files
         thread = threading.Thread(target=loop.run, daemon=True)
         thread.start()
         loops.append((loop, thread))

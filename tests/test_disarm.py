@@ -78,8 +78,10 @@ def test_disarm_arm_disarm_at_one_block_boundary_ends_disarmed():
     driver = GatedDriver()
     loop, sink = make_loop(driver=driver)
     with running(loop):
-        assert send(loop, {"type": "arm", "label": "gate"})["ok"]
-        assert send(loop, {"type": "step", "target_um": 10.0})["ok"]
+        r = send(loop, {"type": "arm", "label": "gate"})
+        assert r["ok"], r
+        r = send(loop, {"type": "step", "target_um": 10.0})
+        assert r["ok"], r
         sink.wait_for_sample(loop.sample + 2000)
         driver.hold()
         first = loop.submit_nowait(cmd(loop, {"type": "disarm"}))

@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -24,17 +24,12 @@ from drivers.remote import (
 from piezo_hil.driver import Driver, load_driver
 from piezo_hil.errors import ConfigError, DriverError
 from piezo_hil.plant import PlantServer, load_plant_options
+from piezo_hil.testing import free_port as _free_port
 from piezo_hil.zenoh_session import open_session
 
 FS = 20_000.0
 BLOCK = 20
 ROOT = Path(__file__).resolve().parent.parent
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _wait_for(predicate, timeout_s: float = 5.0) -> bool:
@@ -405,3 +400,11 @@ def test_killed_plant_process_makes_read_block_raise():
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+def test_plant_refuses_a_request_with_a_key_given_twice(plant):
+    """Issue 9, finding 12: the last "op" would have won."""
+    replies = list(plant.session.get(plant_key(plant.rig, "ctl"), payload='{"op": "nope", "op": "clear_faults"}',
+                                     timeout=5.0))
+    reply = json.loads(replies[0].ok.payload.to_bytes())
+    assert reply["ok"] is False and "duplicate key 'op' in a JSON object" in reply["error"], reply

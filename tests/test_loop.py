@@ -23,76 +23,10 @@ from piezo_hil.hysteresis import PIModel
 from piezo_hil.loop import ControlLoop, _idle_kernel, _idle_kernel_py, _sensor_kernel, _sensor_kernel_py
 from piezo_hil.modelfile import CompensationModel
 from piezo_hil.shaping import shaper
+from piezo_hil.testing import MemorySink, make_model
 
 FS = 20_000.0
 N = 20
-
-
-def make_model(gain_um_per_v: float = 0.375) -> CompensationModel:
-    r = np.array([0.0, 5.0, 10.0, 15.0, 20.0, 25.0])
-    h = np.array([0.24, 0.05, 0.04, 0.03, 0.02, 0.01])
-    return CompensationModel(PIModel(r, h), SecondOrder(3092.0, 0.029), (-40.0, 40.0), (-15.0, 15.0),
-                             gain_um_per_v, {"tool": "tests/test_loop.py"})
-
-
-class MemorySink:
-    """Keeps every block and every callback (a real sink, in memory)."""
-
-    def __init__(self, fail_open: bool = False) -> None:
-        self.blocks: list[tuple] = []
-        self.runs: list[dict] = []
-        self.commands: list[dict] = []
-        self.faults: list[dict] = []
-        self.events: list[dict] = []
-        self.statuses: list[dict] = []
-        self.fail_open = fail_open
-        self.lock = threading.Lock()
-
-    def on_block(self, k, ref, shaped, volt, defl, flags):
-        with self.lock:
-            self.blocks.append((k, ref.copy(), shaped.copy(), volt.copy(), defl.copy(), flags.copy()))
-
-    def open_run(self, label, first_sample, models):
-        if self.fail_open:
-            raise RecordingError("runs folder /nowhere is not writable: Permission denied")
-        self.runs.append({"label": label, "first": first_sample, "last": None, "models": models})
-        return f"mem://{label}/{len(self.runs)}"
-
-    def close_run(self, last_sample, reason, stats):
-        self.runs[-1]["last"] = last_sample
-        self.runs[-1]["reason"] = reason
-
-    def on_command(self, record):
-        self.commands.append(record)
-
-    def on_fault(self, fault):
-        self.faults.append(fault)
-
-    def on_event(self, event):
-        self.events.append(event)
-
-    def on_status(self, status):
-        self.statuses.append(status)
-
-    def on_stats(self, stats):
-        pass
-
-    def signals(self) -> dict[str, np.ndarray]:
-        with self.lock:
-            blocks = list(self.blocks)
-        names = ("sample", "reference_um", "shaped_um", "voltage_v", "deflection_um", "flags")
-        out = {name: np.concatenate([b[i] for b in blocks]) for i, name in enumerate(names) if i}
-        out["sample"] = np.concatenate([np.arange(b[0], b[0] + len(b[1])) for b in blocks])
-        return out
-
-    def wait_for_sample(self, k: int, timeout_s: float = 10.0) -> None:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            with self.lock:
-                if self.blocks and self.blocks[-1][0] + N > k:
-                    return
-            time.sleep(0.005)
-        raise AssertionError(f"the loop did not reach sample {k} within {timeout_s} s")
 
 
 def make_loop(config: dict | None = None, model: CompensationModel | None = None, driver=None,
@@ -254,10 +188,10 @@ def test_bad_commands_change_nothing():
         before = loop.status()
         for bad in ({"type": "run_start", "label": "x"},):
             pass
-        r = send(loop, {"type": "shaper", "name": "zv", "zeta": 0.99})
-        assert r["ok"] is True  # a valid (if odd) design is accepted
+        r = send(loop, {"type": "shaper", "name": "zv", "zeta": 0.5})
+        assert r["ok"] is True  # the edge of the bound is accepted
         r = send(loop, {"type": "reload_model", "path": "/nonexistent/m.json"})
-        assert not r["ok"] and "cannot read" in r["error"]
+        assert not r["ok"] and "refused in state 'armed': disarm first" in r["error"]
         r = send(loop, {"type": "reload_model", "path": "configs/daemon_sim.json"})
         assert not r["ok"]
         after = loop.status()
@@ -550,3 +484,329 @@ def test_a_self_clocked_driver_paces_the_loop():
     assert st["pacing"] == "driver", "the driver's clock, whatever pacing.enabled says"
     assert st["sample"] <= st["elapsed_s"] * FS + 3 * N, "the loop cannot outrun the driver's clock"
     assert st["lateness_us"]["p50"] is not None
+
+
+# ----------------------------------------------------------------------------- reload_model (issue 9, findings 7, 8)
+
+
+def _model_file(folder, name: str = "m.json", **changes):
+    import dataclasses
+
+    from piezo_hil.modelfile import save_model
+
+    folder.mkdir(parents=True, exist_ok=True)
+    return save_model(dataclasses.replace(make_model(), **changes), folder / name)
+
+
+def test_reload_model_is_refused_while_armed_before_the_file_is_read_and_bounded_in_size(tmp_path, monkeypatch):
+    """Finding 7: the armed check comes first, the file size is bounded, parsing happens on the
+    caller's thread, and a state change while the file is read is caught when applied."""
+    import piezo_hil.loop as loop_module
+
+    reads: list[str] = []
+    real_load = loop_module.load_model
+
+    def spy(path, **kw):
+        reads.append(threading.current_thread().name)
+        return real_load(path, **kw)
+
+    monkeypatch.setattr(loop_module, "load_model", spy)
+    path = _model_file(tmp_path, gain_um_per_v=0.3)
+    loop, sink = make_loop({"commands": {"model_dir": str(tmp_path), "max_model_bytes": 4096}})
+    loop_thread = threading.Thread(target=loop.run, name="the-loop", daemon=True)
+    loop_thread.start()
+    try:
+        assert send(loop, {"type": "arm"})["ok"]
+        r = send(loop, {"type": "reload_model", "path": str(path)})
+        assert r == {"ok": False, "error": "reload_model: refused in state 'armed': disarm first"}
+        assert reads == [], "the file was read although the loop was armed"
+        d = send(loop, {"type": "disarm"})
+        sink.wait_for_sample(d["ramp_end_sample"] + 2 * N)
+        # too large: refused naming the bound
+        big = tmp_path / "big.json"
+        big.write_text(path.read_text()[:-1] + ', "pad": "' + "x" * 5000 + '"}')
+        r = send(loop, {"type": "reload_model", "path": str(big)})
+        assert r["ok"] is False and r["error"] == (f"reload_model: model file {big}: larger than "
+                                                   "commands.max_model_bytes = 4096 bytes")
+        assert loop.model.gain_um_per_v == 0.375
+        # the loop arms while the file is being read: the reload is refused when applied
+        def arm_meanwhile(p, **kw):
+            model = spy(p, **kw)
+            assert send(loop, {"type": "arm"})["ok"]
+            return model
+
+        monkeypatch.setattr(loop_module, "load_model", arm_meanwhile)
+        r = send(loop, {"type": "reload_model", "path": str(path)})
+        assert r["ok"] is False and "refused in state 'armed': disarm first" in r["error"] and "sample" in r
+        assert loop.model.gain_um_per_v == 0.375
+        assert reads and "the-loop" not in reads, reads  # parsed on the submitting thread
+        d = send(loop, {"type": "disarm"})
+        sink.wait_for_sample(d["ramp_end_sample"] + 2 * N)
+        monkeypatch.setattr(loop_module, "load_model", spy)
+        assert send(loop, {"type": "reload_model", "path": str(path)})["ok"]
+        assert loop.model.gain_um_per_v == 0.3
+    finally:
+        loop.request_stop("test done")
+        loop_thread.join(30)
+
+
+def test_reload_model_reads_only_the_model_folder_and_reveals_nothing(tmp_path):
+    """Finding 8: no file content in any error, one message for missing / unreadable / not a
+    file, and no path outside commands.model_dir (symlinks resolved)."""
+    import os
+
+    folder = tmp_path / "models"
+    _model_file(folder, "good.json", gain_um_per_v=0.3)
+    outside = _model_file(tmp_path / "elsewhere", "outside.json")
+    (folder / "secret.json").write_text('{"db_password": "hunter2", "format": "hunter3"}')
+    (folder / "dir.json").mkdir()
+    (folder / "dangling.json").symlink_to(folder / "nowhere.json")
+    (folder / "link.json").symlink_to(outside)
+    os.mkfifo(folder / "fifo.json")  # opening it for reading would block: refused without opening it so
+    loop, sink = make_loop({"commands": {"model_dir": str(folder)}})
+    with running(loop):
+        r = send(loop, {"type": "reload_model", "path": str(folder / "secret.json")})
+        assert r["ok"] is False and "hunter" not in r["error"] and "db_password" not in r["error"], r
+        assert "a field that is not part of the model format" in r["error"]
+        errors = {}
+        for name in ("missing.json", "dir.json", "dangling.json", "fifo.json"):
+            r = send(loop, {"type": "reload_model", "path": str(folder / name)})
+            errors[name] = r["error"].replace(name, "X")
+        assert set(errors.values()) == {f"reload_model: cannot read model file {folder / 'X'}"}, errors
+        for path in (str(outside), str(folder / "link.json"), str(folder / ".." / "elsewhere" / "outside.json"),
+                     "../elsewhere/outside.json"):
+            r = send(loop, {"type": "reload_model", "path": path})
+            assert r["ok"] is False and r["error"] == (
+                f"reload_model: path = {path!r} is outside commands.model_dir = {str(folder)!r} (symlinks "
+                "resolved); reload_model reads model files from there only"), r
+        assert loop.model.gain_um_per_v == 0.375
+        r = send(loop, {"type": "reload_model", "path": "good.json"})  # relative: from the model folder
+        assert r["ok"] and r["model"]["path"] == str(folder / "good.json") and r["model"]["gain_um_per_v"] == 0.3
+        assert loop.status()["limits"]["model_dir"] == str(folder)
+    assert not any("hunter" in repr(c) for c in sink.commands)
+
+
+def test_reload_model_without_a_model_folder_reads_nothing_but_the_configured_model_comes_back(tmp_path):
+    path = _model_file(tmp_path / "a", "start.json")
+    other = _model_file(tmp_path / "a", "other.json", gain_um_per_v=0.3)
+    cfg = config_from_dict({"pacing": {"enabled": False}, "commands": {"model_dir": str(tmp_path / "b")}})
+    loop = ControlLoop(cfg, create_sim({}), make_model(), MemorySink(), model_path=str(path))
+    with running(loop):
+        assert "is outside commands.model_dir" in send(loop, {"type": "reload_model", "path": str(other)})["error"]
+        assert send(loop, {"type": "reload_model", "path": str(path)})["ok"]  # the daemon's own model
+    loop, _ = make_loop()  # no model file and no folder configured
+    with running(loop):
+        r = send(loop, {"type": "reload_model", "path": str(path)})
+        assert r["error"] == ("reload_model: path: no model folder is configured (commands.model_dir, or model); "
+                              "reload_model reads no file")
+
+
+# ----------------------------------------------------------------------------- bumpless switching (issue 9, finding 6)
+
+
+def _resonance_amplitude(y: np.ndarray, f_hz: float) -> float:
+    """Amplitude (um) of the component of ``y`` at ``f_hz``: least squares with an affine trend."""
+    t = np.arange(y.shape[0]) / FS
+    basis = np.column_stack([np.sin(2 * np.pi * f_hz * t), np.cos(2 * np.pi * f_hz * t), np.ones_like(t), t])
+    c = np.linalg.lstsq(basis, y, rcond=None)[0]
+    return float(np.hypot(c[0], c[1]))
+
+
+def _max_inverse_slope_v_per_um(model: CompensationModel, hysteresis: bool) -> float:
+    """The compensator's steepest slope: 1 / (smallest partial sum of the PI weights), or 1 / gain."""
+    return 1.0 / float(np.min(np.cumsum(model.pi.weights))) if hysteresis else 1.0 / model.gain_um_per_v
+
+
+@pytest.mark.parametrize("before, after", [(False, True), (True, False)], ids=["on", "off"])
+def test_switching_hysteresis_compensation_while_armed_is_bumpless(before, after):
+    """Holding 0 um after a 15 um sine, switching the PI inverse gave a 6.83 V step in one sample
+    and 0.87 um of ringing at the resonance. Now the voltage moves no faster than the transfer's
+    fade allows, the resonance stays quiet, and the compensator's state is the actuator's."""
+    from piezo_hil.modelfile import load_model
+    from piezo_hil.paths import config_path
+
+    model = load_model(config_path("model_sim.json"))
+    loop, sink = make_loop({"compensation": {"hysteresis_compensation": before, "shaper": "zvd"}}, model=model)
+    with running(loop):
+        send(loop, {"type": "arm"})
+        sine = send(loop, {"type": "sine", "amplitude_um": 15.0, "frequency_hz": 5.0, "cycles": 1.25})
+        sink.wait_for_sample(sine["end_sample"] + 4000)
+        hold = send(loop, {"type": "step", "target_um": 0.0})
+        sink.wait_for_sample(hold["sample"] + 4000)
+        switch = send(loop, {"type": "hysteresis_compensation", "enabled": after})
+        n = 400  # compensation.transfer_ms = 20 ms
+        sink.wait_for_sample(switch["sample"] + n + 2000)
+    sig = sink.signals()
+    i = int(np.searchsorted(sig["sample"], switch["sample"]))
+    v, y, shaped = sig["voltage_v"], sig["deflection_um"], sig["shaped_um"]
+    assert np.all(np.diff(v[i - 2000:i]) == 0.0)  # holding: the voltage was constant before the switch
+    # what the new compensator must be asked for to keep the voltage, minus the reference
+    now_um = model.pi.run(v[:i])[-1] if after else v[i - 1] * model.gain_um_per_v
+    offset = now_um - shaped[i - 1]
+    assert 1.0 < abs(offset) < 5.0  # the remanence the two compensators disagree about
+    # the fastest the fade moves the compensator's input, through its steepest slope
+    fade_v = np.pi / 2 * abs(offset) / n * _max_inverse_slope_v_per_um(model, after)
+    steps = np.abs(np.diff(v[i - 1:i + n + 2000]))
+    assert steps.max() <= 1.05 * fade_v, f"{steps.max():.3f} V in one sample, the fade allows {fade_v:.3f} V"
+    assert fade_v < 400_000.0 / FS / 100  # well below the slew limit (20 V per sample)
+    f_n = model.dynamics.omega_n / (2 * np.pi)
+    during, after_fade = _resonance_amplitude(y[i:i + n], f_n), _resonance_amplitude(y[i + n:i + 2 * n], f_n)
+    assert during < 0.05 and after_fade < 0.01, (during, after_fade)
+    # the compensator's state is carried: from the switch on, the compensator's input (the shaped
+    # signal, fade included) is what it asked of the actuator
+    end = i + n + 2000
+    if after:
+        np.testing.assert_allclose(model.pi.run(v[:end])[i:], shaped[i:end], atol=1e-9)
+    else:
+        np.testing.assert_allclose(v[i:end] * model.gain_um_per_v, shaped[i:end], atol=1e-9)
+    np.testing.assert_allclose(shaped[i + n:end], 0.0, atol=1e-12)  # the fade is over: the reference again
+    assert switch["transfer_samples"] == n and switch["transfer_offset_um"] == pytest.approx(offset, abs=1e-9)
+
+
+def test_switching_the_shaper_while_moving_is_bumpless():
+    """zvd -> zvdd mid-sine gave a 3.7 V step (the shapers' outputs differ by their delays)."""
+    from piezo_hil.modelfile import load_model
+    from piezo_hil.paths import config_path
+
+    model = load_model(config_path("model_sim.json"))
+    loop, sink = make_loop({"compensation": {"shaper": "zvd"}}, model=model)
+    with running(loop):
+        send(loop, {"type": "arm"})
+        sine = send(loop, {"type": "sine", "amplitude_um": 14.0, "frequency_hz": 20.0, "cycles": 40})
+        sink.wait_for_sample(sine["sample"] + 2000)
+        switch = send(loop, {"type": "shaper", "name": "zvdd"})
+        sink.wait_for_sample(switch["sample"] + 1000)
+        assert switch["sample"] + 1000 < sine["end_sample"]
+    sig = sink.signals()
+    i = int(np.searchsorted(sig["sample"], switch["sample"]))
+    v = sig["voltage_v"]
+    usual = np.abs(np.diff(v[i - 2000:i])).max()  # the sine's per-sample change
+    steps = np.abs(np.diff(v[i - 1:i + 1000]))
+    assert steps.max() <= 1.1 * usual + 0.05, (steps.max(), usual)
+
+
+# ----------------------------------------------------------------------------- shaper bounds, non-finite faults (issue 9)
+
+
+def submit_unchecked(loop: ControlLoop, obj) -> dict:
+    """A command past the parser's rig bounds (as a client of another build could send): the loop checks again."""
+    import json
+
+    return loop.submit(parse_command(json.dumps(obj).encode()), timeout_s=10)
+
+
+def assert_finite_and_armed(loop, sink, k0):
+    sink.wait_for_sample(k0 + 4000)
+    assert loop.state == "armed" and not sink.faults, sink.faults
+    sig = sink.signals()
+    for name in ("shaped_um", "voltage_v", "deflection_um"):
+        assert np.all(np.isfinite(sig[name])), name
+    assert np.abs(sig["deflection_um"]).max() < 15.0 * 1.2
+    assert_within_limits(sig)
+
+
+@pytest.mark.parametrize("omega", [1e-300, 1e-15, 0.001, 1e-6, 1e300])
+def test_a_shaper_outside_its_band_is_refused_and_the_output_stays_finite(omega):
+    """Finding 1 (1e-300: delays overflowed, the kernel read outside its ring, NaN and rail-to-rail
+    swings) and finding 2 (0.001: a 1 GB history filled on the loop thread; 1e-6: MemoryError)."""
+    loop, sink = make_loop()
+    with running(loop):
+        send(loop, {"type": "arm"})
+        send(loop, {"type": "step", "target_um": 5.0})
+        r = submit_unchecked(loop, {"type": "shaper", "name": "zvd", "omega_n_rad_s": omega})
+        assert not r["ok"] and f"omega_n_rad_s = {omega!r} rad/s is outside [773, 12368] rad/s" in r["error"], r
+        assert "internal error" not in r["error"]
+        k0 = loop.sample
+        with pytest.raises(Exception, match="omega_n_rad_s"):  # the parser with the rig's limits says the same
+            send(loop, {"type": "shaper", "name": "zvd", "omega_n_rad_s": omega})
+        assert_finite_and_armed(loop, sink, k0)
+        assert loop.status()["shaper"]["name"] == "zvd" and loop.status()["shaper"]["omega_n_rad_s"] == 3092.0
+
+
+def test_a_shaper_longer_than_the_configured_history_is_refused():
+    loop, sink = make_loop({"compensation": {"max_shaper_delay_ms": 2.5}})  # zvd lasts 2.03 ms, zvdd 3.05 ms
+    assert loop._shaper_stage.history == 52
+    with running(loop):
+        send(loop, {"type": "arm"})
+        r = send(loop, {"type": "shaper", "name": "zvdd"})
+        assert not r["ok"] and ("shaper 'zvdd' at omega_n_rad_s = 3092.0, zeta = 0.029 lasts 3.049 ms, more than "
+                                "compensation.max_shaper_delay_ms = 2.5 ms") in r["error"], r
+        assert send(loop, {"type": "shaper", "name": "zv"})["ok"]
+        assert_finite_and_armed(loop, sink, loop.sample)
+
+
+def test_an_out_of_band_shaper_in_the_config_is_refused_at_start():
+    from piezo_hil.errors import ConfigError
+
+    for comp, match in (({"omega_n_rad_s": 1e-300}, r"omega_n_rad_s = 1e-300 rad/s is outside \[773, 12368\]"),
+                        ({"zeta": 0.9}, r"zeta = 0.9 is outside \[0, 0.5\]"),
+                        ({"max_shaper_delay_ms": 1.0}, r"lasts 2.033 ms, more than compensation.max_shaper_delay_ms")):
+        with pytest.raises(ConfigError, match="compensation.shaper: .*" + match):
+            ControlLoop(config_from_dict({"compensation": comp}), create_sim({}), make_model())
+
+
+def test_shaper_stages_are_built_off_the_loop_thread(monkeypatch):
+    """Finding 2: designing the shaper and allocating its history ran on the loop thread."""
+    import piezo_hil.stages.shaper as mod
+
+    built: list[str] = []
+    init = mod.ShaperStage.__init__
+
+    def recording_init(self, *args, **kwargs):
+        built.append(threading.current_thread().name)
+        init(self, *args, **kwargs)
+
+    monkeypatch.setattr(mod.ShaperStage, "__init__", recording_init)
+    loop, sink = make_loop()
+    thread = threading.Thread(target=loop.run, daemon=True, name="the-loop")
+    thread.start()
+    try:
+        deadline = time.monotonic() + 30
+        while not loop.running and time.monotonic() < deadline:
+            time.sleep(0.001)
+        del built[:]  # the start-up's (the kernels' warm-up): from now on, only commands build stages
+        for name in ("zv", "ei", "3hump_ei", "none"):
+            assert send(loop, {"type": "shaper", "name": name})["ok"]  # disarmed
+        send(loop, {"type": "arm"})
+        send(loop, {"type": "step", "target_um": 5.0})
+        for name in ("zvdd", "mzv", "zvd"):
+            assert send(loop, {"type": "shaper", "name": name, "omega_n_rad_s": 3000.0})["ok"]  # armed
+        k0 = loop.sample
+    finally:
+        loop.request_stop("test done")
+        thread.join(30)
+    assert built == ["MainThread"] * 7, f"stages built on the loop thread: {built}"
+    sig = sink.signals()
+    i0 = int(np.searchsorted(sig["sample"], k0))
+    np.testing.assert_allclose(sig["shaped_um"][i0 - 200:i0], 5.0, atol=1e-9)  # the switches were bumpless
+
+
+def test_a_non_finite_chain_output_faults_and_ramps_to_zero_from_that_block():
+    """A nan anywhere in the chain: on main the limiter held the last voltage and the loop stayed armed."""
+    loop, sink = make_loop({"safety": {"ramp_ms": 10.0}})
+    ramp_n = 200
+    with running(loop):
+        send(loop, {"type": "arm"})
+        k0 = send(loop, {"type": "step", "target_um": 12.0})["sample"]
+        sink.wait_for_sample(k0 + 400)
+        loop._shaper_stage.kernel_args[1][0] = np.nan  # a stage gone wrong (the first tap's weight)
+        deadline = time.monotonic() + 10
+        while loop.state != "fault" and time.monotonic() < deadline:
+            time.sleep(0.002)
+        assert loop.state == "fault"
+        fault = sink.faults[0]
+        sink.wait_for_sample(fault["sample"] + ramp_n + 1000)
+    assert fault["kind"] == "non_finite" and fault["cause"].startswith("shaped reference = nan at sample "), fault
+    assert f"the output ramps to 0 V from sample {fault['sample']}" in fault["cause"]
+    sig = sink.signals()
+    assert_within_limits(sig)
+    for name in ("reference_um", "shaped_um", "voltage_v", "deflection_um"):
+        assert np.all(np.isfinite(sig[name])), name
+    i_f = int(np.searchsorted(sig["sample"], fault["sample"]))
+    v = sig["voltage_v"]
+    assert abs(v[i_f - 1]) > 10.0 and fault["voltage_v"] == v[i_f - 1]
+    steps = np.diff(v[i_f - 1:i_f + ramp_n])
+    assert np.all(steps < 0) and np.ptp(steps) < 1e-9, "a linear ramp from the faulty block's first sample"
+    assert np.all(v[i_f + ramp_n - 1:i_f + ramp_n + 500] == 0.0), "0 V within the configured ramp time"
+    assert np.all(sig["flags"][i_f:i_f + ramp_n] & T.FLAG_RAMPING) and np.all(sig["flags"][i_f:] & T.FLAG_FAULT)
+    np.testing.assert_array_equal(sig["shaped_um"][i_f:], sig["reference_um"][i_f:])
