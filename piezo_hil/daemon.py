@@ -433,14 +433,14 @@ class Daemon:
         try:
             ticket = self.loop.ticket()  # arrival: a disarm that arrives later cancels this command
             size = len(query.payload) if query.payload is not None else 0
-            payload = None
+            payload = cmd = error = None
             if size <= _DISARM_MAX_BYTES:
                 payload = query.payload.to_bytes() if size else b""
                 if b"disarm" in payload or b"\\u" in payload:  # the emergency stop is never shed
                     try:
                         cmd = parse_command(payload, self.loop.command_limits)
-                    except CommandError:
-                        cmd = None
+                    except CommandError as err:
+                        error = err
                     if isinstance(cmd, Disarm):
                         self._submit(query, cmd, ticket)
                         return
@@ -463,10 +463,13 @@ class Daemon:
                 return
             if payload is None:
                 payload = query.payload.to_bytes()
-            try:
-                cmd = parse_command(payload, self.loop.command_limits)
-            except CommandError as err:
-                reply = error_reply(str(err))
+            if cmd is None and error is None:  # not parsed above
+                try:
+                    cmd = parse_command(payload, self.loop.command_limits)
+                except CommandError as err:
+                    error = err
+            if error is not None:
+                reply = error_reply(str(error))
                 self.loop.record_refused({"raw": _preview(payload)}, reply)
                 self._answer(query, reply)
                 return

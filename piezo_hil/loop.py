@@ -1342,7 +1342,7 @@ class ControlLoop:
 
     def _disarm(self, k: int) -> dict[str, Any]:
         was = self.state
-        self._publish_now = True
+        self._publish_now = self._publish_now or was != "disarmed"  # a disarm flood publishes no status flood
         if self._armed:
             self.state = "disarmed"
             self._start_ramp(k)

@@ -148,16 +148,21 @@ def test_every_disarm_gets_through_a_flood(rig, identity):
     with Client(name, f"tcp/127.0.0.1:{port}") as op:
         attachment = {"anonymous": None, "own_session": "flooder-1", "spoofs_the_operator": session_id(op)}[identity]
         flood = Flooder(port, name, attachment)
-        replies = []
+        replies, rtt = [], []
         try:
             for i in range(20):
                 arm(op, f"flood-{identity}-{i}")
                 op.command({"type": "step", "target_um": 10.0 if i % 2 else -10.0}, 10.0)
                 time.sleep(0.02)
+                t0 = time.monotonic()
                 replies.append(op.command({"type": "disarm"}, 10.0))
+                rtt.append((time.monotonic() - t0) * 1e3)
                 final = at_rest(op)
         finally:
             stats = flood.stop()
+        rtt.sort()
+        print(f"disarm round trips during the flood ({identity}): median {rtt[len(rtt) // 2]:.2f} ms, "
+              f"max {rtt[-1]:.2f} ms over {len(rtt)}")
     ok = [r for r in replies if r.get("ok") and r.get("state") == "disarmed"]
     assert len(ok) == 20, f"{20 - len(ok)} of 20 disarms failed during the flood: {[r for r in replies if r not in ok]}"
     assert final["state"] == "disarmed" and final["output_v"] == 0.0
