@@ -59,6 +59,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 2
+    if getattr(args, "log_level", None) is not None:  # serve, plant: the only place logging is configured
+        from .logs import configure_logging
+
+        configure_logging(args.log_level)
     module = importlib.import_module(COMMANDS[args.command][0])
     try:
         return int(getattr(module, f"run_{args.command}")(args) or 0)

@@ -46,6 +46,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import logging
 import queue
 import signal
 import sys
@@ -58,6 +59,7 @@ from .commands import Disarm, error_reply, parse_command
 from .config import DEFAULT_CONFIG, DaemonConfig, load_config
 from .driver import Driver, load_driver
 from .errors import CommandError, ConfigError, PiezoHilError, RecordingError
+from .logs import SERVICE, Throttle, add_log_level_argument
 from .loop import ControlLoop, PendingCommand
 from .modelfile import CompensationModel, load_model
 from .recording import RunWriter, check_writable, json_dumps, run_path
@@ -74,6 +76,8 @@ GLOBAL_RATE_FACTOR = 4.0
 """All sessions together: this many times ``commands.max_rate_hz`` (and ``queue_size`` of burst)."""
 _SESSION_ID_MAX_BYTES = 64  # a longer attachment is not copied: it shares one bucket
 _DISARM_MAX_BYTES = 1024  # a valid disarm is one key; larger payloads are not looked at before the limits
+
+log = logging.getLogger(SERVICE)
 
 
 class RateLimits:
@@ -169,6 +173,7 @@ class DaemonSink:
         self._create_lock = threading.Lock()
         self.telemetry_errors = 0
         self.last_run_error: str | None = None
+        self._telemetry_throttle = Throttle()
 
     def attach(self, telemetry_publisher, io_queue: queue.SimpleQueue) -> None:
         """Publish telemetry on ``telemetry_publisher``; hand status publications to ``io_queue``."""
@@ -183,8 +188,9 @@ class DaemonSink:
             payload = encode_block(first_sample, self._fs, reference_um, shaped_um, voltage_v, deflection_um, flags)
             try:
                 pub.put(payload)
-            except Exception:
+            except Exception as err:
                 self.telemetry_errors += 1
+                self._telemetry_throttle.log(log, logging.WARNING, "telemetry publication failed: %s", err)
         writer = self._writer
         if writer is not None:
             try:
@@ -255,7 +261,9 @@ class DaemonSink:
                 writer.close()
             except RecordingError as err:
                 self.last_run_error = str(err)
-                print(f"piezo-hil serve: {err}", file=sys.stderr)
+                log.error("%s", err)
+            else:
+                log.info("run %s closed: %d samples", writer.path, writer.samples_written)
 
         self._closers = [t for t in self._closers if t.is_alive()]
         t = threading.Thread(target=finish, name="piezo-hil-run-close", daemon=False)
@@ -335,6 +343,8 @@ class Daemon:
         self._alive_sub = None
         self._started = threading.Event()
         self.prefix = f"piezo/{config.rig}"
+        self._reply_throttle = Throttle()
+        self._status_throttle = Throttle()
 
     @classmethod
     def from_config(cls, config: DaemonConfig) -> Daemon:
@@ -374,11 +384,14 @@ class Daemon:
                   file=sys.stderr)
             return 1
         self._session = session
+        log.debug("zenoh session %s open (mode %s, listen %s, connect %s)", session.zid(), z.mode, z.listen,
+                  z.connect)
         in_use = self._rig_in_use(session)
         if in_use is not None:
             print(f"piezo-hil serve: {in_use}", file=sys.stderr, flush=True)
             session.close()
             return 1
+        log.info("no other daemon serves rig %r on this network; starting the loop", self.config.rig)
         rig = self.config.rig
         json_enc = zenoh.Encoding.APPLICATION_JSON
         status_pub = session.declare_publisher(key(rig, "status"), encoding=json_enc)
@@ -463,11 +476,10 @@ class Daemon:
                      f"{alive}: a second daemon for rig {self.config.rig!r} on this network; the output ramps to "
                      "0 V and arm is refused until that token is gone")
             self.loop.external_fault(cause, kind="duplicate_rig")
-            print(f"piezo-hil serve: fault: {cause}", file=sys.stderr, flush=True)
+            log.warning("fault: %s", cause)
         else:
             self.loop.external_fault(None)
-            print(f"piezo-hil serve: the other token on {alive} is gone; arm clears the fault", file=sys.stderr,
-                  flush=True)
+            log.info("the other token on %s is gone; arm clears the fault", alive)
 
     def _on_signal(self, signum, frame) -> None:
         self.loop.request_stop(signal.Signals(signum).name)
@@ -478,6 +490,8 @@ class Daemon:
         try:
             ticket = self.loop.ticket()  # arrival: a disarm that arrives later cancels this command
             size = len(query.payload) if query.payload is not None else 0
+            if log.isEnabledFor(logging.DEBUG):
+                log.debug("command query of %d bytes from session %r", size, _session_of(query))
             payload = cmd = error = None
             if size <= _DISARM_MAX_BYTES:
                 payload = query.payload.to_bytes() if size else b""
@@ -551,7 +565,7 @@ class Daemon:
             query.reply(query.key_expr, json_dumps(reply, "reply"), encoding=zenoh.Encoding.APPLICATION_JSON,
                         express=True)
         except Exception as err:
-            print(f"piezo-hil serve: reply failed: {err}", file=sys.stderr)
+            self._reply_throttle.log(log, logging.WARNING, "reply failed: %s", err)
         finally:
             try:
                 query.drop()
@@ -591,7 +605,7 @@ class Daemon:
                     try:
                         status_pub.put(json_dumps(item[1], "status"))
                     except Exception as err:
-                        print(f"piezo-hil serve: status publication failed: {err}", file=sys.stderr)
+                        self._status_throttle.log(log, logging.WARNING, "status publication failed: %s", err)
             if self._outstanding:
                 self._expire()
         self._expire(shutting_down=True)
@@ -611,6 +625,7 @@ def configure_serve(parser: argparse.ArgumentParser) -> None:
                         help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")
     parser.add_argument("--connect", metavar="ENDPOINT", action="append",
                         help="Zenoh endpoint to connect to, e.g. a zenohd router (repeatable)")
+    add_log_level_argument(parser)
 
 
 def run_serve(args: argparse.Namespace) -> int:

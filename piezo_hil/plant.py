@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import math
 import secrets
 import signal
@@ -58,10 +59,13 @@ from drivers.remote import (
 from . import strictjson
 from .driver import Driver, load_driver
 from .errors import ConfigError, DriverError
+from .logs import SERVICE, Throttle, add_log_level_argument
 
 __all__ = ["PlantServer", "load_plant_options", "configure_plant", "run_plant"]
 
 _CACHE_BLOCKS = 8
+
+log = logging.getLogger(SERVICE)
 
 
 def _message_block(stream: int, first_sample: int, flags: int, text: str) -> bytes:
@@ -102,6 +106,7 @@ class PlantServer:
         self._u = np.zeros(0)
         self._y = np.zeros(0)
         self._decls: list[Any] = []
+        self._error_throttle = Throttle()
         self.stats = dict.fromkeys(
             ("opens", "blocks", "samples", "gap_blocks", "gap_samples", "replayed_blocks", "errors",
              "not_open_blocks", "bad_payloads", "ignored_while_stalled"), 0)
@@ -224,6 +229,8 @@ class PlantServer:
 
     def _error(self, h, text: str) -> bytes:
         self.stats["errors"] += 1
+        self._error_throttle.log(log, logging.WARNING, "block %d of stream %d answered ERROR: %s", h.first_sample,
+                                 h.stream, text)
         return _message_block(h.stream, h.first_sample, FLAG_ERROR, text)
 
     # ------------------------------------------------------------------ control
@@ -234,6 +241,7 @@ class PlantServer:
             if not isinstance(req, dict):
                 raise ValueError("expected a JSON object")
             op = req.get("op")
+            log.debug("ctl request %r", op)
             handler = getattr(self, f"_op_{op}", None) if isinstance(op, str) else None
             if handler is None:
                 reply = {"ok": False, "error": f"op: unknown operation {op!r}; expected one of "
@@ -268,6 +276,7 @@ class PlantServer:
         self._cache.clear()
         self._stream = secrets.randbits(32)
         self.stats["opens"] += 1
+        log.info("stream %d open: driver %r at %g Hz, %d-sample blocks", self._stream, self.driver.name, self._fs, bs)
         return {"ok": True, "stream": self._stream, "driver": self.driver.name,
                 "self_clocked": bool(self.driver.self_clocked), "sample_rate_hz": self._fs, "block_size": bs}
 
@@ -364,6 +373,7 @@ def configure_plant(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--driver", default="sim", help="hosted driver, by entry-point name (default: sim)")
     parser.add_argument("--max-gap-ms", type=float, default=1000.0,
                         help="longest run of missing samples bridged by holding the last voltage (ms)")
+    add_log_level_argument(parser)
 
 
 def run_plant(args: argparse.Namespace) -> int:
@@ -391,13 +401,13 @@ def run_plant(args: argparse.Namespace) -> int:
         signal.signal(sig, lambda *_: stop.set())
     server = PlantServer(driver, session, args.rig, max_gap_s=args.max_gap_ms / 1000.0)
     server.start()
-    print(f"piezo-hil plant: serving driver {driver.name!r} on {plant_key(args.rig, '*')} "
-          f"(listen={listen}, connect={args.connect or []})", file=sys.stderr, flush=True)
+    log.info("serving driver %r on %s (listen=%s, connect=%s)", driver.name, plant_key(args.rig, "*"), listen,
+             args.connect or [])
     try:
         while not stop.wait(0.5):
             pass
     finally:
         server.stop()
         session.close()
-    print(f"piezo-hil plant: stopped after {server.stats['blocks']} blocks", file=sys.stderr, flush=True)
+    log.info("stopped after %d blocks", server.stats["blocks"])
     return 0
