@@ -46,14 +46,14 @@ import math
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal, Mapping, get_args
+from typing import Any, Literal, Mapping
 
 import numpy as np
 from numba import njit
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 from scipy.linalg import expm
 
-from piezo_hil.errors import ConfigError
+from piezo_hil.errors import ConfigError, validation_message
 
 __all__ = [
     "AmplifierParams",
@@ -69,7 +69,6 @@ __all__ = [
     "PlantTrace",
     "load_cantilever_config",
     "plant_kernel",
-    "validation_message",
     "MIN_SAMPLE_RATE_HZ",
     "MAX_SAMPLE_RATE_HZ",
 ]
@@ -271,38 +270,7 @@ class CantileverParams(BaseModel):
         try:
             return cls.model_validate(dict(data))
         except ValidationError as exc:
-            raise ConfigError(validation_message(exc, source, cls)) from None
-
-
-def _fields_at(model: type[BaseModel] | None, loc: tuple) -> list[str]:
-    """Field names of the (nested) model that holds ``loc[-1]``; empty if unknown."""
-    for part in loc[:-1]:
-        if isinstance(part, int):  # an item of a list field: same model
-            continue
-        field = model.model_fields.get(str(part)) if model is not None else None
-        ann = field.annotation if field is not None else None
-        candidates = (ann, *get_args(ann)) if ann is not None else ()
-        model = next((c for c in candidates if isinstance(c, type) and issubclass(c, BaseModel)), None)
-    return sorted(model.model_fields) if model is not None else []
-
-
-def validation_message(exc: ValidationError, source: str, model: type[BaseModel] | None = None) -> str:
-    """One clause per pydantic error: ``source.field.path: message (got value)``.
-
-    With ``model`` given, an unknown field's message lists the valid ones.
-    """
-    lines = []
-    for err in exc.errors():
-        loc = ".".join(str(p) for p in err["loc"])
-        where = f"{source}.{loc}" if loc else source
-        msg = err["msg"].removeprefix("Value error, ")
-        if err["type"] == "extra_forbidden":
-            valid = _fields_at(model, err["loc"])
-            msg = "unknown field" + (f"; valid fields are {', '.join(valid)}" if valid else "")
-        got = err.get("input")
-        # a model-level check names its own values; a whole section dumped after it is noise
-        lines.append(f"{where}: {msg}" if isinstance(got, dict) else f"{where}: {msg} (got {got!r})")
-    return "; ".join(lines)
+            raise ConfigError(validation_message(exc, source, model=cls)) from None
 
 
 def load_cantilever_config(path: str | Path) -> tuple[CantileverParams, int]:

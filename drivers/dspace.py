@@ -44,7 +44,7 @@ from numba import njit
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from piezo_hil.driver import DriverHealth
-from piezo_hil.errors import ConfigError, DriverError
+from piezo_hil.errors import ConfigError, DriverError, validation_message
 
 __all__ = [
     "Board",
@@ -215,15 +215,6 @@ class LoopbackOptions(BaseModel):
     amplifier_gain_v_per_v: float | None = Field(None, gt=0.0, description="true amplifier gain")
     sensor_um_per_v: float | None = Field(None, description="true sensor scale (um/V)")
     sensor_offset_um: float | None = Field(None, description="true sensor offset (um)")
-
-
-def _message(exc: ValidationError, source: str) -> str:
-    parts = []
-    for err in exc.errors():
-        loc = ".".join(str(p) for p in err["loc"])
-        where = f"{source}.{loc}" if loc else source
-        parts.append(f"{where}: {err['msg'].removeprefix('Value error, ')} (got {err.get('input')!r})")
-    return "; ".join(parts)
 
 
 # --------------------------------------------------------------------------- kernels
@@ -613,7 +604,7 @@ def _load_board(config: DSpaceConfig) -> Board:
         try:
             opts = LoopbackOptions.model_validate(config.board_options)
         except ValidationError as exc:
-            raise ConfigError(_message(exc, "dspace.board_options")) from None
+            raise ConfigError(validation_message(exc, "dspace.board_options", whole_inputs=True)) from None
         return LoopbackBoard(config, opts)
     module_name, _, attr = config.board.partition(":")
     try:
@@ -646,5 +637,5 @@ def create(options: dict[str, Any]) -> DSpaceDriver:
     try:
         config = DSpaceConfig.model_validate(dict(options))
     except ValidationError as exc:
-        raise ConfigError(_message(exc, "dspace")) from None
+        raise ConfigError(validation_message(exc, "dspace", whole_inputs=True)) from None
     return DSpaceDriver(_load_board(config), config)

@@ -70,7 +70,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from piezo_hil import strictjson
 from piezo_hil.driver import DriverHealth
-from piezo_hil.errors import ConfigError, DriverError
+from piezo_hil.errors import ConfigError, DriverError, validation_message
 from piezo_hil.zenoh_session import key
 
 __all__ = [
@@ -184,11 +184,7 @@ def create(options: dict[str, Any]) -> "RemoteDriver":
     try:
         opts = RemoteOptions.model_validate(dict(options))
     except ValidationError as exc:
-        parts = []
-        for err in exc.errors():
-            loc = ".".join(str(p) for p in err["loc"])
-            parts.append(f"remote.{loc}: {err['msg'].removeprefix('Value error, ')} (got {err.get('input')!r})")
-        raise ConfigError("; ".join(parts)) from None
+        raise ConfigError(validation_message(exc, "remote", whole_inputs=True)) from None
     if not opts.connect and not opts.listen:
         raise ConfigError("remote.connect: give at least one endpoint in connect or listen (got neither)")
     return RemoteDriver(opts)

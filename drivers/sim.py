@@ -31,7 +31,7 @@ from numba import njit
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from piezo_hil.driver import DriverHealth
-from piezo_hil.errors import ConfigError, DriverError
+from piezo_hil.errors import ConfigError, DriverError, validation_message
 from piezo_hil.paths import config_path
 
 from ._cantilever import (
@@ -40,7 +40,6 @@ from ._cantilever import (
     CantileverParams,
     CantileverPlant,
     load_cantilever_config,
-    validation_message,
 )
 
 __all__ = ["SimDriver", "SimOptions", "FaultSpec", "FAULT_KINDS", "create", "DEFAULT_CONFIG", "MAX_BLOCK_SIZE"]
@@ -149,7 +148,7 @@ def create(options: dict | None = None) -> "SimDriver":
     try:
         opts = SimOptions.model_validate(rest)
     except ValidationError as exc:
-        raise ConfigError(validation_message(exc, "sim", _OptionsSchema)) from None
+        raise ConfigError(validation_message(exc, "sim", model=_OptionsSchema)) from None
     path = opts.config if opts.config is not None else config_path(DEFAULT_CONFIG)
     base, seed = load_cantilever_config(path)
     params = CantileverParams.from_mapping(_merge(base.model_dump(), overrides), f"sim({path.name})")
@@ -312,7 +311,7 @@ class SimDriver:
         try:
             spec = FaultSpec(kind=fault, **params)
         except ValidationError as exc:
-            raise ConfigError(validation_message(exc, f"sim.inject({fault!r})", FaultSpec)) from None
+            raise ConfigError(validation_message(exc, f"sim.inject({fault!r})", model=FaultSpec)) from None
         except TypeError as exc:
             raise ConfigError(f"sim.inject({fault!r}): {exc}") from None
         if spec.start_sample is None:

@@ -33,7 +33,7 @@ from pydantic import (
 )
 
 from . import strictjson
-from .errors import CommandError
+from .errors import CommandError, validation_message
 
 __all__ = [
     "Arm",
@@ -438,34 +438,30 @@ def _shown(value: Any, limit: int = 80) -> str:
     return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
 
 
+def _clause(e: dict) -> str | None:
+    """A command's own wording for some pydantic errors (None: :func:`validation_message`'s)."""
+    kind = e["type"]
+    where = ".".join(str(x) for x in e["loc"])
+    if kind == "union_tag_invalid":
+        return f"type: unknown command {e.get('ctx', {}).get('tag')!r}; known types are {list(COMMAND_TYPES)}"
+    if kind == "union_tag_not_found":
+        return f"type: missing; every command needs one of {list(COMMAND_TYPES)}"
+    if kind == "missing":
+        return f"{where}: required field missing"
+    if kind == "extra_forbidden":
+        return f"{where}: unknown field (got {_shown(e.get('input'))})"
+    if kind == "value_error":
+        return e["msg"].removeprefix("Value error, ")
+    if kind == "model_type" or kind == "model_attributes_type":
+        return f"a command must be a JSON object, got {type(e.get('input')).__name__}"
+    return None
+
+
 def _message(err: ValidationError) -> str:
-    parts = []
-    for e in err.errors(include_url=False):
-        loc = [str(x) for x in e["loc"]]
-        if loc and loc[0] in COMMAND_TYPES:
-            loc = loc[1:]  # the union's tag is not a field the user wrote
-        where = ".".join(loc)
-        msg = e["msg"].removeprefix("Value error, ")
-        kind = e["type"]
-        if kind == "union_tag_invalid":
-            got = e.get("ctx", {}).get("tag")
-            parts.append(f"type: unknown command {got!r}; known types are {list(COMMAND_TYPES)}")
-        elif kind == "union_tag_not_found":
-            parts.append(f"type: missing; every command needs one of {list(COMMAND_TYPES)}")
-        elif kind == "missing":
-            parts.append(f"{where}: required field missing")
-        elif kind == "extra_forbidden":
-            parts.append(f"{where}: unknown field (got {_shown(e.get('input'))})")
-        elif kind == "value_error":
-            parts.append(msg)
-        elif kind == "model_type" or kind == "model_attributes_type":
-            parts.append(f"a command must be a JSON object, got {type(e.get('input')).__name__}")
-        else:
-            got = _shown(e.get("input"))
-            parts.append(f"{where}: {msg} (got {got})" if where else f"{msg} (got {got})")
-    if len(parts) > _MAX_ERRORS:  # e.g. every point of a long trajectory: name a few, count the rest
-        parts = parts[:_MAX_ERRORS] + [f"and {len(parts) - _MAX_ERRORS} more errors"]
-    return "; ".join(parts) or str(err)
+    errors = [{**e, "loc": e["loc"][1:]} if e["loc"] and e["loc"][0] in COMMAND_TYPES else e  # the union's tag
+              for e in err.errors(include_url=False)]                                       # is no field
+    return validation_message(errors, whole_inputs=True, shown=_shown, clause=_clause,
+                              max_errors=_MAX_ERRORS) or str(err)
 
 
 def parse_command(payload: bytes | str, limits: CommandLimits | None = None) -> Command:

@@ -20,7 +20,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from .errors import ConfigError
+from .errors import ConfigError, validation_message
 from .paths import config_path
 from .zenoh_session import RIG_PATTERN
 
@@ -426,17 +426,8 @@ class DaemonConfig(_Section):
 
 
 def format_validation_error(err: ValidationError, source: str) -> str:
-    """One line per failing field: ``source: field.path: message (got value)``."""
-    parts = []
-    for e in err.errors():
-        loc = ".".join(str(x) for x in e["loc"]) or "(root)"
-        msg = e["msg"].removeprefix("Value error, ")
-        got = e.get("input")
-        if isinstance(got, dict):
-            parts.append(f"{loc}: {msg}")
-        else:
-            parts.append(f"{loc}: {msg} (got {got!r})")
-    return f"{source}: " + "; ".join(parts)
+    """One clause per failing field: ``source: field.path: message (got value)``."""
+    return f"{source}: " + validation_message(err, root="(root)")
 
 
 def _set_dotted(data: dict[str, Any], dotted: str, value: Any) -> None:

@@ -24,7 +24,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from . import strictjson
-from .errors import ConfigError, ModelError
+from .errors import ConfigError, ModelError, validation_message
 
 __all__ = ["CompensationModel", "load_model", "save_model", "model_to_dict", "model_from_dict"]
 
@@ -111,16 +111,13 @@ _KNOWN_KEYS = frozenset(_ModelFile.model_fields) | frozenset(_PIFile.model_field
 
 def _pydantic_message(err: ValidationError, source: str, quiet: bool = False) -> str:
     """One part per error; ``quiet``: no value and no unknown key is quoted (only the format's own names)."""
-    parts = []
-    for e in err.errors(include_url=False):
-        loc = [str(x) for x in e["loc"]]
-        if quiet and e["type"] == "extra_forbidden":
-            parts.append(f"{'.'.join(loc[:-1]) or '(root)'}: a field that is not part of the model format")
-        elif quiet:
-            parts.append(f"{'.'.join(loc) or '(root)'}: {e['msg']}")
-        else:
-            parts.append(f"{'.'.join(loc) or '(root)'}: {e['msg']} (got {e.get('input')!r})")
-    return f"{source}: " + "; ".join(dict.fromkeys(parts))
+    def unknown_key(e: dict) -> str | None:
+        if not (quiet and e["type"] == "extra_forbidden"):
+            return None
+        return f"{'.'.join(str(x) for x in e['loc'][:-1]) or '(root)'}: a field that is not part of the model format"
+
+    return f"{source}: " + validation_message(err, root="(root)", quiet=quiet, raw_messages=True, whole_inputs=True,
+                                              clause=unknown_key)
 
 
 def model_to_dict(model: CompensationModel) -> dict:
