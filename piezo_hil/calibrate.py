@@ -53,6 +53,7 @@ from typing import Any, Callable
 import numpy as np
 
 from .errors import CommandError, ConfigError, ModelError, PiezoHilError, RecordingError
+from .formatting import json_ready
 
 __all__ = [
     "CalibrationPlan",
@@ -889,7 +890,7 @@ def run_calibrate(args: argparse.Namespace) -> int:
         except PiezoHilError as err:
             say(f"error: {err}")
     if args.json:
-        print(json.dumps(_json_ready(fig), allow_nan=False))
+        print(json.dumps(json_ready(fig), allow_nan=False))
     else:
         print(_summary(fig))
     if not result.passed:
@@ -898,18 +899,6 @@ def run_calibrate(args: argparse.Namespace) -> int:
         return EXIT_FAILED
     say(f"model written to {fig['model']} and loaded by the daemon")
     return EXIT_OK
-
-
-def _json_ready(obj: Any) -> Any:
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, np.generic):
-        return _json_ready(obj.item())
-    if isinstance(obj, dict):
-        return {str(k): _json_ready(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_json_ready(v) for v in obj]
-    return obj
 
 
 def _summary(fig: dict[str, Any]) -> str:

@@ -62,7 +62,8 @@ from .errors import CommandError, ConfigError, PiezoHilError, RecordingError
 from .logs import SERVICE, Throttle, add_log_level_argument
 from .loop import ControlLoop, PendingCommand
 from .modelfile import CompensationModel, load_model
-from .recording import RunWriter, check_writable, json_dumps, run_path
+from .formatting import json_dumps
+from .recording import RunWriter, check_writable, run_path
 from .security import session_options
 from .telemetry import encode_block
 from .zenoh_session import key, open_session

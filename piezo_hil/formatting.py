@@ -1,16 +1,24 @@
-"""Output helpers shared by the tools (analysis, bench, demo): numbers, text tables, strict JSON.
+"""Output helpers shared by the service and the tools: numbers, text tables, strict JSON.
 
 Pure functions without I/O; numpy is the only dependency.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import datetime as _dt
+import enum
+import json
 import math
+import os
+from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-__all__ = ["format_number", "text_table", "json_ready"]
+from .errors import RecordingError
+
+__all__ = ["format_number", "text_table", "json_ready", "json_dumps"]
 
 
 def format_number(v: Any, spec: str = ".2f", *, nonfinite: str | None = None) -> str:
@@ -93,3 +101,47 @@ def json_ready(obj: Any, *, drop_private: bool = False) -> Any:
     if isinstance(obj, (list, tuple)):
         return [json_ready(v, drop_private=drop_private) for v in obj]
     return obj
+
+
+def _json_default(obj: Any) -> Any:
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, (Path, os.PathLike)):
+        return os.fspath(obj)
+    if isinstance(obj, (set, frozenset)):
+        return sorted(obj, key=repr)
+    if isinstance(obj, enum.Enum):
+        return obj.value
+    if isinstance(obj, (_dt.datetime, _dt.date)):
+        return obj.isoformat()
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return dataclasses.asdict(obj)
+    if hasattr(obj, "model_dump"):  # pydantic models
+        return obj.model_dump(mode="json")
+    raise TypeError(f"object of type {type(obj).__name__} is not JSON serializable")
+
+
+def json_dumps(obj: Any, what: str) -> str:
+    """Strict, compact JSON text of ``obj`` (numpy values, paths, dataclasses, pydantic models allowed):
+    the daemon's replies and status publications, and every JSON record of a run file.
+
+    Non-finite floats become ``null``, since strict JSON readers (Foxglove,
+    browsers) reject ``NaN``.
+
+    Raises
+    ------
+    RecordingError
+        If ``obj`` is not serialisable; the message names ``what``.
+    """
+    try:
+        return json.dumps(obj, separators=(",", ":"), allow_nan=False, default=_json_default)
+    except ValueError:
+        pass  # nan/inf somewhere (or a cycle, reported below)
+    except TypeError as exc:
+        raise RecordingError(f"{what} is not JSON-serialisable: {exc}") from None
+    try:
+        return json.dumps(json_ready(obj), separators=(",", ":"), allow_nan=False, default=_json_default)
+    except (ValueError, TypeError, RecursionError) as exc:
+        raise RecordingError(f"{what} is not JSON-serialisable: {exc}") from None

@@ -33,9 +33,7 @@ reads every complete chunk back.
 
 from __future__ import annotations
 
-import dataclasses
 import datetime as _dt
-import enum
 import errno as _errno
 import json
 import math
@@ -54,6 +52,7 @@ from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, IndexType, Writer
 from . import __version__
 from .config import redact_secrets
 from .errors import RecordingError
+from .formatting import json_dumps
 from .telemetry import SAMPLE_BLOCK_MSGDEF, SAMPLE_BLOCK_SCHEMA_NAME, TelemetryError, block_size_bytes, encode_block
 
 __all__ = [
@@ -151,64 +150,6 @@ def default_chunk_bytes(sample_rate_hz: float, message_samples: int) -> int:
     per_message = block_size_bytes(message_samples) + 31  # + MCAP message record framing
     one_second = per_message * max(1.0, sample_rate_hz / message_samples)
     return int(max(per_message, min(DEFAULT_CHUNK_BYTES, one_second)))
-
-
-def _json_default(obj: Any) -> Any:
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, (Path, os.PathLike)):
-        return os.fspath(obj)
-    if isinstance(obj, (set, frozenset)):
-        return sorted(obj, key=repr)
-    if isinstance(obj, enum.Enum):
-        return obj.value
-    if isinstance(obj, (_dt.datetime, _dt.date)):
-        return obj.isoformat()
-    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return dataclasses.asdict(obj)
-    if hasattr(obj, "model_dump"):  # pydantic models
-        return obj.model_dump(mode="json")
-    raise TypeError(f"object of type {type(obj).__name__} is not JSON serializable")
-
-
-def _finite(obj: Any) -> Any:
-    """Copy of ``obj`` with nan/inf replaced by None (strict JSON has no nan)."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, np.ndarray):
-        return _finite(obj.tolist())
-    if isinstance(obj, np.generic):
-        return _finite(obj.item())
-    if isinstance(obj, Mapping):
-        return {k: _finite(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_finite(v) for v in obj]
-    return obj
-
-
-def json_dumps(obj: Any, what: str) -> str:
-    """Strict JSON text of ``obj`` (numpy values, paths, dataclasses, pydantic models allowed).
-
-    Non-finite floats become ``null``, since strict JSON readers (Foxglove,
-    browsers) reject ``NaN``.
-
-    Raises
-    ------
-    RecordingError
-        If ``obj`` is not serialisable; the message names ``what``.
-    """
-    try:
-        return json.dumps(obj, separators=(",", ":"), allow_nan=False, default=_json_default)
-    except ValueError:
-        pass  # nan/inf somewhere (or a cycle, reported below)
-    except TypeError as exc:
-        raise RecordingError(f"{what} is not JSON-serialisable: {exc}") from None
-    try:
-        return json.dumps(_finite(obj), separators=(",", ":"), allow_nan=False, default=_json_default)
-    except (ValueError, TypeError, RecursionError) as exc:
-        raise RecordingError(f"{what} is not JSON-serialisable: {exc}") from None
 
 
 def _os_error(path: Path, action: str, exc: BaseException) -> RecordingError:
