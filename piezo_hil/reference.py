@@ -24,6 +24,7 @@ import numpy as np
 from numba import njit
 
 from .errors import CommandError, ConfigError
+from .flags import FLAG_REFERENCE_LIMITED
 
 __all__ = [
     "ReferenceProgram",
@@ -225,7 +226,7 @@ class ReferenceGenerator:
     range_um : (float, float)
         Reference range (the model's identified output range); outputs are clipped to it.
     limited_flag : int
-        Flag bit set on clipped samples (``telemetry.FLAG_REFERENCE_LIMITED``).
+        Flag bit set on clipped samples (default :data:`piezo_hil.flags.FLAG_REFERENCE_LIMITED`).
 
     Examples
     --------
@@ -240,7 +241,7 @@ class ReferenceGenerator:
     __slots__ = ("_fs", "_lo", "_hi", "_flag", "_program", "_kind", "_params", "_table", "_start", "last_um",
                  "kernel_args")
 
-    def __init__(self, sample_rate_hz: float, range_um: tuple[float, float], limited_flag: int = 1 << 3) -> None:
+    def __init__(self, sample_rate_hz: float, range_um: tuple[float, float], limited_flag: int = FLAG_REFERENCE_LIMITED) -> None:
         lo, hi = float(range_um[0]), float(range_um[1])
         if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
             raise ConfigError(f"reference range_um: must be finite (low, high) with low < high, got {list(range_um)}")

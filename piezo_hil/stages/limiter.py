@@ -17,13 +17,14 @@ import numpy as np
 from numba import njit
 
 from ..errors import ConfigError, ModelError
+from ..flags import FLAG_SLEW_LIMITED, FLAG_VOLTAGE_CLAMPED
 
 __all__ = ["LimiterStage", "limiter_kernel", "CLAMPED_FLAG", "SLEW_FLAG"]
 
-CLAMPED_FLAG = 1 << 1
-"""Default bit for a clamped (or non-finite) sample: ``telemetry.FLAG_VOLTAGE_CLAMPED``."""
-SLEW_FLAG = 1 << 2
-"""Default bit for a slew-limited sample: ``telemetry.FLAG_SLEW_LIMITED``."""
+CLAMPED_FLAG = FLAG_VOLTAGE_CLAMPED
+"""Default bit for a clamped (or non-finite) sample: :data:`piezo_hil.flags.FLAG_VOLTAGE_CLAMPED`."""
+SLEW_FLAG = FLAG_SLEW_LIMITED
+"""Default bit for a slew-limited sample: :data:`piezo_hil.flags.FLAG_SLEW_LIMITED`."""
 
 
 def _limiter_kernel_py(x, v_min, v_max, max_step, state, clamped_flag, slew_flag, out, flags):
