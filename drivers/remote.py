@@ -4,35 +4,8 @@ The loop side (:class:`RemoteDriver`) and the plant side (``piezo-hil plant``,
 :mod:`piezo_hil.plant`) exchange one message each way per block, so the whole
 I/O path of a real-time target, latency and loss included, is exercised.
 
-Keys (``<p>`` is ``piezo/<rig>/plant``):
-
-``<p>/u``      loop -> plant, one block of actuator voltages (binary, below)
-``<p>/y``      plant -> loop, the deflection at the same samples (binary, below)
-``<p>/ctl``    queryable on the plant, JSON in / JSON out: ``{"op": "open", "sample_rate_hz": F,
-               "block_size": N}`` -> ``{"ok": true, "stream": S, ...}``; ``{"op": "close"}``;
-               ``{"op": "health"}``; ``{"op": "stall", "enabled": B}`` (stop answering, for
-               fault tests); ``{"op": "inject", "fault": KIND, ...}`` / ``{"op": "clear_faults"}``
-               (forwarded to the hosted driver, e.g. the sim driver's faults)
-``<p>/alive``  liveliness token of the plant; :meth:`RemoteDriver.open` waits for it
-
-Block message, both directions: a 24-byte little-endian header, then ``n`` samples::
-
-    offset  type     field
-    0       2 bytes  magic b"PB"
-    2       uint8    version (1)
-    3       uint8    bytes per sample: 8 = float64, 4 = float32
-    4       uint32   stream id (from the open reply; a block of another stream is ignored)
-    8       int64    first_sample (index of the block's first sample)
-    16      uint32   n (samples in the block)
-    20      uint32   flags (below)
-    24      n * 4 or 8 bytes of samples (y: NaN where the sensor could not measure)
-
-Flags of a ``y`` block: ``GAP_FILLED`` (1) the plant held the last voltage over
-samples it never received before this block; ``REPLAYED`` (2) a repeated ``u``
-block, answered from the plant's cache without advancing the physics;
-``ERROR`` (4) the hosted driver raised, the payload after the header is the
-UTF-8 message and ``n`` is 0; ``NOT_OPEN`` (8) the plant holds no such stream
-(it restarted, or another loop opened it); the payload is a message.
+Keys, the block message and its flags: :mod:`piezo_hil.blockproto` (shared with the plant;
+its names are re-exported here).
 
 Why publish/subscribe rather than a query per block: measured on this machine
 between two processes on loopback, in the same runs, a bare u/y round trip took
@@ -59,19 +32,32 @@ from __future__ import annotations
 
 import json
 import math
-import struct
 import threading
 import time
 from collections import deque
-from typing import Any, Literal, NamedTuple
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from piezo_hil import strictjson
+from piezo_hil.blockproto import (  # noqa: F401  (re-exported: the protocol's names, as before)
+    DEFAULT_PLANT_ENDPOINT,
+    DTYPES,
+    FLAG_ERROR,
+    FLAG_GAP_FILLED,
+    FLAG_NOT_OPEN,
+    FLAG_REPLAYED,
+    HEADER,
+    MAGIC,
+    VERSION,
+    BlockHeader,
+    decode_header,
+    encode_plant_block,
+    plant_key,
+)
 from piezo_hil.driver import DriverHealth
 from piezo_hil.errors import ConfigError, DriverError, validation_message
-from piezo_hil.zenoh_session import key
 
 __all__ = [
     "RemoteOptions",
@@ -87,65 +73,12 @@ __all__ = [
     "FLAG_NOT_OPEN",
     "DEFAULT_PLANT_ENDPOINT",
     "plant_key",
-    "encode_block",
+    "encode_plant_block",
     "decode_header",
 ]
 
-MAGIC = b"PB"
-VERSION = 1
-HEADER = struct.Struct("<2sBBIqII")
-FLAG_GAP_FILLED = 1
-FLAG_REPLAYED = 2
-FLAG_ERROR = 4
-FLAG_NOT_OPEN = 8
-DEFAULT_PLANT_ENDPOINT = "tcp/127.0.0.1:7448"
-_DTYPES = {8: np.dtype("<f8"), 4: np.dtype("<f4")}
 _RECENT = 64  # consumed blocks remembered to tell a duplicate from an unknown block
 _MAX_OUTSTANDING = 1024  # blocks written and not yet read
-
-
-def plant_key(rig: str, leaf: str) -> str:
-    """Zenoh key ``piezo/<rig>/plant/<leaf>`` (leaf: u, y, ctl, alive)."""
-    return key(rig, f"plant/{leaf}")
-
-
-class BlockHeader(NamedTuple):
-    """Decoded header fields of a block message."""
-
-    itemsize: int
-    stream: int
-    first_sample: int
-    n: int
-    flags: int
-
-
-def encode_block(stream: int, first_sample: int, samples: np.ndarray, flags: int = 0,
-                 itemsize: int = 8) -> bytes:
-    """One block message: header plus ``samples`` as little-endian float64 (8) or float32 (4)."""
-    data = np.ascontiguousarray(samples, dtype=_DTYPES[itemsize])
-    return HEADER.pack(MAGIC, VERSION, itemsize, stream, first_sample, data.shape[0], flags) + data.tobytes()
-
-
-def decode_header(payload: bytes) -> BlockHeader:
-    """Check and decode a block header.
-
-    Raises
-    ------
-    ValueError
-        Too short, wrong magic or version, unknown sample size, or a length that
-        does not match ``n`` (unless the ERROR/NOT_OPEN flags say a message follows).
-    """
-    if len(payload) < HEADER.size:
-        raise ValueError(f"block message of {len(payload)} bytes is shorter than the {HEADER.size}-byte header")
-    magic, version, itemsize, stream, first, n, flags = HEADER.unpack_from(payload)
-    if magic != MAGIC or version != VERSION:
-        raise ValueError(f"block header magic/version {magic!r}/{version}, expected {MAGIC!r}/{VERSION}")
-    if itemsize not in _DTYPES:
-        raise ValueError(f"block header sample size {itemsize}, expected 4 or 8 bytes")
-    if not flags & (FLAG_ERROR | FLAG_NOT_OPEN) and len(payload) != HEADER.size + n * itemsize:
-        raise ValueError(f"block of n={n} samples of {itemsize} bytes has {len(payload) - HEADER.size} "
-                         f"bytes of data, expected {n * itemsize}")
-    return BlockHeader(itemsize, stream, first, n, flags)
 
 
 class RemoteOptions(BaseModel):
@@ -475,7 +408,7 @@ class RemoteDriver:
         if len(self._buf) != size:
             self._buf = bytearray(size)
         HEADER.pack_into(self._buf, 0, MAGIC, VERSION, self._itemsize, stream, k, n, 0)
-        np.frombuffer(self._buf, _DTYPES[self._itemsize], n, HEADER.size)[:] = voltage_v
+        np.frombuffer(self._buf, DTYPES[self._itemsize], n, HEADER.size)[:] = voltage_v
         try:
             self._pub.put(bytes(self._buf))
         except Exception as exc:
@@ -538,7 +471,7 @@ class RemoteDriver:
         if h.n != n or out.shape[0] != n:
             self._failure = f"remote plant answered block {k} with {h.n} samples, expected {n} (out has {out.shape[0]})"
             raise DriverError(self._failure)
-        out[:] = np.frombuffer(payload, _DTYPES[h.itemsize], n, HEADER.size)
+        out[:] = np.frombuffer(payload, DTYPES[h.itemsize], n, HEADER.size)
         c = self._counts
         c["blocks"] += 1
         if h.flags & FLAG_GAP_FILLED:

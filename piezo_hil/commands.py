@@ -458,10 +458,8 @@ def _clause(e: dict) -> str | None:
 
 
 def _message(err: ValidationError) -> str:
-    errors = [{**e, "loc": e["loc"][1:]} if e["loc"] and e["loc"][0] in COMMAND_TYPES else e  # the union's tag
-              for e in err.errors(include_url=False)]                                       # is no field
-    return validation_message(errors, whole_inputs=True, shown=_shown, clause=_clause,
-                              max_errors=_MAX_ERRORS) or str(err)
+    return validation_message(err, whole_inputs=True, shown=_shown, clause=_clause, max_errors=_MAX_ERRORS,
+                              tags=COMMAND_TYPES) or str(err)
 
 
 def parse_command(payload: bytes | str, limits: CommandLimits | None = None) -> Command:

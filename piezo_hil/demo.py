@@ -53,7 +53,7 @@ _IMPULSES = {"none": 1, "zv": 2, "zvd": 3, "zvdd": 4}
 
 
 @dataclass
-class _Rig:
+class _SimCantilevers:
     """Runs voltage or reference sequences through fresh simulated cantilevers."""
 
     sample_rate_hz: float
@@ -109,10 +109,10 @@ def identify_simulated(sample_rate_hz: float = 20_000.0, seed: int = 1) -> tuple
 
     Returns the model and the raw identification data.
     """
-    return _identify(_Rig(float(sample_rate_hz), seed), float(sample_rate_hz))
+    return _identify(_SimCantilevers(float(sample_rate_hz), seed), float(sample_rate_hz))
 
 
-def _identify(rig: _Rig, fs: float) -> tuple[CompensationModel, dict]:
+def _identify(rig: _SimCantilevers, fs: float) -> tuple[CompensationModel, dict]:
     u_sine = sine_drive(40.0, 1.0, 2.0, fs)
     y_sine = rig.voltage(u_sine)
     pre = 0.005
@@ -130,7 +130,7 @@ def _identify(rig: _Rig, fs: float) -> tuple[CompensationModel, dict]:
     return model, raw
 
 
-def _tracking(rig: _Rig, model: CompensationModel, fs: float) -> list[dict]:
+def _tracking(rig: _SimCantilevers, model: CompensationModel, fs: float) -> list[dict]:
     rows = []
     for amp, freq in ((7.5, 1.0), (15.0, 1.0), (7.5, 10.0), (7.5, 50.0)):
         ref = sine_drive(amp, freq, 2.0, fs)
@@ -150,7 +150,7 @@ def _tracking(rig: _Rig, model: CompensationModel, fs: float) -> list[dict]:
     return rows
 
 
-def _steps(rig: _Rig, model: CompensationModel, fs: float, target_um: float = 15.0) -> list[dict]:
+def _steps(rig: _SimCantilevers, model: CompensationModel, fs: float, target_um: float = 15.0) -> list[dict]:
     pre, dur = 0.005, 0.12
     n, k0 = int(round(dur * fs)), int(round(pre * fs))
     ref = np.zeros(n)
@@ -173,7 +173,7 @@ def _steps(rig: _Rig, model: CompensationModel, fs: float, target_um: float = 15
     return rows
 
 
-def _harmonic(rig: _Rig, model: CompensationModel, fs: float, freqs: np.ndarray,
+def _harmonic(rig: _SimCantilevers, model: CompensationModel, fs: float, freqs: np.ndarray,
               amplitude_um: float = 2.0) -> dict:
     out = {"frequency_hz": freqs.tolist()}
     for name in HARMONIC_SHAPERS:
@@ -207,7 +207,7 @@ def run_experiments(sample_rate_hz: float = 20_000.0, seed: int = 1, out_dir: Pa
         ``impulses``, ``overshoot_percent``, ``settling_time_ms``), ``harmonic``.
     """
     fs = float(sample_rate_hz)
-    rig = _Rig(fs, seed)
+    rig = _SimCantilevers(fs, seed)
     model, ident = _identify(rig, fs)
     tracking = _tracking(rig, model, fs)
     steps = _steps(rig, model, fs)

@@ -55,7 +55,7 @@ def _fields_at(model, loc: tuple) -> list[str]:
 
 def validation_message(err, source: str = "", *, root: str = "", model=None, quiet: bool = False,
                        raw_messages: bool = False, whole_inputs: bool = False, shown=repr, clause=None,
-                       max_errors: int | None = None) -> str:
+                       max_errors: int | None = None, tags=()) -> str:
     """The one formatter of pydantic errors at the edges: one clause per error, joined by ``"; "``.
 
     A clause is ``where: message (got value)`` with ``where`` the field path after ``source``
@@ -64,8 +64,8 @@ def validation_message(err, source: str = "", *, root: str = "", model=None, qui
 
     Parameters
     ----------
-    err : pydantic.ValidationError or list of dict
-        The error, or its ``errors()`` (e.g. with locations rewritten by the caller).
+    err : pydantic.ValidationError
+        The error.
     source : str
         Prefix of every field path (a file name, ``"remote"``, ``"sim.inject('x')"``).
     root : str
@@ -85,6 +85,8 @@ def validation_message(err, source: str = "", *, root: str = "", model=None, qui
         ``clause(error) -> str | None``: the caller's own clause for an error, None for the default.
     max_errors : int, optional
         Clauses given at most; the rest are counted (``and N more errors``).
+    tags : collection of str
+        Tags of a discriminated union: a location starting with one drops it (no field the user wrote).
 
     Examples
     --------
@@ -98,9 +100,10 @@ def validation_message(err, source: str = "", *, root: str = "", model=None, qui
     ...     print(validation_message(exc, "amp", model=Amp))
     amp.gain: Input should be greater than 0 (got -1); amp.gian: unknown field; valid fields are gain (got 2)
     """
-    errors = err.errors(include_url=False) if hasattr(err, "errors") else list(err)
     parts = []
-    for e in errors:
+    for e in err.errors(include_url=False):
+        if e["loc"] and e["loc"][0] in tags:
+            e = {**e, "loc": e["loc"][1:]}
         text = clause(e) if clause is not None else None
         if text is None:
             loc = ".".join(str(p) for p in e["loc"])

@@ -2,7 +2,7 @@
 
 The plant process hosts any registered driver (``--driver``, default ``sim``,
 options from ``--config``) and answers the block protocol of
-:mod:`drivers.remote` on ``piezo/<rig>/plant/...``: each ``u`` block of
+:mod:`piezo_hil.blockproto` on ``piezo/<rig>/plant/...``: each ``u`` block of
 voltages is run through the hosted driver and answered with a ``y`` block of
 deflections for the same samples. A daemon with ``[driver] name = "remote"``
 then runs its loop against it exactly as against a real-time target.
@@ -42,21 +42,19 @@ from typing import Any
 
 import numpy as np
 
-from drivers.remote import (
+from . import strictjson
+from .blockproto import (
     DEFAULT_PLANT_ENDPOINT,
     FLAG_ERROR,
     FLAG_GAP_FILLED,
     FLAG_NOT_OPEN,
     FLAG_REPLAYED,
     HEADER,
-    MAGIC,
-    VERSION,
     decode_header,
-    encode_block,
+    encode_plant_block,
+    message_block,
     plant_key,
 )
-
-from . import strictjson
 from .driver import Driver, load_driver
 from .errors import ConfigError, DriverError
 from .logs import SERVICE, Throttle, add_log_level_argument
@@ -66,10 +64,6 @@ __all__ = ["PlantServer", "load_plant_options", "configure_plant", "run_plant"]
 _CACHE_BLOCKS = 8
 
 log = logging.getLogger(SERVICE)
-
-
-def _message_block(stream: int, first_sample: int, flags: int, text: str) -> bytes:
-    return HEADER.pack(MAGIC, VERSION, 8, stream, first_sample, 0, flags) + text.encode()
 
 
 class PlantServer:
@@ -171,7 +165,7 @@ class PlantServer:
         k, n = h.first_sample, h.n
         if self._stream is None or h.stream != self._stream:
             st["not_open_blocks"] += 1
-            return _message_block(h.stream, k, FLAG_NOT_OPEN,
+            return message_block(h.stream, k, FLAG_NOT_OPEN,
                                   f"the plant on {plant_key(self.rig, 'ctl')} has no open stream {h.stream} "
                                   "(it restarted, or another loop opened it); open the driver again")
         if n == 0 or n > self._block_size or h.flags:
@@ -210,7 +204,7 @@ class PlantServer:
             return self._error(h, f"{type(exc).__name__}: {exc}")
         st["blocks"] += 1
         st["samples"] += n
-        reply = encode_block(h.stream, k, y, flags, h.itemsize)
+        reply = encode_plant_block(h.stream, k, y, flags, h.itemsize)
         self._cache[k] = reply
         if len(self._cache) > _CACHE_BLOCKS:
             self._cache.popitem(last=False)
@@ -231,7 +225,7 @@ class PlantServer:
         self.stats["errors"] += 1
         self._error_throttle.log(log, logging.WARNING, "block %d of stream %d answered ERROR: %s", h.first_sample,
                                  h.stream, text)
-        return _message_block(h.stream, h.first_sample, FLAG_ERROR, text)
+        return message_block(h.stream, h.first_sample, FLAG_ERROR, text)
 
     # ------------------------------------------------------------------ control
 

@@ -18,7 +18,7 @@ from drivers.remote import (
     HEADER,
     RemoteDriver,
     decode_header,
-    encode_block,
+    encode_plant_block,
     plant_key,
 )
 from piezo_hil.driver import Driver, load_driver
@@ -84,12 +84,12 @@ def remote(plant):
 
 def test_block_codec_round_trip():
     y = np.array([1.5, np.nan, -3.25])
-    payload = encode_block(7, 1234567890123, y, FLAG_GAP_FILLED)
+    payload = encode_plant_block(7, 1234567890123, y, FLAG_GAP_FILLED)
     assert len(payload) == HEADER.size + 3 * 8 == 48
     h = decode_header(payload)
     assert (h.itemsize, h.stream, h.first_sample, h.n, h.flags) == (8, 7, 1234567890123, 3, FLAG_GAP_FILLED)
     np.testing.assert_array_equal(np.frombuffer(payload, "<f8", 3, HEADER.size), y)
-    h32 = decode_header(encode_block(1, 0, y, itemsize=4))
+    h32 = decode_header(encode_plant_block(1, 0, y, itemsize=4))
     assert (h32.itemsize, h32.n) == (4, 3)
 
 
@@ -97,9 +97,9 @@ def test_block_codec_round_trip():
     ("payload", "match"),
     [
         (b"PB\x01", "shorter than the 24-byte header"),
-        (b"XX" + encode_block(1, 0, np.zeros(2))[2:], "magic/version b'XX'/1"),
-        (encode_block(1, 0, np.zeros(2))[:-1], "n=2 samples of 8 bytes has 15 bytes of data, expected 16"),
-        (encode_block(1, 0, np.zeros(2))[:3] + b"\x03" + encode_block(1, 0, np.zeros(2))[4:], "sample size 3"),
+        (b"XX" + encode_plant_block(1, 0, np.zeros(2))[2:], "magic/version b'XX'/1"),
+        (encode_plant_block(1, 0, np.zeros(2))[:-1], "n=2 samples of 8 bytes has 15 bytes of data, expected 16"),
+        (encode_plant_block(1, 0, np.zeros(2))[:3] + b"\x03" + encode_plant_block(1, 0, np.zeros(2))[4:], "sample size 3"),
     ],
 )
 def test_block_codec_rejects(payload, match):
@@ -211,7 +211,7 @@ def test_answer_after_timeout_is_counted_late(plant):
         drv.write_block(0, np.zeros(BLOCK))
         with pytest.raises(DriverError, match="did not answer block 0 within 50 ms"):
             drv.read_block(0, np.empty(BLOCK))
-        late = encode_block(plant.stream, 0, np.zeros(BLOCK))
+        late = encode_plant_block(plant.stream, 0, np.zeros(BLOCK))
         plant.session.put(plant_key(plant.rig, "y"), late)
         assert _wait_for(lambda: drv.health().details["late_blocks"] == 1)
         plant.session.put(plant_key(plant.rig, "y"), late)  # a second copy is a duplicate
@@ -224,8 +224,8 @@ def test_duplicates_out_of_order_stale_and_garbage_are_counted(plant, remote):
     _run(remote, np.zeros(2 * BLOCK))
     y_key = plant_key(plant.rig, "y")
     put = plant.session.put
-    put(y_key, encode_block(plant.stream, 0, np.zeros(BLOCK)))            # block 0 again: duplicate
-    put(y_key, encode_block(plant.stream ^ 1, 40, np.zeros(BLOCK)))       # another stream: stale
+    put(y_key, encode_plant_block(plant.stream, 0, np.zeros(BLOCK)))            # block 0 again: duplicate
+    put(y_key, encode_plant_block(plant.stream ^ 1, 40, np.zeros(BLOCK)))       # another stream: stale
     put(y_key, b"not a block")                                            # garbage
     assert _wait_for(lambda: remote.health().details["bad_payloads"] == 1)
     d = remote.health().details
@@ -234,8 +234,8 @@ def test_duplicates_out_of_order_stale_and_garbage_are_counted(plant, remote):
     remote.request("stall", enabled=True)
     remote.write_block(40, np.zeros(BLOCK))
     remote.write_block(60, np.zeros(BLOCK))
-    put(y_key, encode_block(plant.stream, 60, np.full(BLOCK, 6.0)))
-    put(y_key, encode_block(plant.stream, 40, np.full(BLOCK, 4.0)))
+    put(y_key, encode_plant_block(plant.stream, 60, np.full(BLOCK, 6.0)))
+    put(y_key, encode_plant_block(plant.stream, 40, np.full(BLOCK, 4.0)))
     y40, y60 = np.empty(BLOCK), np.empty(BLOCK)
     remote.read_block(40, y40)
     remote.read_block(60, y60)
