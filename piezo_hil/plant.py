@@ -2,7 +2,7 @@
 
 The plant process hosts any registered driver (``--driver``, default ``sim``,
 options from ``--config``) and answers the block protocol of
-:mod:`drivers.remote` on ``piezo/<rig>/plant/...``: each ``u`` block of
+:mod:`piezo_hil.blockproto` on ``piezo/<rig>/plant/...``: each ``u`` block of
 voltages is run through the hosted driver and answered with a ``y`` block of
 deflections for the same samples. A daemon with ``[driver] name = "remote"``
 then runs its loop against it exactly as against a real-time target.
@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import math
 import secrets
 import signal
@@ -41,31 +42,28 @@ from typing import Any
 
 import numpy as np
 
-from drivers.remote import (
+from . import strictjson
+from .blockproto import (
     DEFAULT_PLANT_ENDPOINT,
     FLAG_ERROR,
     FLAG_GAP_FILLED,
     FLAG_NOT_OPEN,
     FLAG_REPLAYED,
     HEADER,
-    MAGIC,
-    VERSION,
     decode_header,
-    encode_block,
+    encode_plant_block,
+    message_block,
     plant_key,
 )
-
-from . import strictjson
 from .driver import Driver, load_driver
 from .errors import ConfigError, DriverError
+from .logs import SERVICE, Throttle, add_log_level_argument
 
 __all__ = ["PlantServer", "load_plant_options", "configure_plant", "run_plant"]
 
 _CACHE_BLOCKS = 8
 
-
-def _message_block(stream: int, first_sample: int, flags: int, text: str) -> bytes:
-    return HEADER.pack(MAGIC, VERSION, 8, stream, first_sample, 0, flags) + text.encode()
+log = logging.getLogger(SERVICE)
 
 
 class PlantServer:
@@ -102,6 +100,7 @@ class PlantServer:
         self._u = np.zeros(0)
         self._y = np.zeros(0)
         self._decls: list[Any] = []
+        self._error_throttle = Throttle()
         self.stats = dict.fromkeys(
             ("opens", "blocks", "samples", "gap_blocks", "gap_samples", "replayed_blocks", "errors",
              "not_open_blocks", "bad_payloads", "ignored_while_stalled"), 0)
@@ -166,7 +165,7 @@ class PlantServer:
         k, n = h.first_sample, h.n
         if self._stream is None or h.stream != self._stream:
             st["not_open_blocks"] += 1
-            return _message_block(h.stream, k, FLAG_NOT_OPEN,
+            return message_block(h.stream, k, FLAG_NOT_OPEN,
                                   f"the plant on {plant_key(self.rig, 'ctl')} has no open stream {h.stream} "
                                   "(it restarted, or another loop opened it); open the driver again")
         if n == 0 or n > self._block_size or h.flags:
@@ -205,7 +204,7 @@ class PlantServer:
             return self._error(h, f"{type(exc).__name__}: {exc}")
         st["blocks"] += 1
         st["samples"] += n
-        reply = encode_block(h.stream, k, y, flags, h.itemsize)
+        reply = encode_plant_block(h.stream, k, y, flags, h.itemsize)
         self._cache[k] = reply
         if len(self._cache) > _CACHE_BLOCKS:
             self._cache.popitem(last=False)
@@ -224,7 +223,9 @@ class PlantServer:
 
     def _error(self, h, text: str) -> bytes:
         self.stats["errors"] += 1
-        return _message_block(h.stream, h.first_sample, FLAG_ERROR, text)
+        self._error_throttle.log(log, logging.WARNING, "block %d of stream %d answered ERROR: %s", h.first_sample,
+                                 h.stream, text)
+        return message_block(h.stream, h.first_sample, FLAG_ERROR, text)
 
     # ------------------------------------------------------------------ control
 
@@ -234,6 +235,7 @@ class PlantServer:
             if not isinstance(req, dict):
                 raise ValueError("expected a JSON object")
             op = req.get("op")
+            log.debug("ctl request %r", op)
             handler = getattr(self, f"_op_{op}", None) if isinstance(op, str) else None
             if handler is None:
                 reply = {"ok": False, "error": f"op: unknown operation {op!r}; expected one of "
@@ -268,6 +270,7 @@ class PlantServer:
         self._cache.clear()
         self._stream = secrets.randbits(32)
         self.stats["opens"] += 1
+        log.info("stream %d open: driver %r at %g Hz, %d-sample blocks", self._stream, self.driver.name, self._fs, bs)
         return {"ok": True, "stream": self._stream, "driver": self.driver.name,
                 "self_clocked": bool(self.driver.self_clocked), "sample_rate_hz": self._fs, "block_size": bs}
 
@@ -364,6 +367,7 @@ def configure_plant(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--driver", default="sim", help="hosted driver, by entry-point name (default: sim)")
     parser.add_argument("--max-gap-ms", type=float, default=1000.0,
                         help="longest run of missing samples bridged by holding the last voltage (ms)")
+    add_log_level_argument(parser)
 
 
 def run_plant(args: argparse.Namespace) -> int:
@@ -391,13 +395,13 @@ def run_plant(args: argparse.Namespace) -> int:
         signal.signal(sig, lambda *_: stop.set())
     server = PlantServer(driver, session, args.rig, max_gap_s=args.max_gap_ms / 1000.0)
     server.start()
-    print(f"piezo-hil plant: serving driver {driver.name!r} on {plant_key(args.rig, '*')} "
-          f"(listen={listen}, connect={args.connect or []})", file=sys.stderr, flush=True)
+    log.info("serving driver %r on %s (listen=%s, connect=%s)", driver.name, plant_key(args.rig, "*"), listen,
+             args.connect or [])
     try:
         while not stop.wait(0.5):
             pass
     finally:
         server.stop()
         session.close()
-    print(f"piezo-hil plant: stopped after {server.stats['blocks']} blocks", file=sys.stderr, flush=True)
+    log.info("stopped after %d blocks", server.stats["blocks"])
     return 0
