@@ -133,12 +133,23 @@ def arm(client: Client, label: str, tries: int = 300) -> dict:
 
 
 def at_rest(client: Client) -> dict:
-    """The status once disarmed and at 0 V."""
-    def rest():
-        st = client.command({"type": "status"}, 10.0)
-        return st if st.get("state") == "disarmed" and not st["ramping"] and st["output_v"] == 0.0 else None
+    """The status once disarmed and at 0 V, from the published status or a status query (a query
+    may be shed while a flooder spends the same session's budget: the published status is not)."""
+    published: list[dict] = []
+    at = lambda st: st.get("state") == "disarmed" and not st["ramping"] and st["output_v"] == 0.0  # noqa: E731
 
-    return wait_for(rest, 10.0, "the rig disarmed at 0 V", step_s=0.05)
+    def rest():
+        for st in reversed(published):
+            if at(st):
+                return st
+        st = client.command({"type": "status"}, 10.0)
+        return st if st.get("ok") and at(st) else None
+
+    sub = client.subscribe_status(published.append)
+    try:
+        return wait_for(rest, 10.0, "the rig disarmed at 0 V", step_s=0.05)
+    finally:
+        sub.close()
 
 
 @pytest.mark.parametrize("identity", ["anonymous", "own_session", "spoofs_the_operator"])
