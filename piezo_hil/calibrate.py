@@ -802,12 +802,15 @@ def configure_calibrate(parser: argparse.ArgumentParser) -> None:
     parser.description = ("Identify the PI model and the dynamics through a running daemon, verify the "
                           "compensation on the rig, and write the model only if it passes. Exit status: 0 "
                           "written, 1 verification failed or an experiment could not run, 2 no daemon.")
+    from .client import add_auth_args, seconds
+
     d, t = CalibrationPlan(), Thresholds()
     parser.add_argument("--rig", default="sim", help="daemon rig: key prefix piezo/<rig> (default: sim)")
     parser.add_argument("--connect", action="append", metavar="ENDPOINT",
                         help="Zenoh endpoint of the daemon, repeatable (default tcp/127.0.0.1:7447)")
-    parser.add_argument("--timeout", type=float, default=5.0, metavar="S",
+    parser.add_argument("--timeout", type=seconds, default=5.0, metavar="S",
                         help="seconds to wait for each reply (default 5)")
+    add_auth_args(parser)
     parser.add_argument("--out", type=Path, metavar="FILE",
                         help="model file to write (default configs/model_<rig>_<UTC time>.json)")
     parser.add_argument("--report", type=Path, metavar="DIR", help="write calibration.md and PNG plots into DIR")
@@ -836,7 +839,7 @@ def configure_calibrate(parser: argparse.ArgumentParser) -> None:
 
 def run_calibrate(args: argparse.Namespace) -> int:
     """``piezo-hil calibrate``: 0 written, 1 failed (reason printed), 2 no daemon or bad arguments."""
-    from .client import DEFAULT_ENDPOINT, Client, DaemonUnreachable
+    from .client import DEFAULT_ENDPOINT, Client, DaemonUnreachable, credentials_from_args
 
     def say(line: str) -> None:
         print(f"piezo-hil calibrate: {line}", file=sys.stderr, flush=True)
@@ -850,14 +853,20 @@ def run_calibrate(args: argparse.Namespace) -> int:
 
         if args.shaper not in shaper_names():
             raise ModelError(f"--shaper {args.shaper!r} is not a shaper; known shapers are {list(shaper_names())}")
-    except ModelError as err:
+        user, password = credentials_from_args(args)
+        client = Client(args.rig, args.connect or [DEFAULT_ENDPOINT], user=user, password=password)
+    except PiezoHilError as err:  # bad arguments, credentials or endpoints
         say(f"error: {err}")
         return EXIT_NO_DAEMON
-    client = Client(args.rig, args.connect or [DEFAULT_ENDPOINT])
+    except Exception as err:  # Zenoh could not open the session
+        from .zenoh_session import zenoh_message
+
+        say(f"error: cannot open a Zenoh session (connect={args.connect or [DEFAULT_ENDPOINT]}): {zenoh_message(err)}")
+        return EXIT_NO_DAEMON
     try:
         if not client.wait_alive(args.timeout):
             raise DaemonUnreachable(f"no daemon alive on piezo/{args.rig}/alive within {args.timeout:g} s "
-                                    f"({client._where()}); is `piezo-hil serve --rig {args.rig}` running there?")
+                                    f"({client._where()}); {client._hint()}")
         result = calibrate(client, plan, thresholds, out=args.out, runs_dir=args.runs,
                            keep_traces=args.report is not None, timeout_s=args.timeout, log=say)
     except PiezoHilError as err:

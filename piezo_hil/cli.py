@@ -59,9 +59,14 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 2
+    from .errors import PiezoHilError
+
     module = importlib.import_module(COMMANDS[args.command][0])
     try:
         return int(getattr(module, f"run_{args.command}")(args) or 0)
+    except PiezoHilError as err:  # a domain error no subcommand caught: a message, not a traceback
+        print(f"piezo-hil {args.command}: {err}", file=sys.stderr)
+        return 2
     except BrokenPipeError:  # `piezo-hil status | head`: the reader left, not an error
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0

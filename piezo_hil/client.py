@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import threading
 import time
@@ -41,6 +42,9 @@ __all__ = [
     "Subscription",
     "DEFAULT_ENDPOINT",
     "parse_fields",
+    "add_auth_args",
+    "credentials_from_args",
+    "seconds",
     "configure_send",
     "run_send",
     "configure_status",
@@ -150,8 +154,17 @@ class Client:
         ------
         DaemonUnreachable
             No daemon answered on ``piezo/<rig>/cmd`` within ``timeout``.
+        CommandError
+            ``cmd`` is not JSON-serialisable (e.g. a NaN field).
         """
-        payload = cmd if isinstance(cmd, (str, bytes)) else json.dumps(cmd, allow_nan=False)
+        if isinstance(cmd, (str, bytes)):
+            payload = cmd
+        else:
+            try:
+                payload = json.dumps(cmd, allow_nan=False)
+            except (TypeError, ValueError) as exc:
+                raise CommandError(f"command {cmd!r} cannot be sent as JSON: {exc} (NaN and Infinity "
+                                   "are not JSON; give finite numbers)") from None
         k = key(self.rig, "cmd")
         for reply in self._session.get(k, payload=payload, timeout=timeout):
             if reply.ok is not None:
@@ -168,8 +181,18 @@ class Client:
         except Exception:
             connected = True
         if not connected:
-            auth = "" if self.user else "; a daemon with [security] enabled refuses sessions without --user/--password-file"
-            return f"no Zenoh peer is connected: is `piezo-hil serve --rig {self.rig}` running there{auth}?"
+            from .zenoh_session import tcp_listeners
+
+            listening = tcp_listeners(self.connect)
+            if listening and self.user:
+                return (f"no Zenoh peer is connected: authentication failed: {listening[0]} accepts connections but "
+                        f"refused the Zenoh session of user {self.user!r}: wrong user name or password (see the "
+                        "daemon's security.dictionary_file)")
+            if listening:
+                return (f"no Zenoh peer is connected: {listening[0]} accepts connections but refused the Zenoh "
+                        "session: a daemon with [security] enabled refuses sessions without --user/--password-file "
+                        "(or $PIEZO_HIL_USER and $PIEZO_HIL_PASSWORD_FILE)")
+            return f"no Zenoh peer is connected: is `piezo-hil serve --rig {self.rig}` running there?"
         if self.user:
             return (f"connected, but the command got no reply: is the rig {self.rig!r} right, and is user "
                     f"{self.user!r} among the daemon's security.operators?")
@@ -258,7 +281,7 @@ def parse_fields(fields: Sequence[str]) -> dict[str, Any]:
     Raises
     ------
     CommandError
-        A field without ``=`` or with an empty key.
+        A field without ``=`` or with an empty key, or a NaN / Infinity value.
     """
     out: dict[str, Any] = {}
     for f in fields:
@@ -266,21 +289,44 @@ def parse_fields(fields: Sequence[str]) -> dict[str, Any]:
         if not sep or not name:
             raise CommandError(f"field {f!r}: expected key=value (e.g. target_um=5)")
         try:
-            out[name] = json.loads(value)
+            out[name] = _loads(value)
+        except _NotFinite as exc:
+            raise CommandError(f"field {f!r}: {exc}") from None
         except ValueError:
             out[name] = value
     return out
 
 
+class _NotFinite(Exception):
+    pass
+
+
+def _not_finite(word: str) -> None:
+    raise _NotFinite(f"{word} is not a number a command accepts (give a finite number)")
+
+
+def _loads(text: str) -> Any:
+    """``json.loads`` without Python's NaN / Infinity extension (raises :class:`_NotFinite`)."""
+    return json.loads(text, parse_constant=_not_finite)
+
+
 # --------------------------------------------------------------------------- command line
 
 
-def _connection_args(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--rig", default="sim", help="daemon rig: key prefix piezo/<rig> (default: sim)")
-    parser.add_argument("--connect", action="append", metavar="ENDPOINT",
-                        help=f"Zenoh endpoint of the daemon, repeatable (default {DEFAULT_ENDPOINT})")
-    parser.add_argument("--listen", action="append", metavar="ENDPOINT", help="Zenoh endpoint to listen on")
-    parser.add_argument("--timeout", type=float, default=5.0, metavar="S", help="seconds to wait (default 5)")
+def seconds(text: str) -> float:
+    """``argparse`` type of a timeout: a finite number of seconds in [0, 1e6]."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
+    if not (math.isfinite(value) and 0.0 <= value <= 1e6):
+        raise argparse.ArgumentTypeError(f"{text!r} must be a finite number of seconds in [0, 1e6]")
+    return value
+
+
+def add_auth_args(parser: argparse.ArgumentParser) -> None:
+    """``--user`` / ``--password-file`` of every command that talks to a daemon (read by
+    :func:`credentials_from_args`)."""
     parser.add_argument("--user", metavar="NAME",
                         help="user name for a daemon with access control (default: $PIEZO_HIL_USER)")
     parser.add_argument("--password-file", metavar="FILE",
@@ -288,16 +334,44 @@ def _connection_args(parser: argparse.ArgumentParser) -> None:
                              "else $PIEZO_HIL_PASSWORD)")
 
 
-def _client(args: argparse.Namespace) -> Client:
+def credentials_from_args(args: argparse.Namespace) -> tuple[str | None, str | None]:
+    """``(user, password)`` from :func:`add_auth_args` options, else the environment; ``(None, None)``.
+
+    Raises
+    ------
+    CommandError
+        A password file without a user, a user without a password, an unreadable file.
+    """
     from .security import client_credentials
 
-    connect = args.connect if args.connect else ([] if args.listen else [DEFAULT_ENDPOINT])
     try:
         creds = client_credentials(getattr(args, "user", None), getattr(args, "password_file", None))
     except PiezoHilError as exc:  # a usage error, like a bad command line
         raise CommandError(str(exc)) from None
-    user, password = creds if creds is not None else (None, None)
-    return Client(args.rig, connect, args.listen, user=user, password=password)
+    return creds if creds is not None else (None, None)
+
+
+def _connection_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--rig", default="sim", help="daemon rig: key prefix piezo/<rig> (default: sim)")
+    parser.add_argument("--connect", action="append", metavar="ENDPOINT",
+                        help=f"Zenoh endpoint of the daemon, repeatable (default {DEFAULT_ENDPOINT})")
+    parser.add_argument("--listen", action="append", metavar="ENDPOINT", help="Zenoh endpoint to listen on")
+    parser.add_argument("--timeout", type=seconds, default=5.0, metavar="S", help="seconds to wait (default 5)")
+    add_auth_args(parser)
+
+
+def _client(args: argparse.Namespace) -> Client:
+    connect = args.connect if args.connect else ([] if args.listen else [DEFAULT_ENDPOINT])
+    user, password = credentials_from_args(args)
+    try:
+        return Client(args.rig, connect, args.listen, user=user, password=password)
+    except PiezoHilError as exc:  # a bad endpoint or user name
+        raise CommandError(str(exc)) from None
+    except Exception as exc:  # Zenoh could not open the session (e.g. a --listen address in use)
+        from .zenoh_session import zenoh_message
+
+        raise CommandError(f"cannot open a Zenoh session (connect={connect}, listen={args.listen or []}): "
+                           f"{zenoh_message(exc)}") from None
 
 
 def configure_send(parser: argparse.ArgumentParser) -> None:
@@ -326,7 +400,9 @@ def _command_from_args(args: argparse.Namespace) -> dict[str, Any]:
     else:
         raise CommandError("missing the command: TYPE [key=value ...] or --json '{...}'")
     try:
-        cmd = json.loads(text)
+        cmd = _loads(text)
+    except _NotFinite as exc:
+        raise CommandError(f"--json: {exc}") from None
     except ValueError as exc:
         raise CommandError(f"--json: not valid JSON ({exc})") from None
     if not isinstance(cmd, dict):
@@ -345,7 +421,7 @@ def run_send(args: argparse.Namespace) -> int:
     with client as c:
         try:
             reply = c.command(cmd, args.timeout)
-        except DaemonUnreachable as exc:
+        except CommandError as exc:  # DaemonUnreachable too
             print(f"piezo-hil send: {exc}", file=sys.stderr)
             return EXIT_NO_DAEMON
     print(json.dumps(reply))
@@ -398,7 +474,7 @@ def _watch(c: Client, args: argparse.Namespace) -> int:
     try:
         if not c.wait_alive(args.timeout):
             print(f"piezo-hil status: no daemon alive on {key(c.rig, 'alive')} within {args.timeout:g} s "
-                  f"({c._where()})", file=sys.stderr)
+                  f"({c._where()}); {c._hint()}", file=sys.stderr)
             return EXIT_NO_DAEMON
         while not done.wait(0.2):
             pass

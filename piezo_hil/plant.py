@@ -388,7 +388,12 @@ def run_plant(args: argparse.Namespace) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    server = PlantServer(driver, session, args.rig, max_gap_s=args.max_gap_ms / 1000.0)
+    try:
+        server = PlantServer(driver, session, args.rig, max_gap_s=args.max_gap_ms / 1000.0)
+    except ConfigError as exc:
+        session.close()
+        print(f"piezo-hil plant: --max-gap-ms {args.max_gap_ms:g}: {exc}", file=sys.stderr)
+        return 2
     server.start()
     print(f"piezo-hil plant: serving driver {driver.name!r} on {plant_key(args.rig, '*')} "
           f"(listen={listen}, connect={args.connect or []})", file=sys.stderr, flush=True)

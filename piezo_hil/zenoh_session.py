@@ -9,10 +9,14 @@ used by giving its endpoint as ``connect``.
 from __future__ import annotations
 
 import json
+import re
+import socket
 from collections.abc import Sequence
 from typing import Any
 
-__all__ = ["session_config", "open_session", "key"]
+from .errors import ConfigError
+
+__all__ = ["session_config", "open_session", "key", "zenoh_message", "tcp_listeners"]
 
 
 def key(rig: str, leaf: str) -> str:
@@ -37,19 +41,63 @@ def session_config(
     extra : dict, optional
         Further ``path -> value`` settings inserted as JSON5 (e.g. the
         ``transport/auth/usrpwd`` block when security is enabled).
+
+    Raises
+    ------
+    ConfigError
+        An endpoint or setting Zenoh refuses (the message names it).
     """
     import zenoh
 
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
-    if listen:
-        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    if connect:
-        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    for what, endpoints in (("listen", listen), ("connect", connect)):
+        for ep in endpoints or ():  # one at a time, so the message names the bad one
+            try:
+                zenoh.Config().insert_json5(f"{what}/endpoints", json.dumps([ep]))
+            except Exception as exc:
+                raise ConfigError(f"{what} endpoint {ep!r}: {zenoh_message(exc)} (e.g. tcp/127.0.0.1:7447)") from None
+            port = re.fullmatch(r"(?:tcp|udp|tls|quic|ws)/.*:(\d+)(?:[?#].*)?", ep)
+            if port and int(port.group(1)) > 65535:
+                raise ConfigError(f"{what} endpoint {ep!r}: port {port.group(1)} is beyond 65535")
+        if endpoints:
+            conf.insert_json5(f"{what}/endpoints", json.dumps(list(endpoints)))
     for path, value in (extra or {}).items():
-        conf.insert_json5(path, json.dumps(value))
+        try:
+            conf.insert_json5(path, json.dumps(value))
+        except Exception as exc:
+            raise ConfigError(f"zenoh option {path!r}: {zenoh_message(exc)}") from None
     return conf
+
+
+def zenoh_message(exc: BaseException) -> str:
+    """The readable part of a Zenoh error: no Rust source locations, no JSON5 wrapper."""
+    text = str(exc)
+    m = re.search(r'msg: "(.*?)"(?:, location|\s*\})', text)
+    if m:
+        text = m.group(1)
+    text = re.sub(r" at \S+\.rs:\d+\.?", "", text)
+    return text.strip().rstrip(".") or type(exc).__name__
+
+
+def tcp_listeners(endpoints: Sequence[str], timeout_s: float = 0.5) -> list[str]:
+    """The ``tcp/HOST:PORT`` endpoints among ``endpoints`` where something accepts a TCP connection.
+
+    Tells "nothing listens there" from "something listens but refused the Zenoh session"
+    (e.g. a daemon with authentication that refused the credentials).
+    """
+    out = []
+    for ep in endpoints:
+        m = re.fullmatch(r"tcp/\[?([^\]]+?)\]?:(\d+)(?:[?#].*)?", ep)
+        if not m:
+            continue
+        try:
+            with socket.create_connection((m.group(1), int(m.group(2))), timeout=timeout_s):
+                out.append(ep)
+        except (OSError, ValueError, OverflowError):
+            pass
+    return out
 
 
 def open_session(

@@ -374,3 +374,56 @@ def test_carried_play_state_matches_the_operators_run_on_the_same_history():
     # a 1-Lipschitz function interpolated between samples spaced d apart errs by at most d / 2
     assert np.max(np.abs(carried[inside] - truth[inside])) <= np.diff(r_old).max() / 2 + 1e-12
     new.inverse_state(carried)  # reachable: a matched compensator exists
+
+
+# ----------------------------------------------------------------------------- credentials (issue 9, finding 14)
+
+
+@pytest.fixture
+def clean_env(monkeypatch):
+    for name in ("PIEZO_HIL_USER", "PIEZO_HIL_PASSWORD", "PIEZO_HIL_PASSWORD_FILE"):
+        monkeypatch.delenv(name, raising=False)
+    return monkeypatch
+
+
+def test_calibrate_reaches_a_secured_daemon_with_user_and_password_file(tmp_path, capsys, clean_env):
+    from piezo_hil.client import Client
+    from tests.conftest import DaemonProcess, daemon_config
+
+    (tmp_path / "users.txt").write_text("operator:s3cret-op\n")
+    (tmp_path / "users.txt").chmod(0o600)
+    (tmp_path / "operator.pw").write_text("s3cret-op\n")
+    (tmp_path / "wrong.pw").write_text("guess\n")
+    port = free_port()
+    rig, endpoint = f"calsec{port}", f"tcp/127.0.0.1:{port}"
+    cfg = daemon_config(tmp_path, rig, port, {"security": {"enabled": True, "operators": ["operator"],
+                                                           "dictionary_file": str(tmp_path / "users.txt")}})
+    d = DaemonProcess(cfg, "--no-pace")
+    try:
+        d.wait_serving()
+        base = ["calibrate", "--rig", rig, "--connect", endpoint, "--timeout", "2", "--json"]
+        # a wrong password: an authentication failure, not "is the daemon running?"
+        assert main([*base, "--user", "operator", "--password-file", str(tmp_path / "wrong.pw")]) == 2
+        err = capsys.readouterr().err
+        assert "authentication failed" in err and "user 'operator'" in err and "running there" not in err, err
+        # no credentials: the message says which options a secured daemon needs
+        assert main(base) == 2
+        assert "refuses sessions without --user/--password-file" in capsys.readouterr().err
+        # the right ones, from the options and from the environment like the client's: calibrate reaches
+        # the daemon, which it finds armed and leaves alone
+        with Client(rig, endpoint, user="operator", password="s3cret-op") as c:
+            assert c.command({"type": "arm", "label": "someone"}, 10.0)["ok"]
+            try:
+                assert main([*base, "--user", "operator", "--password-file", str(tmp_path / "operator.pw")]) == 1
+                assert "the daemon is armed" in capsys.readouterr().err
+                clean_env.setenv("PIEZO_HIL_USER", "operator")
+                clean_env.setenv("PIEZO_HIL_PASSWORD_FILE", str(tmp_path / "operator.pw"))
+                assert main(base) == 1
+                assert "the daemon is armed" in capsys.readouterr().err
+                clean_env.delenv("PIEZO_HIL_PASSWORD_FILE")
+                assert main(base) == 2  # a user without a password is a usage error, like the client's
+                assert "user 'operator' has no password" in capsys.readouterr().err
+            finally:
+                c.command({"type": "disarm"}, 10.0)
+    finally:
+        assert d.stop() == 0, "".join(d.stderr)
