@@ -222,6 +222,7 @@ class RemoteDriver:
         self._expired: deque[int] = deque(maxlen=_RECENT)  # blocks whose read timed out
         self._max_received = -1
         self._failure: str | None = None
+        self._answered_late = False  # an expired block was answered since the last failure
         self._plant_info: dict[str, Any] = {}
         self._reopen_thread: threading.Thread | None = None
         self._reopen_not_before = 0.0
@@ -428,6 +429,9 @@ class RemoteDriver:
                 self._expired.remove(k)
                 self._recent.append(k)
                 c["late_blocks"] += 1  # answered after its read timed out
+                # the plant is alive, only slow: the next block gets the full timeout again, or a
+                # plant that answers in more than retry_timeout_ms never catches up (each block expires)
+                self._answered_late = True
                 return
             if k in self._received or k in self._recent:
                 c["duplicate_blocks"] += 1
@@ -486,6 +490,18 @@ class RemoteDriver:
                 self._outstanding.pop(k, None)
             raise DriverError(f"remote.write_block: publishing block {k} on {self.u_key} failed: {exc}") from exc
 
+    def read_timeout_ms(self) -> float:
+        """How long the next :meth:`read_block` waits (ms).
+
+        ``block_timeout_ms``; after a failed block ``retry_timeout_ms``, so a hung plant does
+        not cost the loop a full timeout per block, until a block is answered again, or an
+        expired one is answered late (the plant is alive, only slow).
+        """
+        o = self._opts
+        if self._failure is None or self._answered_late:
+            return o.block_timeout_ms
+        return min(o.block_timeout_ms, o.retry_timeout_ms)
+
     def read_block(self, first_sample: int, out: np.ndarray) -> None:
         """Wait for the plant's answer to the block written at ``first_sample``.
 
@@ -500,10 +516,7 @@ class RemoteDriver:
             its liveliness token is gone); an error reported by the plant; a wrong length.
         """
         k = int(first_sample)
-        # once a block timed out, a hung plant must not cost the loop a full timeout per block:
-        # wait only retry_timeout_ms until it answers again
-        ms = self._opts.block_timeout_ms if self._failure is None else min(self._opts.block_timeout_ms,
-                                                                           self._opts.retry_timeout_ms)
+        ms = self.read_timeout_ms()
         timeout = ms / 1000.0
         with self._cond:
             if k not in self._outstanding:
@@ -530,6 +543,7 @@ class RemoteDriver:
                 when = f"within {ms:g} ms" if self._plant_alive else f"(its liveliness token {self.alive_key} is gone)"
                 self._failure = (f"remote plant did not answer block {k} {when} "
                                  f"(samples {k}..{k + n - 1} on {self.u_key})")
+                self._answered_late = False
                 raise DriverError(self._failure)
             self._recent.append(k)
         h, payload, t_arrival = item
@@ -553,6 +567,7 @@ class RemoteDriver:
         self._rtt_max = max(self._rtt_max, rtt)
         self._rtt_sum += rtt
         self._failure = None
+        self._answered_late = False
 
     def health(self) -> DriverHealth:
         """Counters of lost, late, duplicated and out-of-order blocks, round trips, plant liveness."""

@@ -142,11 +142,16 @@ class PacingConfig(_Section):
         Python's thread switch interval while the loop runs (``sys.setswitchinterval``; the
         interpreter's default is 5000 us): how long the loop may wait for the GIL held by
         another thread (recording, replies) after it wakes up.
+    realtime_priority : int
+        ``piezo-hil serve`` runs under ``SCHED_FIFO`` at this priority (1 to 99), its Zenoh
+        and recording threads included; 0 (default) schedules it normally. Not granted
+        (no root or CAP_SYS_NICE): a warning, and normal scheduling.
     """
 
     enabled: bool = True
     spin_us: float = Field(50.0, ge=0, le=10_000)
     switch_interval_us: float = Field(500.0, ge=50, le=100_000)
+    realtime_priority: int = Field(0, ge=0, le=99)
 
 
 class WatchdogConfig(_Section):

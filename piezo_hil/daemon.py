@@ -474,6 +474,12 @@ def run_serve(args: argparse.Namespace) -> int:
         overrides["pacing.enabled"] = False
     try:
         config = load_config(args.config, overrides)
+        from .realtime import set_realtime_priority
+
+        # before any thread or session exists, so all of them inherit it
+        warning = set_realtime_priority(config.pacing.realtime_priority)
+        if warning:
+            print(f"piezo-hil serve: pacing.realtime_priority: {warning}", file=sys.stderr, flush=True)
         daemon = Daemon.from_config(config)
     except PiezoHilError as err:
         print(f"piezo-hil serve: {err}", file=sys.stderr)

@@ -363,6 +363,9 @@ def configure_plant(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--driver", default="sim", help="hosted driver, by entry-point name (default: sim)")
     parser.add_argument("--max-gap-ms", type=float, default=1000.0,
                         help="longest run of missing samples bridged by holding the last voltage (ms)")
+    parser.add_argument("--rt-priority", type=int, default=0, choices=range(0, 100), metavar="N",
+                        help="run under SCHED_FIFO at priority N (1-99; default 0: normal scheduling), "
+                             "like the daemon's pacing.realtime_priority")
 
 
 def run_plant(args: argparse.Namespace) -> int:
@@ -379,6 +382,11 @@ def run_plant(args: argparse.Namespace) -> int:
         print(f"piezo-hil plant: {exc}", file=sys.stderr)
         return 2
     listen = args.listen or ([] if args.connect else [DEFAULT_PLANT_ENDPOINT])
+    from .realtime import set_realtime_priority
+
+    warning = set_realtime_priority(args.rt_priority)  # before the session's threads start
+    if warning:
+        print(f"piezo-hil plant: --rt-priority: {warning}", file=sys.stderr, flush=True)
     try:
         session = open_session(listen or None, args.connect or None)
     except Exception as exc:

@@ -405,3 +405,54 @@ def test_killed_plant_process_makes_read_block_raise():
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+def test_a_late_answer_gives_the_next_block_the_full_timeout_again(plant):
+    """Issue 9, finding 13: a slow plant that answers an expired block is alive; with only
+    retry_timeout_ms for the next blocks it would never catch up (every block expiring)."""
+    drv = load_driver("remote", {"rig": plant.rig, "connect": [plant.endpoint], "block_timeout_ms": 300.0,
+                                 "retry_timeout_ms": 5.0})
+    drv.open(FS, BLOCK)
+    try:
+        assert drv.read_timeout_ms() == 300.0
+        drv.request("stall", enabled=True)
+        drv.write_block(0, np.zeros(BLOCK))
+        with pytest.raises(DriverError, match="did not answer block 0 within 300 ms"):
+            drv.read_block(0, np.empty(BLOCK))
+        assert drv.read_timeout_ms() == 5.0  # a hung plant costs the loop retry_timeout_ms per block
+        plant.session.put(plant_key(plant.rig, "y"), encode_block(plant.stream, 0, np.zeros(BLOCK)))
+        assert _wait_for(lambda: drv.health().details["late_blocks"] == 1)
+        assert drv.read_timeout_ms() == 300.0
+        drv.write_block(BLOCK, np.zeros(BLOCK))  # still stalled: it expires after the full timeout
+        with pytest.raises(DriverError, match="did not answer block 20 within 300 ms"):
+            drv.read_block(BLOCK, np.empty(BLOCK))
+        assert drv.read_timeout_ms() == 5.0
+    finally:
+        drv.close()
+
+
+def test_realtime_priority_is_inherited_by_threads_started_afterwards():
+    """The daemon (pacing.realtime_priority) and the plant (--rt-priority) set it before their
+    Zenoh sessions start, so the sessions' threads run under SCHED_FIFO too (finding 13)."""
+    code = ("import os, threading; from piezo_hil.realtime import set_realtime_priority as s\n"
+            "assert s(0) is None and os.sched_getscheduler(0) == os.SCHED_OTHER\n"
+            "w = s(7)\n"
+            "if w: print('WARN', w)\n"
+            "else:\n"
+            "    r = []; t = threading.Thread(target=lambda: r.append(os.sched_getscheduler(0))); t.start(); t.join()\n"
+            "    print(r[0] == os.SCHED_FIFO, os.sched_getparam(0).sched_priority)\n")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    if out.stdout.startswith("WARN"):  # no root, CAP_SYS_NICE or rtprio limit here: the warning says so
+        assert "realtime priority 7 (SCHED_FIFO) not granted" in out.stdout and "CAP_SYS_NICE" in out.stdout
+    else:
+        assert out.stdout.split() == ["True", "7"]
+
+
+def test_the_shipped_remote_setup_runs_realtime_with_the_plant_told_so():
+    from piezo_hil.config import load_config
+
+    cfg = load_config(ROOT / "configs" / "daemon_remote.toml")
+    assert cfg.pacing.realtime_priority > 0
+    header = (ROOT / "configs" / "daemon_remote.toml").read_text()
+    assert f"piezo-hil plant --rt-priority {cfg.pacing.realtime_priority}" in header
