@@ -1318,6 +1318,9 @@ def run_bench(args: argparse.Namespace) -> int:
     if not args.seconds > 0:
         print(f"piezo-hil bench: --seconds {args.seconds} must be > 0", file=sys.stderr)
         return 2
+    if not args.commands >= 1:
+        print(f"piezo-hil bench: --commands {args.commands} must be >= 1", file=sys.stderr)
+        return 2
     long_s = 540.0 if args.hours is None else float(args.hours) * 3600.0
     if not long_s >= 3.0:
         print(f"piezo-hil bench: --hours {args.hours} must be at least 3 s of run", file=sys.stderr)

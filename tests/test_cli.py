@@ -70,6 +70,7 @@ NOBODY = "tcp/127.0.0.1:1"  # nothing listens on port 1
     (["calibrate", "--connect", NOBODY, "--timeout", "-1"], "argument --timeout: '-1'"),
     (["plant", "--listen", "foo"], "listen endpoint 'foo'"),
     (["serve", "--listen", "foo"], "listen endpoint 'foo'"),
+    (["bench", "--only", "latency", "--commands", "-5"], "--commands -5 must be >= 1"),
 ])
 def test_malformed_cli_input_is_a_one_line_message_and_a_nonzero_exit(argv, message, capsys):
     rc, err = _run(argv, capsys)
