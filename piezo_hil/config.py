@@ -145,7 +145,8 @@ class PacingConfig(_Section):
     realtime_priority : int
         ``piezo-hil serve`` runs under ``SCHED_FIFO`` at this priority (1 to 99), its Zenoh
         and recording threads included; 0 (default) schedules it normally. Not granted
-        (no root or CAP_SYS_NICE): a warning, and normal scheduling.
+        (no root or CAP_SYS_NICE): a warning, and normal scheduling. Ignored when
+        ``enabled`` is false (a flat-out loop would hold a CPU at real-time priority).
     """
 
     enabled: bool = True

@@ -476,8 +476,9 @@ def run_serve(args: argparse.Namespace) -> int:
         config = load_config(args.config, overrides)
         from .realtime import set_realtime_priority
 
-        # before any thread or session exists, so all of them inherit it
-        warning = set_realtime_priority(config.pacing.realtime_priority)
+        # before any thread or session exists, so all of them inherit it; not for a flat-out
+        # (unpaced) loop, which would take a CPU from everything else at real-time priority
+        warning = set_realtime_priority(config.pacing.realtime_priority if config.pacing.enabled else 0)
         if warning:
             print(f"piezo-hil serve: pacing.realtime_priority: {warning}", file=sys.stderr, flush=True)
         daemon = Daemon.from_config(config)
