@@ -368,6 +368,9 @@ def configure_plant(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-gap-ms", type=float, default=1000.0,
                         help="longest run of missing samples bridged by holding the last voltage (ms)")
     add_log_level_argument(parser)
+    parser.add_argument("--rt-priority", type=int, default=0, choices=range(0, 100), metavar="N",
+                        help="run under SCHED_FIFO at priority N (1-99; default 0: normal scheduling), "
+                             "like the daemon's pacing.realtime_priority")
 
 
 def run_plant(args: argparse.Namespace) -> int:
@@ -384,6 +387,11 @@ def run_plant(args: argparse.Namespace) -> int:
         print(f"piezo-hil plant: {exc}", file=sys.stderr)
         return 2
     listen = args.listen or ([] if args.connect else [DEFAULT_PLANT_ENDPOINT])
+    from .realtime import set_realtime_priority
+
+    warning = set_realtime_priority(args.rt_priority)  # before the session's threads start
+    if warning:
+        print(f"piezo-hil plant: --rt-priority: {warning}", file=sys.stderr, flush=True)
     try:
         session = open_session(listen or None, args.connect or None)
     except Exception as exc:
@@ -393,7 +401,12 @@ def run_plant(args: argparse.Namespace) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    server = PlantServer(driver, session, args.rig, max_gap_s=args.max_gap_ms / 1000.0)
+    try:
+        server = PlantServer(driver, session, args.rig, max_gap_s=args.max_gap_ms / 1000.0)
+    except ConfigError as exc:
+        session.close()
+        print(f"piezo-hil plant: --max-gap-ms {args.max_gap_ms:g}: {exc}", file=sys.stderr)
+        return 2
     server.start()
     log.info("serving driver %r on %s (listen=%s, connect=%s)", driver.name, plant_key(args.rig, "*"), listen,
              args.connect or [])
