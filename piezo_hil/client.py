@@ -64,6 +64,21 @@ class DaemonUnreachable(CommandError):
     """No daemon answered a command on ``piezo/<rig>/cmd`` within the timeout."""
 
 
+def _refusal(connect: Sequence[str], user: str | None) -> str | None:
+    """Why a session to ``connect`` that reached no peer was refused, if something listens there
+    (Zenoh reports a refused login only in its own log); None if nothing listens."""
+    from .zenoh_session import tcp_listeners
+
+    listening = tcp_listeners(connect)
+    if not listening:
+        return None
+    if user:
+        return (f"authentication failed: {listening[0]} accepts connections but refused the Zenoh session of user "
+                f"{user!r}: wrong user name or password (see the daemon's security.dictionary_file)")
+    return (f"{listening[0]} accepts connections but refused the Zenoh session: a daemon with [security] enabled "
+            "refuses sessions without --user/--password-file (or $PIEZO_HIL_USER and $PIEZO_HIL_PASSWORD_FILE)")
+
+
 class Subscription:
     """A live subscription; :meth:`close` ends it. ``errors`` counts callback exceptions."""
 
@@ -137,10 +152,11 @@ class Client:
             if mode != "client":
                 raise
             text = str(err).split(" at /", 1)[0].strip().rstrip("!.")  # Zenoh appends its source location
-            auth = (f", and does it accept user {user!r} with this password?" if user else
-                    "? (a daemon with [security] enabled refuses sessions without --user/--password-file)")
+            refused = _refusal(self.connect, user)
+            if refused is not None:
+                raise DaemonUnreachable(refused) from None
             raise DaemonUnreachable(f"no daemon reachable at {self.connect} ({text}): is `piezo-hil serve "
-                                    f"--rig {rig}` running there{auth}") from None
+                                    f"--rig {rig}` running there?") from None
 
     def __enter__(self) -> "Client":
         return self
@@ -210,17 +226,9 @@ class Client:
         except Exception:
             connected = True
         if not connected:
-            from .zenoh_session import tcp_listeners
-
-            listening = tcp_listeners(self.connect)
-            if listening and self.user:
-                return (f"no Zenoh peer is connected: authentication failed: {listening[0]} accepts connections but "
-                        f"refused the Zenoh session of user {self.user!r}: wrong user name or password (see the "
-                        "daemon's security.dictionary_file)")
-            if listening:
-                return (f"no Zenoh peer is connected: {listening[0]} accepts connections but refused the Zenoh "
-                        "session: a daemon with [security] enabled refuses sessions without --user/--password-file "
-                        "(or $PIEZO_HIL_USER and $PIEZO_HIL_PASSWORD_FILE)")
+            refused = _refusal(self.connect, self.user)
+            if refused is not None:
+                return f"no Zenoh peer is connected: {refused}"
             return f"no Zenoh peer is connected: is `piezo-hil serve --rig {self.rig}` running there?"
         if self.user:
             return (f"connected, but the command got no reply: is the rig {self.rig!r} right, and is user "

@@ -83,8 +83,9 @@ def test_an_operator_is_accepted(secured):
                          ids=["unauthenticated", "wrong-password", "unknown-user"])
 def test_sessions_without_valid_credentials_cannot_connect(secured, creds):
     _, port, rig, _ = secured
-    hint = "does it accept user" if creds else r"refuses sessions without --user/--password-file"
-    with pytest.raises(DaemonUnreachable, match=rf"no daemon reachable at .*{hint}"):
+    hint = (rf"authentication failed: .* refused the Zenoh session of user '{creds['user']}': wrong user name or "
+            "password" if creds else r"refused the Zenoh session: .* refuses sessions without --user/--password-file")
+    with pytest.raises(DaemonUnreachable, match=hint):
         Client(rig, f"tcp/127.0.0.1:{port}", **creds)  # the transport does not open: no data, no command
 
 

@@ -373,6 +373,8 @@ def test_calibrate_reaches_a_secured_daemon_with_user_and_password_file(tmp_path
     (tmp_path / "users.txt").chmod(0o600)
     (tmp_path / "operator.pw").write_text("s3cret-op\n")
     (tmp_path / "wrong.pw").write_text("guess\n")
+    for name in ("operator.pw", "wrong.pw"):  # a password file others may read is refused
+        (tmp_path / name).chmod(0o600)
     port = free_port()
     rig, endpoint = f"calsec{port}", f"tcp/127.0.0.1:{port}"
     cfg = daemon_config(tmp_path, rig, port, {"security": {"enabled": True, "operators": ["operator"],

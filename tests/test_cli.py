@@ -28,15 +28,8 @@ def test_every_subcommand_has_help(name, capsys):
 
 # ----------------------------------------------------------------------------- user errors (issue 9, finding 14)
 
-import socket  # noqa: E402
-
+from piezo_hil.testing import free_port as _free_port  # noqa: E402
 from piezo_hil.zenoh_session import open_session  # noqa: E402
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _run(argv, capsys) -> tuple[int, str]:
@@ -93,6 +86,7 @@ def authenticated_listener(tmp_path):
     s = open_session([f"tcp/127.0.0.1:{port}"], None, "peer",
                      {"transport/auth/usrpwd": {"dictionary_file": str(users), "user": "alice", "password": "secret"}})
     (tmp_path / "wrong.pw").write_text("not-the-password\n")
+    (tmp_path / "wrong.pw").chmod(0o600)  # a password file others may read is refused
     try:
         yield f"tcp/127.0.0.1:{port}", tmp_path / "wrong.pw"
     finally:
