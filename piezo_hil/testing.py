@@ -26,6 +26,7 @@ from typing import IO, Any, Callable
 import numpy as np
 
 from .errors import RecordingError
+from .loop.sink import NullSink
 
 __all__ = ["free_port", "DaemonProcess", "MemorySink", "make_model"]
 
@@ -201,7 +202,7 @@ class DaemonProcess:
         self.stop(60.0, check=False)
 
 
-class MemorySink:
+class MemorySink(NullSink):
     """Keeps every block and every callback of a :class:`~piezo_hil.loop.ControlLoop` (a real sink, in memory).
 
     Parameters

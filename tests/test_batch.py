@@ -15,6 +15,7 @@ import pytest
 
 from piezo_hil.batch import BATCH_SAMPLES, BlockBatch, batch_blocks
 from piezo_hil.errors import RecordingError
+from piezo_hil.loop import NullSink
 
 from .test_loop import FS, N, make_loop, running, send
 
@@ -56,7 +57,7 @@ def wait_until(loop, sample: int, timeout_s: float = 30.0) -> None:
         time.sleep(0.002)
 
 
-class OrderSink:
+class OrderSink(NullSink):
     """Checks, on every call, that the samples handed on so far end exactly at the record's sample."""
 
     def __init__(self) -> None:

@@ -13,7 +13,7 @@ from numba import njit
 from ..errors import ModelError
 from ..hysteresis import PIModel
 
-__all__ = ["PIStage", "pi_kernel"]
+__all__ = ["PIStage", "pi_kernel", "carry_play_state"]
 
 
 def _pi_kernel_py(x, thresholds, weights, state, out):
@@ -162,3 +162,21 @@ class PIStage:
         if x.shape != out.shape:
             raise ModelError(f"out: shape {out.shape} must equal the shape of x, {x.shape}")
         pi_kernel(x, self._r, self._h, self._z, out)
+
+
+def carry_play_state(r_old: np.ndarray, z_old: np.ndarray, r_new: np.ndarray) -> np.ndarray:
+    """The actuator-state estimate for a new model's thresholds, from the old model's.
+
+    A play operator's state depends only on its threshold and the voltage history, and is
+    1-Lipschitz in the threshold: equal thresholds (a recalibration over the same range)
+    carry over exactly; other thresholds are interpolated, and beyond the last old one
+    decay with slope 1 towards 0, so the state stays reachable (``|z_i - z_{i-1}| <=
+    r_i - r_{i-1}``) and the next arm starts from the remanence the old model tracked.
+    """
+    r_old, z_old, r_new = (np.asarray(a, dtype=np.float64) for a in (r_old, z_old, r_new))
+    if r_old.shape == r_new.shape and np.array_equal(r_old, r_new):
+        return z_old.copy()
+    z = np.interp(r_new, r_old, z_old)
+    beyond = r_new > r_old[-1]
+    z[beyond] = np.sign(z_old[-1]) * np.maximum(np.abs(z_old[-1]) - (r_new[beyond] - r_old[-1]), 0.0)
+    return z

@@ -1,71 +1,24 @@
-"""The fixed-rate control loop: blocks of samples through the stages, paced, supervised.
-
-Per block of ``block_size`` samples starting at sample ``k`` (all buffers preallocated,
-the stages in one numba call (:mod:`piezo_hil.chain`), no pydantic, no allocation):
-
-    commands due at k  ->  reference generator -> shaper -> PI inverse (or 1/gain)
-    -> limiter (range, slew)  ->  driver.write_block(k) -> driver.read_block(k)
-    -> sensor check  ->  sink.on_block(k, ...)  (telemetry, recording)
-
-A paced loop hands every block to the sink at once; an unpaced one gathers up to
-:data:`~piezo_hil.batch.BATCH_SAMPLES` samples per ``on_block`` call, handed on earlier
-before anything else reaches the sink (:mod:`piezo_hil.batch`).
-
-When not armed (disarmed, faulted, or ramping down) the chain is replaced by the ramp
-to 0 V, still through the limiter, so the slew limit holds on every path. Arming starts
-the chain at the voltage on the actuator; switching the compensation or the shaper while
-armed does too, and fades the difference out over ``compensation.transfer_ms``
-(:func:`piezo_hil.chain.start_transfer`).
-
-States: ``disarmed`` (0 V), ``armed``, ``fault`` (0 V, waits for ``arm`` or ``disarm``).
-A fault (driver error, sensor invalid or stuck beyond the configured count, an overrun
-past the buffer, the I/O watchdog, a recording failure, an internal error) ramps the
-output linearly to 0 V in ``safety.ramp_ms``, starting at the next block; the fault is
-handed to the sink (published and recorded) with its cause.
-
-Commands come from other threads through :meth:`ControlLoop.submit`, which prepares them
-off the loop thread (programs, shaper designs, model files), queues them (bounded; the
-excess is shed with a counted reason), and blocks until the loop applies them at a block
-boundary; the reply's ``sample`` is the first sample they affect. A bad command changes
-nothing. Commands apply in the order they arrived (their :meth:`~ControlLoop.ticket`);
-``arm`` while the output ramps to 0 V is refused.
-
-``disarm`` is the emergency stop: never shed, never queued behind other commands. It
-bypasses the queue (a flag the loop checks at every block boundary and while it sleeps),
-is applied at the next boundary whatever waits, and is final: every command that arrived
-before it and is not applied yet (queued, or still being prepared) is cancelled with
-``{"ok": false, "error": "cancelled by disarm: ...", "cancelled": "disarm"}``.
-
-Timing: a driver with ``self_clocked = True`` paces the loop; otherwise a software clock
-releases block ``k`` when its last sample is due, ``t0 + (k + n) / fs`` (sleep, then a
-short spin), or nothing waits (``pacing.enabled = false``). Lateness is measured per
-block; a block more than one block period late is counted late (flag ``late``); beyond
-``overrun.buffer_ms`` the samples not covered in time are counted lost, the clock is
-resynchronised, and ``overrun.action`` decides whether that is a fault. Sample indices
-stay contiguous: a block the driver refused (a failed write) is redone at the same index
-and its samples are counted lost.
-"""
+"""The control loop's core: the block cycle and the state machine (see :mod:`piezo_hil.loop`)."""
 
 from __future__ import annotations
 
 import collections
 import gc
 import itertools
+import logging
 import math
 import sys
 import threading
 import time
-import traceback
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
-from numba import njit
 
-from . import telemetry as T
-from .batch import BlockBatch, batch_blocks
-from .chain import chain_scratch, compensate_block, output_block, start_transfer, undo_block
-from .commands import (
+from .. import telemetry as T
+from ..batch import BlockBatch, batch_blocks
+from ..chain import chain_scratch, compensate_block, output_block, start_transfer, undo_block
+from ..commands import (
     Arm,
     CommandLimits,
     Disarm,
@@ -81,15 +34,21 @@ from .commands import (
     error_reply,
     shaper_mode_error,
 )
-from .config import DaemonConfig
-from .driver import Driver
-from .errors import CommandError, ConfigError, ModelError, PiezoHilError, RecordingError
-from .modelfile import CompensationModel, load_model, model_to_dict
-from .reference import ReferenceGenerator, hold_program, sine_program, trajectory_program
-from .shaping import Shaper, shaper, shaper_names
-from .stages import LimiterStage, PIStage, ShaperStage
+from ..config import DaemonConfig
+from ..driver import Driver
+from ..errors import CommandError, ConfigError, ModelError, PiezoHilError, RecordingError
+from ..modelfile import CompensationModel, load_model, model_to_dict
+from ..reference import ReferenceGenerator, hold_program, sine_program, trajectory_program
+from ..shaping import Shaper, shaper, shaper_names
+from ..stages import LimiterStage, PIStage, ShaperStage
+from ..stages.idle import idle_kernel
+from ..stages.pi import carry_play_state
+from ..stages.sensor import sensor_kernel
+from .sink import LoopSink, NullSink
 
-__all__ = ["ControlLoop", "LoopSink", "NullSink", "PendingCommand", "STATES", "LATENESS_BIN_US"]
+__all__ = ["ControlLoop", "PendingCommand", "STATES", "LATENESS_BIN_US"]
+
+log = logging.getLogger("piezo_hil.loop")
 
 STATES = ("disarmed", "armed", "fault")
 """Loop states, as published."""
@@ -97,168 +56,6 @@ STATES = ("disarmed", "armed", "fault")
 LATENESS_BIN_US = 10.0
 """Resolution of the lateness histogram (us); it spans 0 to 100 ms, the rest overflows."""
 _N_BINS = 10_000
-
-
-class LoopSink(Protocol):
-    """Where the loop's output goes (telemetry, recording). Called on the loop thread only.
-
-    ``on_block`` receives the loop's buffers: copy or serialise them before returning.
-    ``open_run`` returns the run file's path, or raises :class:`RecordingError` (the arm or
-    cut is refused); a :class:`RecordingError` from ``on_block`` faults the loop.
-    """
-
-    def on_block(self, first_sample: int, reference_um: np.ndarray, shaped_um: np.ndarray,
-                 voltage_v: np.ndarray, deflection_um: np.ndarray, flags: np.ndarray) -> None: ...
-
-    def prepare_run(self, label: str, models: dict[str, Any]) -> Any:
-        """Create the next run file off the loop thread (file system work); returns a token
-        for :meth:`open_run` / :meth:`discard_run`, or raises :class:`RecordingError`."""
-
-    def open_run(self, label: str, first_sample: int, models: dict[str, Any], prepared: Any = None) -> str: ...
-
-    def discard_run(self, prepared: Any) -> None:
-        """Drop a prepared run that will not be used (its command was refused or withdrawn)."""
-
-    def close_run(self, last_sample: int, reason: str, stats: dict[str, Any]) -> None: ...
-
-    def on_command(self, record: dict[str, Any]) -> None:
-        """``record`` = ``{"command": dict, "reply": dict, "sample": int}``."""
-
-    def on_fault(self, fault: dict[str, Any]) -> None: ...
-
-    def on_event(self, event: dict[str, Any]) -> None: ...
-
-    def on_status(self, status: dict[str, Any]) -> None: ...
-
-    def on_stats(self, stats: dict[str, Any]) -> None: ...
-
-    def status_fields(self) -> dict[str, Any]:
-        """Extra fields of the status (e.g. the recording's), merged into :meth:`ControlLoop.status`."""
-
-
-class NullSink:
-    """A sink that drops everything (no telemetry, no recording)."""
-
-    def on_block(self, first_sample, reference_um, shaped_um, voltage_v, deflection_um, flags) -> None:
-        pass
-
-    def prepare_run(self, label: str, models: dict[str, Any]) -> Any:
-        return None
-
-    def open_run(self, label: str, first_sample: int, models: dict[str, Any], prepared: Any = None) -> str:
-        return ""
-
-    def discard_run(self, prepared: Any) -> None:
-        pass
-
-    def close_run(self, last_sample: int, reason: str, stats: dict[str, Any]) -> None:
-        pass
-
-    def on_command(self, record) -> None:
-        pass
-
-    def on_fault(self, fault) -> None:
-        pass
-
-    def on_event(self, event) -> None:
-        pass
-
-    def on_status(self, status) -> None:
-        pass
-
-    def on_stats(self, stats) -> None:
-        pass
-
-    def status_fields(self) -> dict[str, Any]:
-        return {}
-
-
-# ------------------------------------------------------------------------------ kernels
-
-
-def _idle_kernel_py(v0, j0, n_ramp, ref_value, shaped_value, base_flags, ramp_flag, ref, shaped, vcmd, flags):
-    """The not-armed block: a linear ramp from ``v0`` to 0 V over ``n_ramp`` samples, then 0 V.
-
-    Sample ``j`` of the ramp (``j = j0 + i``) commands ``v0 (1 - (j + 1) / n_ramp)``; the
-    reference and shaped signals hold ``ref_value`` / ``shaped_value``.
-    """
-    for i in range(vcmd.shape[0]):
-        j = j0 + i
-        if j < 0:
-            vcmd[i] = v0
-            flags[i] = base_flags | ramp_flag
-        elif j < n_ramp:
-            vcmd[i] = v0 * (1.0 - (j + 1.0) / n_ramp)
-            flags[i] = base_flags | ramp_flag
-        else:
-            vcmd[i] = 0.0
-            flags[i] = base_flags
-        ref[i] = ref_value
-        shaped[i] = shaped_value
-
-
-def _sensor_kernel_py(x, lo, hi, limit, max_invalid, stuck_limit, state, invalid_flag, flags):
-    """Check one block of sensor samples.
-
-    ``state`` = ``[consecutive invalid, consecutive identical, last valid value, total
-    invalid]``, carried across blocks. Invalid (nan or outside ``[lo, hi]``) samples get
-    ``invalid_flag``. Returns 3 if a valid sample's magnitude exceeds ``limit`` (the rig's
-    deflection envelope), else 1 if the invalid run exceeded ``max_invalid``, 2 if the
-    identical run exceeded ``stuck_limit`` (when > 0), else 0.
-    """
-    bad = state[0]
-    same = state[1]
-    last = state[2]
-    total = state[3]
-    code = 0
-    for i in range(x.shape[0]):
-        v = x[i]
-        if v >= lo and v <= hi:
-            bad = 0.0
-            if v == last:
-                same += 1.0
-            else:
-                same = 0.0
-            last = v
-            if abs(v) > limit:
-                code = 3
-        else:
-            bad += 1.0
-            total += 1.0
-            flags[i] |= invalid_flag
-        if code == 3:
-            pass
-        elif bad > max_invalid:
-            code = 1
-        elif stuck_limit > 0 and same >= stuck_limit and code == 0:
-            code = 2
-    state[0] = bad
-    state[1] = same
-    state[2] = last
-    state[3] = total
-    return code
-
-
-def _carry_play_state(r_old: np.ndarray, z_old: np.ndarray, r_new: np.ndarray) -> np.ndarray:
-    """The actuator-state estimate for a new model's thresholds, from the old model's.
-
-    A play operator's state depends only on its threshold and the voltage history, and is
-    1-Lipschitz in the threshold: equal thresholds (a recalibration over the same range)
-    carry over exactly; other thresholds are interpolated, and beyond the last old one
-    decay with slope 1 towards 0, so the state stays reachable (``|z_i - z_{i-1}| <=
-    r_i - r_{i-1}``) and the next arm starts from the remanence the old model tracked.
-    """
-    r_old, z_old, r_new = (np.asarray(a, dtype=np.float64) for a in (r_old, z_old, r_new))
-    if r_old.shape == r_new.shape and np.array_equal(r_old, r_new):
-        return z_old.copy()
-    z = np.interp(r_new, r_old, z_old)
-    beyond = r_new > r_old[-1]
-    z[beyond] = np.sign(z_old[-1]) * np.maximum(np.abs(z_old[-1]) - (r_new[beyond] - r_old[-1]), 0.0)
-    return z
-
-
-_idle_kernel = njit(cache=True)(_idle_kernel_py)
-_sensor_kernel = njit(cache=True)(_sensor_kernel_py)
 
 
 # ------------------------------------------------------------------------------ commands
@@ -292,7 +89,7 @@ class PendingCommand:
             try:
                 self._on_done(self)
             except Exception:
-                traceback.print_exc(file=sys.stderr)
+                log.exception("a command's reply callback failed")
 
     def _claim(self) -> bool:
         """Loop side: take the command for applying (False if the caller gave up)."""
@@ -731,11 +528,8 @@ class ControlLoop:
     def _prepare_run(self, label: str) -> Any:
         """The next run file, created on the caller's thread (the loop thread must not wait for
         the file system: creating a file and checking the folder can take tens of ms)."""
-        prepare = getattr(self.sink, "prepare_run", None)
-        if prepare is None:
-            return None
         model = self._model
-        token = prepare(label, {"compensation": model_to_dict(model)})
+        token = self.sink.prepare_run(label, {"compensation": model_to_dict(model)})
         return None if token is None else _PreparedRun(token, label, model)
 
     def external_fault(self, cause: str | None, kind: str = "external") -> None:
@@ -897,9 +691,9 @@ class ControlLoop:
         stage = ShaperStage(self._shaper_stage.shaper, self._fs, self._shaper_stage.history)
         compensate_block(gen, stage, PIStage(self._model.pi), self._inv_gain, limiter, tracker, 0, 0,
                          x, out, out2, flags, scratch)
-        _idle_kernel(0.0, 0, self._ramp_n, 0.0, 0.0, 0, T.FLAG_RAMPING, x, out, out2, flags)
+        idle_kernel(0.0, 0, self._ramp_n, 0.0, 0.0, 0, T.FLAG_RAMPING, x, out, out2, flags)
         output_block(limiter, tracker, x, out, flags, scratch)
-        _sensor_kernel(out3, -1.0, 1.0, 1.0, 1.0, 0.0, np.zeros(4), T.FLAG_SENSOR_INVALID, flags)
+        sensor_kernel(out3, -1.0, 1.0, 1.0, 1.0, 0.0, np.zeros(4), T.FLAG_SENSOR_INVALID, flags)
 
     def _block(self, k: int, late_flag: int) -> None:
         if self._disarm_pending or self._inbox:
@@ -921,7 +715,7 @@ class ControlLoop:
                 self._non_finite(k, bad, rows)  # the block becomes the start of the ramp to 0 V
         if not self._armed:
             base = late_flag | (T.FLAG_FAULT if self.state == "fault" else 0)
-            _idle_kernel(self._ramp_v0, k - self._ramp_start, self._ramp_n, self._hold_ref, self._hold_shaped,
+            idle_kernel(self._ramp_v0, k - self._ramp_start, self._ramp_n, self._hold_ref, self._hold_shaped,
                          base, T.FLAG_RAMPING, ref, shaped, self._vcmd, flags)
             output_block(self._limiter, self._tracker, self._vcmd, volt, flags, scratch)
         driver = self.driver
@@ -952,7 +746,7 @@ class ControlLoop:
         io = time.monotonic() - t_io
         if io > self._io_max_s:
             self._io_max_s = io
-        code = _sensor_kernel(defl, self._sensor_lo, self._sensor_hi, self._deflection_limit, self._max_invalid,
+        code = sensor_kernel(defl, self._sensor_lo, self._sensor_hi, self._deflection_limit, self._max_invalid,
                               self._stuck, self._sensor_state, T.FLAG_SENSOR_INVALID, flags)
         if self._armed:
             if code == 3:
@@ -1017,7 +811,7 @@ class ControlLoop:
         except Exception as err:
             self._sink_errors += 1
             if self._sink_errors <= 3:
-                print(f"piezo-hil: sink error at sample {k}: {err!r}", file=sys.stderr)
+                log.error("sink error at sample %d: %r", k, err)
 
     # ------------------------------------------------------------------ timing faults
 
@@ -1036,7 +830,7 @@ class ControlLoop:
     def _internal_error(self, err: Exception) -> None:
         self._internal_errors += 1
         if self._internal_errors <= 3:
-            traceback.print_exc(file=sys.stderr)
+            log.exception("internal error at sample %d", self._sample)
         if self._written > self._sample:  # the block went out but was not published
             self._lost += self._written - self._sample
             self._sample = self._written
@@ -1120,7 +914,7 @@ class ControlLoop:
             self.sink.close_run(self._sample - 1, reason, self.stats())
         except Exception as err:
             self._sink_errors += 1
-            print(f"piezo-hil: closing run {run.get('path')} failed: {err}", file=sys.stderr)
+            log.error("closing run %s failed: %s", run.get("path"), err)
 
     def _open_run(self, label: str, k: int, prepared: _PreparedRun | None = None) -> str:
         if self._batch.blocks:  # the samples before the run go to no run
@@ -1144,7 +938,7 @@ class ControlLoop:
                 self.sink.discard_run(prepared.token)
             except Exception as err:
                 self._sink_errors += 1
-                print(f"piezo-hil: discarding a prepared run failed: {err!r}", file=sys.stderr)
+                log.error("discarding a prepared run failed: %r", err)
 
     def _event(self, k: int, kind: str, **fields: Any) -> None:
         self._safe_sink("on_event", {"event": kind, "sample": k, **fields})
@@ -1161,7 +955,7 @@ class ControlLoop:
         except Exception as err:
             self._sink_errors += 1
             if self._sink_errors <= 3:
-                print(f"piezo-hil: sink.{method} failed: {err!r}", file=sys.stderr)
+                log.error("sink.%s failed: %r", method, err)
 
     # ------------------------------------------------------------------ applying commands
 
@@ -1306,7 +1100,7 @@ class ControlLoop:
                 raise CommandError("refused: the shaper changed while the model file was read; send reload_model again")
             # what can fail comes first, so a refused reload changes nothing
             model = prepared.model
-            state = _carry_play_state(self._model.pi.thresholds, self._tracker.state, model.pi.thresholds)
+            state = carry_play_state(self._model.pi.thresholds, self._tracker.state, model.pi.thresholds)
             self._install_model(model, prepared.path, state)
             self._shaper_stage = prepared.stage
             self._shaper_stage.reset(self._hold_ref)
@@ -1481,10 +1275,7 @@ class ControlLoop:
         }
 
     def _sink_status(self) -> dict[str, Any]:
-        fields = getattr(self.sink, "status_fields", None)
-        if fields is None:
-            return {}
         try:
-            return dict(fields())
+            return dict(self.sink.status_fields())
         except Exception as err:
             return {"sink_status_error": f"{type(err).__name__}: {err}"}
