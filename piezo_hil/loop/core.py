@@ -44,6 +44,7 @@ from ..stages import LimiterStage, PIStage, ShaperStage
 from ..stages.idle import idle_kernel
 from ..stages.pi import carry_play_state
 from ..stages.sensor import sensor_kernel
+from .pacing import LATENESS_BIN_US, Pacing
 from .sink import LoopSink, NullSink
 
 __all__ = ["ControlLoop", "PendingCommand", "STATES", "LATENESS_BIN_US"]
@@ -53,9 +54,6 @@ log = logging.getLogger("piezo_hil.loop")
 STATES = ("disarmed", "armed", "fault")
 """Loop states, as published."""
 
-LATENESS_BIN_US = 10.0
-"""Resolution of the lateness histogram (us); it spans 0 to 100 ms, the rest overflows."""
-_N_BINS = 10_000
 
 
 # ------------------------------------------------------------------------------ commands
@@ -197,10 +195,10 @@ class ControlLoop:
         self._dt = 1.0 / fs
         self._block_s = n / fs
         self._ramp_n = config.ramp_samples
-        self._set_pacing()
+        self._pacing = Pacing(config, n, fs)
         # buffers: the signals the sink sees are rows of a batch (one row per block when paced)
         self._batch = BlockBatch(n, batch_blocks(n, paced=False))
-        self._batch.set_limit(batch_blocks(n, self._pace != "none"))
+        self._set_pacing()
         self._cur = self._batch.rows[0]  # the rows of the block computed last
         self._vcmd = np.zeros(n)
         lim = config.limits
@@ -266,22 +264,11 @@ class ControlLoop:
                           "cancelled": 0}
         self._shed_reasons: collections.Counter[str] = collections.Counter()
         # timing and statistics
-        self._t_anchor = 0.0
-        self._k_anchor = 0
-        self._spin_s = config.pacing.spin_us * 1e-6
-        self._buffer_s = config.overrun.buffer_ms * 1e-3
         self._io_timeout_s = config.watchdog.io_timeout_ms * 1e-3
         self._health_every_s = config.watchdog.health_interval_ms * 1e-3
         self._status_every_s = 1.0 / config.status.rate_hz
         self._stats_every_s = config.status.stats_interval_s
-        self._hist = np.zeros(_N_BINS + 1, np.int64)
-        self._blocks = 0
-        self._late_blocks = 0
-        self._worst_late_s = 0.0
         self._lost = 0
-        self._overruns = 0
-        self._work_sum_s = 0.0
-        self._work_max_s = 0.0
         self._io_max_s = 0.0
         self._driver_errors = 0
         self._sink_errors = 0
@@ -577,11 +564,11 @@ class ControlLoop:
         mono = time.monotonic
         now = mono()
         self._started_at = now
-        self._t_anchor, self._k_anchor = now, self._sample
+        pacing = self._pacing
+        pacing.anchor(now, self._sample)
         next_status = now
         next_stats = now + self._stats_every_s
         next_health = now
-        n = self._n
         shutting_down = False
         give_up = math.inf
         try:
@@ -597,28 +584,21 @@ class ControlLoop:
                         break
                 # ---- pacing and lateness
                 self._budget = self._max_per_block  # commands applied for this block, waiting included
-                if self._blocks == 1:  # the first block loads the driver's kernels: the clock starts after it
-                    self._t_anchor, self._k_anchor = mono(), k
-                expected = self._t_anchor + (k - self._k_anchor + n) * self._dt
+                if pacing.blocks == 1:  # the first block loads the driver's kernels: the clock starts after it
+                    pacing.anchor(mono(), k)
+                expected = pacing.due(k)
                 now = mono()
-                if self._pace == "software" and now < expected:
-                    self._wait_until(expected - self._spin_s, k)
+                if pacing.mode == "software" and now < expected:
+                    self._wait_until(expected - pacing.spin_s, k)
                     while mono() < expected:
                         pass
                     now = mono()
                 late_flag = 0
-                if self._pace != "none" and self._blocks > 0:
-                    lateness = now - expected
-                    if lateness < 0.0:  # a driver clock ran ahead of the estimate: re-anchor
-                        self._t_anchor += lateness
-                        lateness = 0.0
-                    self._hist[min(int(lateness * 1e5), _N_BINS)] += 1
-                    if lateness > self._block_s:
-                        self._late_blocks += 1
+                if pacing.mode != "none" and pacing.blocks > 0:
+                    lateness = pacing.record(now, expected)
+                    if lateness > pacing.block_s:
                         late_flag = T.FLAG_LATE
-                        if lateness > self._worst_late_s:
-                            self._worst_late_s = lateness
-                        if lateness > self._buffer_s:
+                        if lateness > pacing.buffer_s:
                             self._overrun(k, lateness, now)
                 # ---- one block
                 try:
@@ -626,11 +606,7 @@ class ControlLoop:
                 except Exception as err:  # the loop never dies of a bug: fault and carry on
                     self._internal_error(err)
                 end = mono()
-                work = end - now
-                self._work_sum_s += work
-                if work > self._work_max_s:
-                    self._work_max_s = work
-                self._blocks += 1
+                pacing.block_done(end - now)
                 # ---- housekeeping, a few times a second
                 if end >= next_health:
                     next_health = end + self._health_every_s
@@ -653,11 +629,9 @@ class ControlLoop:
             self.driver.close()
 
     def _set_pacing(self) -> None:
-        self._self_clocked = bool(getattr(self.driver, "self_clocked", False))
-        self._pace = "driver" if self._self_clocked else ("software" if self.config.pacing.enabled else "none")
-        batch = getattr(self, "_batch", None)
-        if batch is not None:  # a paced loop hands every block on at once; an unpaced one gathers them
-            batch.set_limit(batch_blocks(self._n, self._pace != "none"))
+        mode = self._pacing.set_mode(bool(getattr(self.driver, "self_clocked", False)))
+        # a paced loop hands every block on at once; an unpaced one gathers them
+        self._batch.set_limit(batch_blocks(self._n, mode != "none"))
 
     def _wait_until(self, t: float, k: int) -> None:
         """Sleep until monotonic time ``t``; a command arriving meanwhile is applied at once.
@@ -727,10 +701,10 @@ class ControlLoop:
             undo_block(self._limiter, self._tracker, scratch)
             self._lost += self._n
             self._driver_errors += 1
-            self._t_anchor += self._block_s  # the clock moved on without samples
+            self._pacing.skip_block()
             self._io_error = f"write_block failed at sample {k}: {err}"
             self._fault_now(k, "driver", self._io_error, k)
-            if self._pace == "none":
+            if self._pacing.mode == "none":
                 time.sleep(self._block_s)  # no hot loop on a driver that keeps failing
             return
         self._written = k + self._n
@@ -816,13 +790,9 @@ class ControlLoop:
     # ------------------------------------------------------------------ timing faults
 
     def _overrun(self, k: int, lateness: float, now: float) -> None:
-        lost = int(round(lateness * self._fs))
+        lost, text = self._pacing.resync(k, lateness, now)
         self._lost += lost
-        self._overruns += 1
-        self._t_anchor = now - (k - self._k_anchor + self._n) * self._dt  # resynchronise
-        text = (f"block at sample {k} started {lateness * 1e3:.1f} ms late, beyond overrun.buffer_ms = "
-                f"{self.config.overrun.buffer_ms}; {lost} samples lost, clock resynchronised")
-        if self.config.overrun.action == "fault" and (self._armed or self._ramping):
+        if self._pacing.overrun_faults and (self._armed or self._ramping):
             self._fault_now(k, "overrun", text, k)
         else:
             self._event(k, "overrun", detail=text, lost_samples=lost)
@@ -1195,48 +1165,28 @@ class ControlLoop:
         }
 
     def lateness_percentiles_us(self, quantiles=(0.5, 0.99, 0.999)) -> dict[str, float | None]:
-        """Block lateness percentiles (us, upper bin edge, resolution :data:`LATENESS_BIN_US`).
-
-        ``max`` is the worst lateness of any block: exact for a late block (more than one
-        block period), else the upper edge of the highest occupied bin.
-        """
-        hist = self._hist
-        total = int(hist.sum())
-        out: dict[str, float | None] = {}
-        cum = np.cumsum(hist)
-        for q in quantiles:
-            name = "p" + f"{q * 100:g}".replace(".", "")
-            if total == 0:
-                out[name] = None
-                continue
-            idx = int(np.searchsorted(cum, math.ceil(q * total)))
-            out[name] = (idx + 1) * LATENESS_BIN_US
-        if total == 0:
-            out["max"] = None
-        elif self._worst_late_s > 0.0:
-            out["max"] = self._worst_late_s * 1e6
-        else:
-            out["max"] = (int(np.flatnonzero(hist)[-1]) + 1) * LATENESS_BIN_US
-        return out
+        """Block lateness percentiles (us); see :meth:`piezo_hil.loop.pacing.Pacing.percentiles_us`."""
+        return self._pacing.percentiles_us(quantiles)
 
     def stats(self) -> dict[str, Any]:
         """Loop statistics (published in status, recorded in runs)."""
-        blocks = max(1, self._blocks)
+        pacing = self._pacing
+        blocks = max(1, pacing.blocks)
         elapsed = time.monotonic() - self._started_at if self._started_at else 0.0
         return {
             "sample": self._sample,
-            "blocks": self._blocks,
-            "pacing": self._pace,
+            "blocks": pacing.blocks,
+            "pacing": pacing.mode,
             "elapsed_s": elapsed,
-            "samples_per_s": (self._blocks * self._n / elapsed) if elapsed > 0 else None,
-            "late_blocks": self._late_blocks,
-            "worst_lateness_us": self._worst_late_s * 1e6 if self._pace != "none" else None,
-            "lateness_us": self.lateness_percentiles_us() if self._pace != "none" else None,
+            "samples_per_s": (pacing.blocks * self._n / elapsed) if elapsed > 0 else None,
+            "late_blocks": pacing.late_blocks,
+            "worst_lateness_us": pacing.worst_late_s * 1e6 if pacing.mode != "none" else None,
+            "lateness_us": pacing.percentiles_us() if pacing.mode != "none" else None,
             "lost_samples": self._lost,
             "repeated_samples": 0,
-            "overruns": self._overruns,
-            "work_us_mean": self._work_sum_s / blocks * 1e6,
-            "work_us_max": self._work_max_s * 1e6,
+            "overruns": pacing.overruns,
+            "work_us_mean": pacing.work_sum_s / blocks * 1e6,
+            "work_us_max": pacing.work_max_s * 1e6,
             "io_us_max": self._io_max_s * 1e6,
             "driver_errors": self._driver_errors,
             "sink_errors": self._sink_errors,
