@@ -51,7 +51,8 @@ from ..stages.idle import idle_kernel_py as _idle_kernel_py
 from ..stages.pi import carry_play_state as _carry_play_state
 from ..stages.sensor import sensor_kernel as _sensor_kernel
 from ..stages.sensor import sensor_kernel_py as _sensor_kernel_py
-from .core import LATENESS_BIN_US, STATES, ControlLoop, PendingCommand
+from .core import STATES, ControlLoop, PendingCommand
+from .pacing import LATENESS_BIN_US
 from .sink import LoopSink, NullSink
 
 __all__ = ["ControlLoop", "LoopSink", "NullSink", "PendingCommand", "STATES", "LATENESS_BIN_US"]

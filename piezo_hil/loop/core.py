@@ -2,13 +2,10 @@
 
 from __future__ import annotations
 
-import collections
 import gc
-import itertools
 import logging
 import math
 import sys
-import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -44,10 +41,12 @@ from ..stages import LimiterStage, PIStage, ShaperStage
 from ..stages.idle import idle_kernel
 from ..stages.pi import carry_play_state
 from ..stages.sensor import sensor_kernel
-from .pacing import LATENESS_BIN_US, Pacing
+from .inbox import CommandInbox, PendingCommand, cancelled_reply
+from .pacing import Pacing
 from .sink import LoopSink, NullSink
+from .stats import LoopCounters, driver_health, loop_status, model_info, shaper_info
 
-__all__ = ["ControlLoop", "PendingCommand", "STATES", "LATENESS_BIN_US"]
+__all__ = ["ControlLoop", "PendingCommand", "STATES"]
 
 log = logging.getLogger("piezo_hil.loop")
 
@@ -59,77 +58,7 @@ STATES = ("disarmed", "armed", "fault")
 # ------------------------------------------------------------------------------ commands
 
 
-class PendingCommand:
-    """A command on its way to the loop; :meth:`wait` returns its reply.
-
-    ``on_done(pending)``, if given, is called once the reply exists, on the thread that
-    produced it (the loop's, or the submitter's for a command refused or shed at once):
-    it must be quick (e.g. hand the reply to another thread).
-    """
-
-    __slots__ = ("command", "prepared", "reply", "ticket", "_event", "_lock", "_cancelled", "_on_done")
-
-    def __init__(self, command: Any, prepared: Any = None, reply: dict | None = None, on_done=None,
-                 ticket: int = 0) -> None:
-        self.command = command
-        self.prepared = prepared
-        self.reply = reply
-        self.ticket = ticket
-        self._event = threading.Event()
-        self._lock = threading.Lock()
-        self._cancelled = False
-        self._on_done = on_done
-        if reply is not None:
-            self._event.set()
-
-    def _notify(self) -> None:
-        if self._on_done is not None:
-            try:
-                self._on_done(self)
-            except Exception:
-                log.exception("a command's reply callback failed")
-
-    def _claim(self) -> bool:
-        """Loop side: take the command for applying (False if the caller gave up)."""
-        self._lock.acquire()
-        if self._cancelled:
-            self._lock.release()
-            return False
-        return True
-
-    def _finish(self, reply: dict) -> None:
-        self.reply = reply
-        self._event.set()
-        self._lock.release()
-        self._notify()
-
-    def done(self) -> bool:
-        """True once the reply exists."""
-        return self._event.is_set()
-
-    def wait(self, timeout_s: float | None = None) -> dict:
-        """The reply; after ``timeout_s`` the command is withdrawn and an error returned."""
-        if self._event.wait(timeout_s):
-            return self.reply  # type: ignore[return-value]
-        return self.cancel(f"timeout: the loop did not handle the command within {timeout_s} s; nothing was changed")
-
-    def cancel(self, error: str) -> dict:
-        """Withdraw the command unless the loop has handled it; returns the reply either way."""
-        with self._lock:
-            if self.reply is not None:
-                return self.reply
-            self._cancelled = True
-            self.reply = error_reply(error)
-            self._event.set()
-        return self.reply
-
-
 _STATUS_RECORD_KEYS = ("ok", "sample", "state")
-
-
-def _cancelled_reply(**fields: Any) -> dict[str, Any]:
-    return error_reply("cancelled by disarm: a disarm arrived after this command and before the loop applied it; "
-                       "nothing was changed", cancelled="disarm", **fields)
 
 
 class _PreparedRun:
@@ -148,14 +77,6 @@ class _PreparedModel:
 
     def __init__(self, model: CompensationModel, path: str, stage: ShaperStage, shaper_key: tuple) -> None:
         self.model, self.path, self.stage, self.shaper_key = model, path, stage, shaper_key
-
-
-def _shaper_info(s: Shaper, stage: ShaperStage | None = None) -> dict[str, Any]:
-    info: dict[str, Any] = {"name": s.name, "impulses": s.impulses, "omega_n_rad_s": s.omega_n, "zeta": s.zeta,
-                            "duration_s": s.duration}
-    if stage is not None:
-        info["delay_samples"] = int(stage.delays[-1])
-    return info
 
 
 # ------------------------------------------------------------------------------ the loop
@@ -246,35 +167,17 @@ class ControlLoop:
         self._running = False
         # commands
         cc = config.commands
-        self._inbox: collections.deque[PendingCommand] = collections.deque()
-        self._inbox_lock = threading.Lock()
-        self._wake = threading.Event()  # set when a command arrives: the sleeping loop applies it at once
+        self._inbox = CommandInbox(cc.queue_size, cc.max_per_block,
+                                   stopped=lambda: not self._running and self._stop_requested)
         self.waiting = False
         """True while the loop applies commands between blocks, with time to spare (reply callbacks
         may then do their I/O on the loop thread)."""
-        self._tickets = itertools.count(1)  # arrival order; next() is atomic under the GIL
-        self._disarms: list[PendingCommand] = []  # under the inbox lock, outside the queue
-        self._disarm_ticket = 0  # the latest disarm's ticket: commands that arrived before it are cancelled
-        self._disarm_pending = False  # read lock-free by the loop at every block boundary
-        self._queue_size = cc.queue_size
-        self._max_per_block = cc.max_per_block
-        self._budget = cc.max_per_block
-        # received / invalid / shed: submitting threads, under the inbox lock; the rest: the loop thread
-        self._counters = {"received": 0, "invalid": 0, "applied": 0, "refused": 0, "shed": 0, "timeouts": 0,
-                          "cancelled": 0}
-        self._shed_reasons: collections.Counter[str] = collections.Counter()
         # timing and statistics
         self._io_timeout_s = config.watchdog.io_timeout_ms * 1e-3
         self._health_every_s = config.watchdog.health_interval_ms * 1e-3
         self._status_every_s = 1.0 / config.status.rate_hz
         self._stats_every_s = config.status.stats_interval_s
-        self._lost = 0
-        self._io_max_s = 0.0
-        self._driver_errors = 0
-        self._sink_errors = 0
-        self._internal_errors = 0
-        self._faults_total = 0
-        self._started_at = 0.0
+        self._count = LoopCounters()
         self._driver_health: dict[str, Any] = {"ok": True, "message": "not polled yet", "details": {}}
 
     # ------------------------------------------------------------------ model and shaper
@@ -372,7 +275,7 @@ class ControlLoop:
         """An arrival ticket (thread-safe, increasing): take it when a command arrives, before
         parsing it, and pass it to :meth:`submit_nowait`. A command whose ticket is older than
         a disarm's is cancelled, whenever it reaches the loop."""
-        return next(self._tickets)
+        return self._inbox.ticket()
 
     def submit_nowait(self, command: Any, on_done=None, ticket: int | None = None) -> PendingCommand:
         """Queue a parsed command; the returned :class:`PendingCommand` gets the reply.
@@ -395,39 +298,15 @@ class ControlLoop:
             pending._notify()
             return pending
         pending = PendingCommand(command, prepared, on_done=on_done, ticket=ticket)
-        shed = None
-        with self._inbox_lock:
-            self._counters["received"] += 1
-            if ticket < self._disarm_ticket:  # a disarm arrived while this one was prepared
-                self._counters["cancelled"] += 1
-                pending.reply = _cancelled_reply()
-                pending._event.set()
-                shed = pending
-            elif not self._running and self._stop_requested:
-                shed = self._shed(pending, "stopping", "the daemon is shutting down")
-            elif len(self._inbox) >= self._queue_size:
-                shed = self._shed(pending, "queue_full",
-                                  f"command queue full ({self._queue_size} waiting, commands.queue_size); retry later")
-            else:
-                self._inbox.append(pending)
-                self._wake.set()
-        if shed is not None:
-            self._discard_unused(shed)
-            shed._notify()
+        if not self._inbox.put(pending):  # shed, or cancelled by a disarm that arrived meanwhile
+            self._discard_unused(pending)
+            pending._notify()
         return pending
 
     def _submit_disarm(self, command: Disarm, on_done, ticket: int) -> PendingCommand:
         pending = PendingCommand(command, on_done=on_done, ticket=ticket)
-        with self._inbox_lock:
-            self._counters["received"] += 1
-            self._disarm_ticket = max(self._disarm_ticket, ticket)
-            stopped = not self._running and self._stop_requested
-            if not stopped:  # the loop applies it at the next boundary, or when it drains at the end
-                self._disarms.append(pending)
-                self._disarm_pending = True
-                self._wake.set()
-        if stopped:  # run() ramped the output to 0 V before it returned
-            self._counters["applied"] += 1
+        if not self._inbox.put_disarm(pending):  # run() ramped the output to 0 V before it returned
+            self._inbox.counters["applied"] += 1
             pending.reply = {"ok": True, "sample": self._sample, "state": "disarmed", "previous_state": self.state,
                              "note": "the loop has stopped; the output ramped to 0 V"}
             pending._event.set()
@@ -436,29 +315,11 @@ class ControlLoop:
 
     def record_refused(self, command: dict[str, Any], reply: dict[str, Any]) -> None:
         """Count a command refused before reaching the loop (``invalid``), and record it at the next boundary."""
-        with self._inbox_lock:
-            self._counters["received"] += 1
-            self._counters["invalid"] += 1
-            if len(self._inbox) < self._queue_size:
-                self._inbox.append(PendingCommand(command, reply=reply))
-                self._wake.set()
-            else:
-                self._shed_reasons["unrecorded_refusal"] += 1
+        self._inbox.record_refused(command, reply)
 
     def shed(self, reason: str, text: str) -> dict[str, Any]:
         """Count a command shed before it was even parsed (e.g. by a rate limit); returns its reply."""
-        with self._inbox_lock:
-            self._counters["received"] += 1
-            self._counters["shed"] += 1
-            self._shed_reasons[reason] += 1
-        return error_reply(f"shed: {text}", shed=reason)
-
-    def _shed(self, pending: PendingCommand, reason: str, text: str) -> PendingCommand:
-        self._counters["shed"] += 1
-        self._shed_reasons[reason] += 1
-        pending.reply = error_reply(f"shed: {text}", shed=reason)
-        pending._event.set()
-        return pending
+        return self._inbox.shed(reason, text)
 
     def _prepare(self, command: Any) -> Any:
         """Heavy, state-independent work, on the caller's thread."""
@@ -563,7 +424,7 @@ class ControlLoop:
         sys.setswitchinterval(self.config.pacing.switch_interval_us * 1e-6)
         mono = time.monotonic
         now = mono()
-        self._started_at = now
+        self._count.started_at = now
         pacing = self._pacing
         pacing.anchor(now, self._sample)
         next_status = now
@@ -583,7 +444,7 @@ class ControlLoop:
                     if not self._ramping or mono() > give_up:
                         break
                 # ---- pacing and lateness
-                self._budget = self._max_per_block  # commands applied for this block, waiting included
+                self._inbox.new_block()  # commands applied for this block, waiting included
                 if pacing.blocks == 1:  # the first block loads the driver's kernels: the clock starts after it
                     pacing.anchor(mono(), k)
                 expected = pacing.due(k)
@@ -639,13 +500,13 @@ class ControlLoop:
         The next block (sample ``k``) is not computed yet, so applying a command now has
         the same effect as at the block boundary, and the reply leaves up to a block earlier.
         """
-        wake = self._wake
+        wake = self._inbox.wake
         while True:
             wait = t - time.monotonic()
             if wait <= 0.0 or not wake.wait(wait):
                 return
             wake.clear()
-            if (self._inbox or self._disarm_pending) and not self._stop_requested:
+            if self._inbox and not self._stop_requested:
                 self.waiting = True
                 try:
                     self._apply_commands(k)
@@ -670,7 +531,7 @@ class ControlLoop:
         sensor_kernel(out3, -1.0, 1.0, 1.0, 1.0, 0.0, np.zeros(4), T.FLAG_SENSOR_INVALID, flags)
 
     def _block(self, k: int, late_flag: int) -> None:
-        if self._disarm_pending or self._inbox:
+        if self._inbox:
             self._apply_commands(k)
         external = self._external
         if external is not None and self.state != "fault":
@@ -699,8 +560,8 @@ class ControlLoop:
         except Exception as err:
             # nothing went out: the block is redone at the same index, its samples are lost
             undo_block(self._limiter, self._tracker, scratch)
-            self._lost += self._n
-            self._driver_errors += 1
+            self._count.lost += self._n
+            self._count.driver_errors += 1
             self._pacing.skip_block()
             self._io_error = f"write_block failed at sample {k}: {err}"
             self._fault_now(k, "driver", self._io_error, k)
@@ -712,14 +573,14 @@ class ControlLoop:
             driver.read_block(k, defl)
         except Exception as err:
             defl.fill(np.nan)
-            self._driver_errors += 1
+            self._count.driver_errors += 1
             self._io_error = f"read_block failed at sample {k}: {err}"
             self._fault_now(k, "driver", self._io_error, k + self._n)
         else:
             self._io_error = None
         io = time.monotonic() - t_io
-        if io > self._io_max_s:
-            self._io_max_s = io
+        if io > self._count.io_max_s:
+            self._count.io_max_s = io
         code = sensor_kernel(defl, self._sensor_lo, self._sensor_hi, self._deflection_limit, self._max_invalid,
                               self._stuck, self._sensor_state, T.FLAG_SENSOR_INVALID, flags)
         if self._armed:
@@ -780,41 +641,40 @@ class ControlLoop:
         try:
             self.sink.on_block(k, ref, shaped, volt, defl, flags)
         except RecordingError as err:
-            self._sink_errors += 1
+            self._count.sink_errors += 1
             self._run_failed(k, err, max(self._written, self._sample))
         except Exception as err:
-            self._sink_errors += 1
-            if self._sink_errors <= 3:
+            self._count.sink_errors += 1
+            if self._count.sink_errors <= 3:
                 log.error("sink error at sample %d: %r", k, err)
 
     # ------------------------------------------------------------------ timing faults
 
     def _overrun(self, k: int, lateness: float, now: float) -> None:
         lost, text = self._pacing.resync(k, lateness, now)
-        self._lost += lost
+        self._count.lost += lost
         if self._pacing.overrun_faults and (self._armed or self._ramping):
             self._fault_now(k, "overrun", text, k)
         else:
             self._event(k, "overrun", detail=text, lost_samples=lost)
 
     def _internal_error(self, err: Exception) -> None:
-        self._internal_errors += 1
-        if self._internal_errors <= 3:
+        self._count.internal_errors += 1
+        if self._count.internal_errors <= 3:
             log.exception("internal error at sample %d", self._sample)
         if self._written > self._sample:  # the block went out but was not published
-            self._lost += self._written - self._sample
+            self._count.lost += self._written - self._sample
             self._sample = self._written
         try:
             self._fault_now(self._sample, "internal", f"{type(err).__name__}: {err}", self._sample)
         except Exception:
             pass
-        if self._internal_errors > 100:
+        if self._count.internal_errors > 100:
             time.sleep(self._block_s)  # do not spin on a persistent bug
 
     def _poll_health(self) -> None:
         try:
-            h = self.driver.health()
-            self._driver_health = {"ok": bool(h.ok), "message": str(h.message), "details": dict(h.details)}
+            self._driver_health = driver_health(self.driver)
         except Exception as err:
             self._driver_health = {"ok": False, "message": f"health() raised {type(err).__name__}: {err}", "details": {}}
         if not self._driver_health["ok"] and self.state != "fault":
@@ -825,7 +685,7 @@ class ControlLoop:
 
     def _fault_now(self, k: int, kind: str, cause: str, ramp_from: int) -> None:
         """Enter the fault state (detected at sample ``k``); the ramp covers ``ramp_from`` on."""
-        self._faults_total += 1
+        self._count.faults += 1
         if self.state == "fault":
             return  # already ramping down or waiting: the first cause stands
         if self._batch.blocks:  # before the state changes, so the fault reaches the sink right after it
@@ -883,7 +743,7 @@ class ControlLoop:
         try:
             self.sink.close_run(self._sample - 1, reason, self.stats())
         except Exception as err:
-            self._sink_errors += 1
+            self._count.sink_errors += 1
             log.error("closing run %s failed: %s", run.get("path"), err)
 
     def _open_run(self, label: str, k: int, prepared: _PreparedRun | None = None) -> str:
@@ -896,7 +756,7 @@ class ControlLoop:
         path = self.sink.open_run(label, k, models, token) if token is not None else self.sink.open_run(label, k, models)
         self._run = {"path": str(path), "label": label, "first_sample": k}
         # The settings in force when the run opens, so a run cut by run_start is analysable alone.
-        self._event(k, "run_open", label=label, shaper=_shaper_info(self._shaper_stage.shaper, self._shaper_stage),
+        self._event(k, "run_open", label=label, shaper=shaper_info(self._shaper_stage.shaper, self._shaper_stage),
                     hysteresis_compensation=self._hyst)
         return str(path)
 
@@ -907,7 +767,7 @@ class ControlLoop:
             try:
                 self.sink.discard_run(prepared.token)
             except Exception as err:
-                self._sink_errors += 1
+                self._count.sink_errors += 1
                 log.error("discarding a prepared run failed: %r", err)
 
     def _event(self, k: int, kind: str, **fields: Any) -> None:
@@ -919,21 +779,18 @@ class ControlLoop:
         try:
             getattr(self.sink, method)(payload)
         except RecordingError as err:
-            self._sink_errors += 1
+            self._count.sink_errors += 1
             if self._run is not None:
                 self._run_failed(self._sample, err, self._sample)
         except Exception as err:
-            self._sink_errors += 1
-            if self._sink_errors <= 3:
+            self._count.sink_errors += 1
+            if self._count.sink_errors <= 3:
                 log.error("sink.%s failed: %r", method, err)
 
     # ------------------------------------------------------------------ applying commands
 
     def _drain_inbox(self, why: str) -> None:
-        with self._inbox_lock:
-            items, self._inbox = list(self._inbox), collections.deque()
-            disarms, self._disarms = self._disarms, []
-            self._disarm_pending = False
+        disarms, items = self._inbox.drain()
         for item in disarms:  # never shed: the output is at 0 V (or the driver cannot output)
             self._apply_one(item, self._sample)
         for item in items:
@@ -943,36 +800,27 @@ class ControlLoop:
 
     def _apply_disarms(self, k: int) -> None:
         """Apply the disarms that arrived, before anything queued; cancel what arrived before them."""
-        with self._inbox_lock:
-            disarms, self._disarms = self._disarms, []
-            self._disarm_pending = False
-            last = self._disarm_ticket
-            before = [item for item in self._inbox if item.ticket < last and item.reply is None]
-            if before:
-                self._inbox = collections.deque(item for item in self._inbox
-                                                if not (item.ticket < last and item.reply is None))
-        for item in sorted(before + disarms, key=lambda item: item.ticket):  # recorded in arrival order
+        for item in self._inbox.take_disarms():  # recorded in arrival order
             if isinstance(item.command, Disarm):
                 self._apply_one(item, k)
                 continue
             if item._claim():
-                self._counters["cancelled"] += 1
-                item._finish(_cancelled_reply(sample=k))
+                self._inbox.counters["cancelled"] += 1
+                item._finish(cancelled_reply(sample=k))
                 self._safe_sink("on_command", {"command": item.command.to_dict(), "reply": item.reply, "sample": k})
             else:
-                self._counters["timeouts"] += 1
+                self._inbox.counters["timeouts"] += 1
             self._discard_unused(item)
 
     def _apply_commands(self, k: int) -> None:
         if self._batch.blocks:  # a command's sample starts a telemetry block; a run cut is exact
             self._flush()
-        if self._disarm_pending:
+        inbox = self._inbox
+        if inbox.disarm_pending:
             self._apply_disarms(k)
-        while self._budget > 0 and self._inbox:
-            self._budget -= 1
-            item = self._inbox.popleft()
+        while (item := inbox.take()) is not None:
             if item._cancelled:  # the caller gave up waiting
-                self._counters["timeouts"] += 1
+                inbox.counters["timeouts"] += 1
                 self._discard_unused(item)
                 continue
             if item.reply is not None:  # refused before reaching us: only recorded
@@ -988,7 +836,7 @@ class ControlLoop:
 
     def _apply_claimed(self, item: PendingCommand, k: int) -> None:
         if not item._claim():
-            self._counters["timeouts"] += 1
+            self._inbox.counters["timeouts"] += 1
             return
         cmd = item.command
         try:
@@ -996,12 +844,12 @@ class ControlLoop:
         except (PiezoHilError, ValueError) as err:
             reply = error_reply(f"{cmd.type}: {err}", sample=k)
         except Exception as err:
-            self._internal_errors += 1
+            self._count.internal_errors += 1
             reply = error_reply(f"{cmd.type}: internal error {type(err).__name__}: {err}", sample=k)
         if reply.get("ok"):
-            self._counters["applied"] += 1
+            self._inbox.counters["applied"] += 1
         else:
-            self._counters["refused"] += 1
+            self._inbox.counters["refused"] += 1
         item._finish(reply)
         recorded = reply if not isinstance(cmd, Status) else {key: reply.get(key) for key in _STATUS_RECORD_KEYS}
         self._safe_sink("on_command", {"command": cmd.to_dict(), "reply": recorded, "sample": k})
@@ -1035,7 +883,7 @@ class ControlLoop:
             self._shaper_override = (cmd.omega_n_rad_s, cmd.zeta)
             if self._armed:  # bumpless: the compensator's input goes on from its last value
                 self._bumpless(float(self._cur[1][-1]))
-            info = _shaper_info(stage.shaper, stage)
+            info = shaper_info(stage.shaper, stage)
             self._event(k, "shaper", shaper=info)
             return {**ok, "shaper": info}
         if isinstance(cmd, HysteresisCompensation):
@@ -1075,7 +923,7 @@ class ControlLoop:
             self._shaper_stage = prepared.stage
             self._shaper_stage.reset(self._hold_ref)
             self._event(k, "reload_model", path=prepared.path)
-            return {**ok, "model": self._model_info()}
+            return {**ok, "model": model_info(self._model, self._model_path)}
         raise CommandError(f"unsupported command type {cmd.type!r}")
 
     def _bumpless(self, input_um: float) -> dict[str, Any]:
@@ -1101,9 +949,7 @@ class ControlLoop:
                                f"{self._ramp_start + self._ramp_n}); send arm again once it is at 0 V")
         health = self._driver_health
         try:
-            h = self.driver.health()
-            health = {"ok": bool(h.ok), "message": str(h.message), "details": dict(h.details)}
-            self._driver_health = health
+            self._driver_health = health = driver_health(self.driver)
         except Exception as err:
             raise CommandError(f"refused: driver health() raised {type(err).__name__}: {err}") from None
         if not health["ok"]:
@@ -1151,81 +997,14 @@ class ControlLoop:
 
     # ------------------------------------------------------------------ status
 
-    def _model_info(self) -> dict[str, Any]:
-        m = self._model
-        return {
-            "path": self._model_path,
-            "operators": int(m.pi.n_operators),
-            "input_range_v": list(m.input_range_v),
-            "output_range_um": list(m.output_range_um),
-            "gain_um_per_v": float(m.gain_um_per_v),
-            "omega_n_rad_s": float(m.dynamics.omega_n),
-            "zeta": float(m.dynamics.zeta),
-            "provenance": m.provenance,
-        }
-
     def lateness_percentiles_us(self, quantiles=(0.5, 0.99, 0.999)) -> dict[str, float | None]:
         """Block lateness percentiles (us); see :meth:`piezo_hil.loop.pacing.Pacing.percentiles_us`."""
         return self._pacing.percentiles_us(quantiles)
 
     def stats(self) -> dict[str, Any]:
         """Loop statistics (published in status, recorded in runs)."""
-        pacing = self._pacing
-        blocks = max(1, pacing.blocks)
-        elapsed = time.monotonic() - self._started_at if self._started_at else 0.0
-        return {
-            "sample": self._sample,
-            "blocks": pacing.blocks,
-            "pacing": pacing.mode,
-            "elapsed_s": elapsed,
-            "samples_per_s": (pacing.blocks * self._n / elapsed) if elapsed > 0 else None,
-            "late_blocks": pacing.late_blocks,
-            "worst_lateness_us": pacing.worst_late_s * 1e6 if pacing.mode != "none" else None,
-            "lateness_us": pacing.percentiles_us() if pacing.mode != "none" else None,
-            "lost_samples": self._lost,
-            "repeated_samples": 0,
-            "overruns": pacing.overruns,
-            "work_us_mean": pacing.work_sum_s / blocks * 1e6,
-            "work_us_max": pacing.work_max_s * 1e6,
-            "io_us_max": self._io_max_s * 1e6,
-            "driver_errors": self._driver_errors,
-            "sink_errors": self._sink_errors,
-            "internal_errors": self._internal_errors,
-            "faults": self._faults_total,
-            "sensor_invalid_samples": int(self._sensor_state[3]),
-            "commands": {**self._counters, "queued": len(self._inbox), "shed_reasons": dict(self._shed_reasons)},
-        }
+        return self._count.stats(self._sample, self._n, self._pacing, int(self._sensor_state[3]), self._inbox.stats())
 
     def status(self) -> dict[str, Any]:
         """The daemon's state, as published on ``status`` and returned by the status command."""
-        lim = self._limiter
-        return {
-            "rig": self.config.rig,
-            "state": self.state,
-            "ramping": self._ramping,
-            "sample": self._sample,
-            "sample_rate_hz": self._fs,
-            "block_size": self._n,
-            "time": time.time(),
-            "shaper": _shaper_info(self._shaper_stage.shaper, self._shaper_stage),
-            "hysteresis_compensation": self._hyst,
-            "model": self._model_info(),
-            "reference": {**self._refgen.program.description, "start_sample": self._refgen.start_sample,
-                          "value_um": float(self._refgen.last_um)},
-            "output_v": lim.last_v,
-            "limits": {"v_min": lim.v_min, "v_max": lim.v_max, "slew_v_per_s": lim.slew_v_per_s,
-                       "reference_range_um": list(self._refgen.range_um),
-                       "model_dir": None if self._model_dir is None else str(self._model_dir)},
-            "fault": self._fault,
-            "last_fault": self._last_fault,
-            "run": dict(self._run) if self._run else None,
-            "driver": {"name": getattr(self.driver, "name", type(self.driver).__name__), **self._driver_health},
-            "loop": self.stats(),
-            **self._sink_status(),
-        }
-
-    def _sink_status(self) -> dict[str, Any]:
-        try:
-            return dict(self.sink.status_fields())
-        except Exception as err:
-            return {"sink_status_error": f"{type(err).__name__}: {err}"}
+        return loop_status(self)
