@@ -505,7 +505,7 @@ def _model_file(folder, name: str = "m.json", **changes):
 def test_reload_model_is_refused_while_armed_before_the_file_is_read_and_bounded_in_size(tmp_path, monkeypatch):
     """Finding 7: the armed check comes first, the file size is bounded, parsing happens on the
     caller's thread, and a state change while the file is read is caught when applied."""
-    import piezo_hil.loop.core as loop_module
+    import piezo_hil.loop.handlers as loop_module
 
     reads: list[str] = []
     real_load = loop_module.load_model

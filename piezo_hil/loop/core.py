@@ -7,7 +7,6 @@ import logging
 import math
 import sys
 import time
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -15,36 +14,22 @@ import numpy as np
 from .. import telemetry as T
 from ..batch import BlockBatch, batch_blocks
 from ..chain import chain_scratch, compensate_block, output_block, start_transfer, undo_block
-from ..commands import (
-    Arm,
-    CommandLimits,
-    Disarm,
-    HysteresisCompensation,
-    ReloadModel,
-    RunStart,
-    RunStop,
-    ShaperCommand,
-    Sine,
-    Status,
-    Step,
-    Trajectory,
-    error_reply,
-    shaper_mode_error,
-)
+from ..commands import Disarm, Status, error_reply
 from ..config import DaemonConfig
 from ..driver import Driver
 from ..errors import CommandError, ConfigError, ModelError, PiezoHilError, RecordingError
-from ..modelfile import CompensationModel, load_model, model_to_dict
-from ..reference import ReferenceGenerator, hold_program, sine_program, trajectory_program
-from ..shaping import Shaper, shaper, shaper_names
+from ..modelfile import CompensationModel
+from ..reference import ReferenceGenerator, hold_program
 from ..stages import LimiterStage, PIStage, ShaperStage
 from ..stages.idle import idle_kernel
-from ..stages.pi import carry_play_state
 from ..stages.sensor import sensor_kernel
+from . import handlers
 from .inbox import CommandInbox, PendingCommand, cancelled_reply
+from .models import ModelFolder, limits_for, shaper_stage_for
 from .pacing import Pacing
+from .runs import PreparedRun, Runs
 from .sink import LoopSink, NullSink
-from .stats import LoopCounters, driver_health, loop_status, model_info, shaper_info
+from .stats import LoopCounters, driver_health, loop_status, shaper_info
 
 __all__ = ["ControlLoop", "PendingCommand", "STATES"]
 
@@ -59,24 +44,6 @@ STATES = ("disarmed", "armed", "fault")
 
 
 _STATUS_RECORD_KEYS = ("ok", "sample", "state")
-
-
-class _PreparedRun:
-    """A run file the sink created for a command, before the loop applies the command."""
-
-    __slots__ = ("token", "label", "model", "used")
-
-    def __init__(self, token: Any, label: str, model: CompensationModel) -> None:
-        self.token, self.label, self.model, self.used = token, label, model, False
-
-
-class _PreparedModel:
-    """A model file read and checked for ``reload_model``, with the shaper designed for it."""
-
-    __slots__ = ("model", "path", "stage", "shaper_key")
-
-    def __init__(self, model: CompensationModel, path: str, stage: ShaperStage, shaper_key: tuple) -> None:
-        self.model, self.path, self.stage, self.shaper_key = model, path, stage, shaper_key
 
 
 # ------------------------------------------------------------------------------ the loop
@@ -139,12 +106,7 @@ class ControlLoop:
         self._publish_now = False
         self._io_error: str | None = None
         self._install_model(model, model_path)
-        # reload_model reads only inside this folder, or the model the daemon started with
-        home = config.model if config.model is not None else model_path
-        self._model_home = Path(home).resolve() if home is not None else None
-        folder = config.commands.model_dir if config.commands.model_dir is not None else (
-            self._model_home.parent if self._model_home is not None else None)
-        self._model_dir = Path(folder).resolve() if folder is not None else None
+        self._model_folder = ModelFolder(config, model_path)  # where reload_model may read
         try:
             self._shaper_stage = self._shaper_stage_for(comp.shaper, *self._shaper_override)
         except (ModelError, CommandError) as err:
@@ -160,8 +122,6 @@ class ControlLoop:
         self._fault: dict[str, Any] | None = None
         self._last_fault: dict[str, Any] | None = None
         self._external: tuple[str, str] | None = None  # (kind, cause): see external_fault
-        self._run: dict[str, Any] | None = None
-        self._session_label = "run"
         self._stop_requested = False
         self._stop_reason = ""
         self._running = False
@@ -178,6 +138,7 @@ class ControlLoop:
         self._status_every_s = 1.0 / config.status.rate_hz
         self._stats_every_s = config.status.stats_interval_s
         self._count = LoopCounters()
+        self._runs = Runs(self.sink, self._count)
         self._driver_health: dict[str, Any] = {"ok": True, "message": "not polled yet", "details": {}}
 
     # ------------------------------------------------------------------ model and shaper
@@ -192,29 +153,9 @@ class ControlLoop:
         self._refgen = ReferenceGenerator(self._fs, (lo, hi), T.FLAG_REFERENCE_LIMITED)
         self._hold_ref = self._hold_shaped = min(max(self._tracker.output(), lo), hi)
         self._refgen.start(hold_program(self._hold_ref), self._sample)
-        self.command_limits, self._shaper_history = self._limits_for(model)
+        self.command_limits, self._shaper_history = limits_for(self.config, model)
         limit = self.config.sensor.limit_um
         self._deflection_limit = float(2.0 * max(abs(lo), abs(hi)) if limit is None else limit)
-
-    def _limits_for(self, model: CompensationModel) -> tuple[CommandLimits, int]:
-        """The command bounds for ``model`` and the input history every shaper stage then has."""
-        lo, hi = float(model.output_range_um[0]), float(model.output_range_um[1])
-        delay_ms = self.config.compensation.max_shaper_delay_ms
-        limits = CommandLimits.for_model(
-            (lo, hi), float(model.dynamics.omega_n), float(model.dynamics.zeta), self._fs,
-            max_shaper_delay_s=None if delay_ms is None else delay_ms * 1e-3,
-            max_trajectory_samples=self.config.commands.max_trajectory_samples,
-            max_payload_bytes=self.config.commands.max_payload_bytes,
-            shaper_names=tuple(shaper_names()),
-        )
-        # the longest shaper's delays (a split tap adds one) fit in the ring
-        longest = limits.max_shaper_delay_s * (1.0 + 1e-9) * self._fs
-        return limits, int(math.floor(longest)) + 2
-
-    def _design_shaper(self, name: str, omega_n: float | None, zeta: float | None, dynamics=None) -> Shaper:
-        dyn = self._model.dynamics if dynamics is None else dynamics
-        return shaper(name, float(dyn.omega_n if omega_n is None else omega_n),
-                      float(dyn.zeta if zeta is None else zeta))
 
     def _shaper_stage_for(self, name: str, omega_n: float | None, zeta: float | None,
                           model: CompensationModel | None = None) -> ShaperStage:
@@ -228,17 +169,11 @@ class ControlLoop:
         ModelError
             For a design that fails.
         """
-        limits, history = (self.command_limits, self._shaper_history) if model is None else self._limits_for(model)
-        error = shaper_mode_error(omega_n, zeta, limits)
-        if error is not None:
-            raise CommandError(error)
-        design = self._design_shaper(name, omega_n, zeta, dynamics=None if model is None else model.dynamics)
-        if not design.duration <= limits.max_shaper_delay_s * (1.0 + 1e-9):  # the band's edge designs fit
-            raise CommandError(
-                f"shaper {name!r} at omega_n_rad_s = {design.omega_n!r}, zeta = {design.zeta!r} lasts "
-                f"{design.duration * 1e3:.4g} ms, more than compensation.max_shaper_delay_ms = "
-                f"{limits.max_shaper_delay_s * 1e3:.4g} ms")
-        return ShaperStage(design, self._fs, history)
+        if model is None:
+            return shaper_stage_for(name, omega_n, zeta, self._model, self.command_limits, self._shaper_history,
+                                    self._fs)
+        limits, history = limits_for(self.config, model)
+        return shaper_stage_for(name, omega_n, zeta, model, limits, history, self._fs)
 
     @property
     def model(self) -> CompensationModel:
@@ -322,63 +257,8 @@ class ControlLoop:
         return self._inbox.shed(reason, text)
 
     def _prepare(self, command: Any) -> Any:
-        """Heavy, state-independent work, on the caller's thread."""
-        if isinstance(command, Step):
-            return hold_program(command.target_um)
-        if isinstance(command, Sine):
-            return sine_program(command.amplitude_um, command.frequency_hz, command.offset_um, command.cycles, self._fs)
-        if isinstance(command, Trajectory):
-            return trajectory_program(command.points_um, command.dt, self._fs)
-        if isinstance(command, ShaperCommand):  # the loop thread only swaps it in
-            return self._shaper_stage_for(command.name, command.omega_n_rad_s, command.zeta)
-        if isinstance(command, ReloadModel):
-            self._refuse_reload_unless_at_rest()  # before touching the file; checked again when applied
-            path = self._model_file(command.path)
-            model = load_model(path, max_bytes=self.config.commands.max_model_bytes,
-                               bound="commands.max_model_bytes", quiet=True, shown=command.path)
-            name, override = self._shaper_stage.shaper.name, self._shaper_override
-            stage = self._shaper_stage_for(name, *override, model=model)
-            return _PreparedModel(model, str(path), stage, (name, override))
-        if isinstance(command, (Arm, RunStart, RunStop)):
-            if self._armed == isinstance(command, Arm):
-                return None  # nothing to open (if the state changes first, the loop opens the file itself)
-            label = command.label if isinstance(command, (Arm, RunStart)) else self._session_label
-            return self._prepare_run(label)
-        return None
-
-    def _model_file(self, text: str) -> Path:
-        """The file ``reload_model`` may read for ``text``: inside ``commands.model_dir`` once
-        every symlink is resolved (a relative path is taken from there), or the configured model.
-
-        Raises
-        ------
-        CommandError
-            Naming the field and the bound; nothing says whether a file exists.
-        """
-        if self._model_dir is None:
-            raise CommandError("path: no model folder is configured (commands.model_dir, or model); "
-                               "reload_model reads no file")
-        given = Path(text)
-        try:
-            path = (given if given.is_absolute() else self._model_dir / given).resolve()
-        except (OSError, RuntimeError):  # a symlink loop
-            raise CommandError(f"cannot read model file {text}") from None
-        if path == self._model_home or path.is_relative_to(self._model_dir):
-            return path
-        raise CommandError(f"path = {text!r} is outside commands.model_dir = {str(self._model_dir)!r} "
-                           "(symlinks resolved); reload_model reads model files from there only")
-
-    def _refuse_reload_unless_at_rest(self) -> None:
-        if self._armed or self._ramping:
-            raise CommandError(f"refused in state '{self.state}'" + (" while ramping" if self._ramping else "")
-                               + ": disarm first")
-
-    def _prepare_run(self, label: str) -> Any:
-        """The next run file, created on the caller's thread (the loop thread must not wait for
-        the file system: creating a file and checking the folder can take tens of ms)."""
-        model = self._model
-        token = self.sink.prepare_run(label, {"compensation": model_to_dict(model)})
-        return None if token is None else _PreparedRun(token, label, model)
+        """Heavy, state-independent work, on the caller's thread (see :mod:`piezo_hil.loop.handlers`)."""
+        return handlers.prepare(self, command)
 
     def external_fault(self, cause: str | None, kind: str = "external") -> None:
         """Fault the loop for a reason found outside it (any thread); ``cause=None`` lifts it.
@@ -478,7 +358,7 @@ class ControlLoop:
                     self._safe_sink("on_status", self.status())
                 if end >= next_stats:
                     next_stats = end + self._stats_every_s
-                    if self._run is not None:
+                    if self._runs.current is not None:
                         self._safe_sink("on_stats", self.stats())
         finally:
             self._running = False
@@ -735,40 +615,19 @@ class ControlLoop:
         self._close_run("recording error")
 
     def _close_run(self, reason: str) -> None:
-        if self._batch.blocks:
-            self._flush()
-        if self._run is None:
-            return
-        run, self._run = self._run, None
-        try:
-            self.sink.close_run(self._sample - 1, reason, self.stats())
-        except Exception as err:
-            self._count.sink_errors += 1
-            log.error("closing run %s failed: %s", run.get("path"), err)
+        self._flush()
+        self._runs.close(self._sample - 1, reason, self.stats)
 
-    def _open_run(self, label: str, k: int, prepared: _PreparedRun | None = None) -> str:
-        if self._batch.blocks:  # the samples before the run go to no run
-            self._flush()
-        models = {"compensation": model_to_dict(self._model)}
-        token = None
-        if prepared is not None and prepared.label == label and prepared.model is self._model:
-            token, prepared.used = prepared.token, True
-        path = self.sink.open_run(label, k, models, token) if token is not None else self.sink.open_run(label, k, models)
-        self._run = {"path": str(path), "label": label, "first_sample": k}
+    def _open_run(self, label: str, k: int, prepared: PreparedRun | None = None) -> str:
+        self._flush()  # the samples before the run go to no run
+        path = self._runs.open(label, k, self._model, prepared)
         # The settings in force when the run opens, so a run cut by run_start is analysable alone.
         self._event(k, "run_open", label=label, shaper=shaper_info(self._shaper_stage.shaper, self._shaper_stage),
                     hysteresis_compensation=self._hyst)
-        return str(path)
+        return path
 
     def _discard_unused(self, item: PendingCommand) -> None:
-        prepared = item.prepared
-        if isinstance(prepared, _PreparedRun) and not prepared.used:
-            prepared.used = True
-            try:
-                self.sink.discard_run(prepared.token)
-            except Exception as err:
-                self._count.sink_errors += 1
-                log.error("discarding a prepared run failed: %r", err)
+        self._runs.discard(item.prepared)
 
     def _event(self, k: int, kind: str, **fields: Any) -> None:
         self._safe_sink("on_event", {"event": kind, "sample": k, **fields})
@@ -780,7 +639,7 @@ class ControlLoop:
             getattr(self.sink, method)(payload)
         except RecordingError as err:
             self._count.sink_errors += 1
-            if self._run is not None:
+            if self._runs.current is not None:
                 self._run_failed(self._sample, err, self._sample)
         except Exception as err:
             self._count.sink_errors += 1
@@ -840,7 +699,7 @@ class ControlLoop:
             return
         cmd = item.command
         try:
-            reply = self._apply(cmd, item.prepared, k)
+            reply = handlers.apply(self, cmd, item.prepared, k)
         except (PiezoHilError, ValueError) as err:
             reply = error_reply(f"{cmd.type}: {err}", sample=k)
         except Exception as err:
@@ -854,78 +713,6 @@ class ControlLoop:
         recorded = reply if not isinstance(cmd, Status) else {key: reply.get(key) for key in _STATUS_RECORD_KEYS}
         self._safe_sink("on_command", {"command": cmd.to_dict(), "reply": recorded, "sample": k})
 
-    def _refuse_unless_armed(self, cmd: Any) -> None:
-        if not self._armed:
-            if self.state == "fault":
-                raise CommandError(f"refused in state 'fault' ({self._fault['cause'] if self._fault else ''}); "
-                                   "send arm once the cause is gone")
-            raise CommandError(f"refused in state '{self.state}': send arm first")
-
-    def _apply(self, cmd: Any, prepared: Any, k: int) -> dict[str, Any]:
-        ok: dict[str, Any] = {"ok": True, "sample": k}
-        if isinstance(cmd, Status):
-            return {**ok, **self.status()}
-        if isinstance(cmd, (Step, Sine, Trajectory)):
-            self._refuse_unless_armed(cmd)
-            self._refgen.start(prepared, k)
-            return {**ok, "reference": prepared.description, "end_sample": k + prepared.n_samples}
-        if isinstance(cmd, Arm):
-            return {**ok, **self._arm(cmd.label, k, prepared)}
-        if isinstance(cmd, Disarm):
-            return {**ok, **self._disarm(k)}
-        if isinstance(cmd, ShaperCommand):
-            stage = prepared  # built off the loop thread: no design, no allocation here
-            if self._armed:
-                stage.take_history(self._shaper_stage)  # bumpless: an in-place copy of the ring
-            else:
-                stage.reset(self._hold_ref)
-            self._shaper_stage = stage
-            self._shaper_override = (cmd.omega_n_rad_s, cmd.zeta)
-            if self._armed:  # bumpless: the compensator's input goes on from its last value
-                self._bumpless(float(self._cur[1][-1]))
-            info = shaper_info(stage.shaper, stage)
-            self._event(k, "shaper", shaper=info)
-            return {**ok, "shaper": info}
-        if isinstance(cmd, HysteresisCompensation):
-            transfer: dict[str, Any] = {}
-            if self._armed and cmd.enabled != self._hyst:
-                # bumpless: the new compensator's input starts where it gives the voltage on the
-                # actuator now (the inverse from the matched state maps the tracked deflection to
-                # it), then fades to the shaped reference (piezo_hil.chain)
-                pi = PIStage.inverse_of(self._model.pi, self._tracker.state) if cmd.enabled else None
-                now_um = self._tracker.output() if cmd.enabled else self._limiter.last_v * self._model.gain_um_per_v
-                self._pi = pi
-                transfer = self._bumpless(now_um)
-            self._hyst = cmd.enabled
-            self._event(k, "hysteresis_compensation", enabled=cmd.enabled, **transfer)
-            return {**ok, "enabled": cmd.enabled, **transfer}
-        if isinstance(cmd, (RunStart, RunStop)):
-            self._refuse_unless_armed(cmd)
-            if self._ramping:
-                raise CommandError("refused while the output ramps to 0 V")
-            label = cmd.label if isinstance(cmd, RunStart) else self._session_label
-            closed = self._run["path"] if self._run else None
-            self._close_run(cmd.type)
-            try:
-                path = self._open_run(label, k, prepared)
-            except RecordingError as err:
-                self._fault_now(k, "recording", f"cannot open the next run: {err}", k)
-                raise CommandError(f"cannot open the next run ({err}); the output ramps to 0 V") from None
-            return {**ok, "run": path, "closed": closed, "label": label}
-        if isinstance(cmd, ReloadModel):
-            self._refuse_reload_unless_at_rest()  # the state may have changed since it was prepared
-            if prepared.shaper_key != (self._shaper_stage.shaper.name, self._shaper_override):
-                raise CommandError("refused: the shaper changed while the model file was read; send reload_model again")
-            # what can fail comes first, so a refused reload changes nothing
-            model = prepared.model
-            state = carry_play_state(self._model.pi.thresholds, self._tracker.state, model.pi.thresholds)
-            self._install_model(model, prepared.path, state)
-            self._shaper_stage = prepared.stage
-            self._shaper_stage.reset(self._hold_ref)
-            self._event(k, "reload_model", path=prepared.path)
-            return {**ok, "model": model_info(self._model, self._model_path)}
-        raise CommandError(f"unsupported command type {cmd.type!r}")
-
     def _bumpless(self, input_um: float) -> dict[str, Any]:
         """Start a bumpless transfer to the chain now installed: its compensator's input is
         ``input_um`` at the next sample, fading to the shaped reference over ``compensation.transfer_ms``."""
@@ -937,9 +724,9 @@ class ControlLoop:
         start_transfer(self._scratch, offset, self._transfer_n)
         return {"transfer_offset_um": offset, "transfer_samples": self._transfer_n}
 
-    def _arm(self, label: str, k: int, prepared: _PreparedRun | None = None) -> dict[str, Any]:
+    def _arm(self, label: str, k: int, prepared: PreparedRun | None = None) -> dict[str, Any]:
         if self._armed:
-            return {"state": "armed", "run": self._run["path"] if self._run else None, "note": "already armed"}
+            return {"state": "armed", "run": self._runs.path, "note": "already armed"}
         if self._external is not None:
             raise CommandError(f"refused: {self._external[1]}")
         if self._io_error is not None:
@@ -964,7 +751,7 @@ class ControlLoop:
         start = min(max(self._tracker.output(), lo), hi) if self._hyst else min(max(0.0, lo), hi)
         pi = PIStage.inverse_of(self._model.pi, z) if self._hyst else None
         path = self._open_run(label, k, prepared)  # RecordingError: refused, nothing changed
-        self._session_label = label
+        self._runs.session_label = label
         self._pi = pi
         start_transfer(self._scratch, 0.0, 0)  # the chain starts bumpless: no transfer left from before
         self._refgen.start(hold_program(start), k)
@@ -991,8 +778,8 @@ class ControlLoop:
         reply: dict[str, Any] = {"state": "disarmed", "previous_state": was}
         if self._ramping:
             reply["ramp_end_sample"] = self._ramp_start + self._ramp_n
-        if self._run:
-            reply["run"] = self._run["path"]
+        if self._runs.current:
+            reply["run"] = self._runs.current["path"]
         return reply
 
     # ------------------------------------------------------------------ status

@@ -97,7 +97,7 @@ def loop_status(loop: ControlLoop) -> dict[str, Any]:
     lim = loop.limiter
     refgen = loop._refgen
     stage = loop._shaper_stage
-    model_dir = loop._model_dir
+    model_dir = loop._model_folder.dir
     return {
         "rig": loop.config.rig,
         "state": loop.state,
@@ -117,7 +117,7 @@ def loop_status(loop: ControlLoop) -> dict[str, Any]:
                    "model_dir": None if model_dir is None else str(model_dir)},
         "fault": loop._fault,
         "last_fault": loop._last_fault,
-        "run": dict(loop._run) if loop._run else None,
+        "run": dict(loop._runs.current) if loop._runs.current else None,
         "driver": {"name": getattr(loop.driver, "name", type(loop.driver).__name__), **loop._driver_health},
         "loop": loop.stats(),
         **_sink_status(loop.sink),

@@ -1,0 +1,233 @@
+"""The table from command type to its handlers: a new command is added here, in one place.
+
+Each command type has a ``prepare`` (heavy, state-independent work on the submitting
+thread: programs, shaper designs, model files, run files; its result travels with the
+command) and an ``apply`` (on the loop thread at a block boundary: no design, no
+allocation, no file system). ``apply`` returns the reply's fields beyond ``ok`` and
+``sample``, or raises :class:`~piezo_hil.errors.CommandError` (nothing changed).
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any, Callable, NamedTuple
+
+from ..commands import (
+    Arm,
+    Disarm,
+    HysteresisCompensation,
+    ReloadModel,
+    RunStart,
+    RunStop,
+    ShaperCommand,
+    Sine,
+    Status,
+    Step,
+    Trajectory,
+)
+from ..errors import CommandError, RecordingError
+from ..modelfile import CompensationModel, load_model
+from ..reference import hold_program, sine_program, trajectory_program
+from ..stages import PIStage, ShaperStage
+from ..stages.pi import carry_play_state
+from .stats import model_info, shaper_info
+
+if TYPE_CHECKING:
+    from .core import ControlLoop
+
+__all__ = ["Handler", "HANDLERS", "prepare", "apply"]
+
+
+class Handler(NamedTuple):
+    """How one command type is prepared (``None``: nothing to prepare) and applied."""
+
+    prepare: Callable[[ControlLoop, Any], Any] | None
+    apply: Callable[[ControlLoop, Any, Any, int], dict[str, Any]]
+
+
+class PreparedModel:
+    """A model file read and checked for ``reload_model``, with the shaper designed for it."""
+
+    __slots__ = ("model", "path", "stage", "shaper_key")
+
+    def __init__(self, model: CompensationModel, path: str, stage: ShaperStage, shaper_key: tuple) -> None:
+        self.model, self.path, self.stage, self.shaper_key = model, path, stage, shaper_key
+
+
+def _refuse_unless_armed(loop: ControlLoop) -> None:
+    if not loop._armed:
+        if loop.state == "fault":
+            raise CommandError(f"refused in state 'fault' ({loop._fault['cause'] if loop._fault else ''}); "
+                               "send arm once the cause is gone")
+        raise CommandError(f"refused in state '{loop.state}': send arm first")
+
+
+def _refuse_reload_unless_at_rest(loop: ControlLoop) -> None:
+    if loop._armed or loop._ramping:
+        raise CommandError(f"refused in state '{loop.state}'" + (" while ramping" if loop._ramping else "")
+                           + ": disarm first")
+
+
+# ---------------------------------------------------------------------------- status, references
+
+
+def _apply_status(loop: ControlLoop, cmd: Status, prepared: None, k: int) -> dict[str, Any]:
+    return loop.status()
+
+
+def _prepare_step(loop: ControlLoop, cmd: Step):
+    return hold_program(cmd.target_um)
+
+
+def _prepare_sine(loop: ControlLoop, cmd: Sine):
+    return sine_program(cmd.amplitude_um, cmd.frequency_hz, cmd.offset_um, cmd.cycles, loop._fs)
+
+
+def _prepare_trajectory(loop: ControlLoop, cmd: Trajectory):
+    return trajectory_program(cmd.points_um, cmd.dt, loop._fs)
+
+
+def _apply_reference(loop: ControlLoop, cmd: Any, program, k: int) -> dict[str, Any]:
+    _refuse_unless_armed(loop)
+    loop._refgen.start(program, k)
+    return {"reference": program.description, "end_sample": k + program.n_samples}
+
+
+# ---------------------------------------------------------------------------- arm, disarm, runs
+
+
+def _prepare_run(loop: ControlLoop, cmd: Arm | RunStart | RunStop):
+    if loop._armed == isinstance(cmd, Arm):
+        return None  # nothing to open (if the state changes first, the loop opens the file itself)
+    label = cmd.label if isinstance(cmd, (Arm, RunStart)) else loop._runs.session_label
+    return loop._runs.prepare(label, loop._model)
+
+
+def _apply_arm(loop: ControlLoop, cmd: Arm, prepared, k: int) -> dict[str, Any]:
+    return loop._arm(cmd.label, k, prepared)
+
+
+def _apply_disarm(loop: ControlLoop, cmd: Disarm, prepared: None, k: int) -> dict[str, Any]:
+    return loop._disarm(k)
+
+
+def _apply_run_cut(loop: ControlLoop, cmd: RunStart | RunStop, prepared, k: int) -> dict[str, Any]:
+    _refuse_unless_armed(loop)
+    if loop._ramping:
+        raise CommandError("refused while the output ramps to 0 V")
+    label = cmd.label if isinstance(cmd, RunStart) else loop._runs.session_label
+    closed = loop._runs.path
+    loop._close_run(cmd.type)
+    try:
+        path = loop._open_run(label, k, prepared)
+    except RecordingError as err:
+        loop._fault_now(k, "recording", f"cannot open the next run: {err}", k)
+        raise CommandError(f"cannot open the next run ({err}); the output ramps to 0 V") from None
+    return {"run": path, "closed": closed, "label": label}
+
+
+# ---------------------------------------------------------------------------- compensation
+
+
+def _prepare_shaper(loop: ControlLoop, cmd: ShaperCommand) -> ShaperStage:
+    return loop._shaper_stage_for(cmd.name, cmd.omega_n_rad_s, cmd.zeta)  # the loop thread only swaps it in
+
+
+def _apply_shaper(loop: ControlLoop, cmd: ShaperCommand, stage: ShaperStage, k: int) -> dict[str, Any]:
+    # built off the loop thread: no design, no allocation here
+    if loop._armed:
+        stage.take_history(loop._shaper_stage)  # bumpless: an in-place copy of the ring
+    else:
+        stage.reset(loop._hold_ref)
+    loop._shaper_stage = stage
+    loop._shaper_override = (cmd.omega_n_rad_s, cmd.zeta)
+    if loop._armed:  # bumpless: the compensator's input goes on from its last value
+        loop._bumpless(float(loop._cur[1][-1]))
+    info = shaper_info(stage.shaper, stage)
+    loop._event(k, "shaper", shaper=info)
+    return {"shaper": info}
+
+
+def _apply_hysteresis(loop: ControlLoop, cmd: HysteresisCompensation, prepared: None, k: int) -> dict[str, Any]:
+    transfer: dict[str, Any] = {}
+    if loop._armed and cmd.enabled != loop._hyst:
+        # bumpless: the new compensator's input starts where it gives the voltage on the
+        # actuator now (the inverse from the matched state maps the tracked deflection to
+        # it), then fades to the shaped reference (piezo_hil.chain)
+        model, tracker = loop._model, loop._tracker
+        pi = PIStage.inverse_of(model.pi, tracker.state) if cmd.enabled else None
+        now_um = tracker.output() if cmd.enabled else loop._limiter.last_v * model.gain_um_per_v
+        loop._pi = pi
+        transfer = loop._bumpless(now_um)
+    loop._hyst = cmd.enabled
+    loop._event(k, "hysteresis_compensation", enabled=cmd.enabled, **transfer)
+    return {"enabled": cmd.enabled, **transfer}
+
+
+def _prepare_reload(loop: ControlLoop, cmd: ReloadModel) -> PreparedModel:
+    _refuse_reload_unless_at_rest(loop)  # before touching the file; checked again when applied
+    path = loop._model_folder.file_for(cmd.path)
+    model = load_model(path, max_bytes=loop.config.commands.max_model_bytes,
+                       bound="commands.max_model_bytes", quiet=True, shown=cmd.path)
+    name, override = loop._shaper_stage.shaper.name, loop._shaper_override
+    stage = loop._shaper_stage_for(name, *override, model=model)
+    return PreparedModel(model, str(path), stage, (name, override))
+
+
+def _apply_reload(loop: ControlLoop, cmd: ReloadModel, prepared: PreparedModel, k: int) -> dict[str, Any]:
+    _refuse_reload_unless_at_rest(loop)  # the state may have changed since it was prepared
+    if prepared.shaper_key != (loop._shaper_stage.shaper.name, loop._shaper_override):
+        raise CommandError("refused: the shaper changed while the model file was read; send reload_model again")
+    # what can fail comes first, so a refused reload changes nothing
+    model = prepared.model
+    state = carry_play_state(loop._model.pi.thresholds, loop._tracker.state, model.pi.thresholds)
+    loop._install_model(model, prepared.path, state)
+    loop._shaper_stage = prepared.stage
+    loop._shaper_stage.reset(loop._hold_ref)
+    loop._event(k, "reload_model", path=prepared.path)
+    return {"model": model_info(loop._model, loop._model_path)}
+
+
+HANDLERS: dict[type, Handler] = {
+    Status: Handler(None, _apply_status),
+    Step: Handler(_prepare_step, _apply_reference),
+    Sine: Handler(_prepare_sine, _apply_reference),
+    Trajectory: Handler(_prepare_trajectory, _apply_reference),
+    Arm: Handler(_prepare_run, _apply_arm),
+    Disarm: Handler(None, _apply_disarm),
+    ShaperCommand: Handler(_prepare_shaper, _apply_shaper),
+    HysteresisCompensation: Handler(None, _apply_hysteresis),
+    RunStart: Handler(_prepare_run, _apply_run_cut),
+    RunStop: Handler(_prepare_run, _apply_run_cut),
+    ReloadModel: Handler(_prepare_reload, _apply_reload),
+}
+"""Every command type the loop applies, with its handlers."""
+
+
+def _handler(command: Any) -> Handler | None:
+    for cls in type(command).__mro__:
+        handler = HANDLERS.get(cls)
+        if handler is not None:
+            return handler
+    return None
+
+
+def prepare(loop: ControlLoop, command: Any) -> Any:
+    """Heavy, state-independent work for ``command``, on the caller's thread (None: nothing to carry)."""
+    handler = _handler(command)
+    if handler is None or handler.prepare is None:
+        return None
+    return handler.prepare(loop, command)
+
+
+def apply(loop: ControlLoop, command: Any, prepared: Any, k: int) -> dict[str, Any]:
+    """Apply ``command`` at sample ``k`` on the loop thread; returns the reply.
+
+    Raises
+    ------
+    CommandError
+        If the command is refused (nothing changed), or its type has no handler.
+    """
+    handler = _handler(command)
+    if handler is None:
+        raise CommandError(f"unsupported command type {command.type!r}")
+    return {"ok": True, "sample": k, **handler.apply(loop, command, prepared, k)}
