@@ -14,17 +14,18 @@ import numpy as np
 from .. import telemetry as T
 from ..batch import BlockBatch, batch_blocks
 from ..chain import chain_scratch, compensate_block, output_block, start_transfer, undo_block
-from ..commands import Disarm, Status, error_reply
+from ..commands import Disarm, error_reply
 from ..config import DaemonConfig
 from ..driver import Driver
-from ..errors import CommandError, ConfigError, ModelError, PiezoHilError, RecordingError
+from ..errors import CommandError, ConfigError, ModelError, RecordingError
 from ..modelfile import CompensationModel
 from ..reference import ReferenceGenerator, hold_program
 from ..stages import LimiterStage, PIStage, ShaperStage
 from ..stages.idle import idle_kernel
 from ..stages.sensor import sensor_kernel
+from .faults import SensorCheck
 from . import handlers
-from .inbox import CommandInbox, PendingCommand, cancelled_reply
+from .inbox import CommandInbox, PendingCommand
 from .models import ModelFolder, limits_for, shaper_stage_for
 from .pacing import Pacing
 from .runs import PreparedRun, Runs
@@ -41,9 +42,6 @@ STATES = ("disarmed", "armed", "fault")
 
 
 # ------------------------------------------------------------------------------ commands
-
-
-_STATUS_RECORD_KEYS = ("ok", "sample", "state")
 
 
 # ------------------------------------------------------------------------------ the loop
@@ -92,11 +90,7 @@ class ControlLoop:
         lim = config.limits
         self._limiter = LimiterStage(lim.v_min, lim.v_max, lim.slew_v_per_s, fs,
                                      clamped_flag=T.FLAG_VOLTAGE_CLAMPED, slew_flag=T.FLAG_SLEW_LIMITED)
-        self._sensor_state = np.array([0.0, 0.0, math.nan, 0.0])
-        sc = config.sensor
-        self._sensor_lo, self._sensor_hi = float(sc.range_um[0]), float(sc.range_um[1])
-        self._max_invalid = float(sc.max_invalid_samples)
-        self._stuck = float(sc.stuck_samples)
+        self._sensor = SensorCheck(config)
         comp = config.compensation
         self._shaper_override = (comp.omega_n_rad_s, comp.zeta)
         self._hyst = comp.hysteresis_compensation
@@ -154,21 +148,12 @@ class ControlLoop:
         self._hold_ref = self._hold_shaped = min(max(self._tracker.output(), lo), hi)
         self._refgen.start(hold_program(self._hold_ref), self._sample)
         self.command_limits, self._shaper_history = limits_for(self.config, model)
-        limit = self.config.sensor.limit_um
-        self._deflection_limit = float(2.0 * max(abs(lo), abs(hi)) if limit is None else limit)
+        self._sensor.set_envelope(model.output_range_um)
 
     def _shaper_stage_for(self, name: str, omega_n: float | None, zeta: float | None,
                           model: CompensationModel | None = None) -> ShaperStage:
-        """Design a shaper within the command bounds of ``model`` (default: the one in use) and build
-        its stage (allocates: never on the loop thread).
-
-        Raises
-        ------
-        CommandError
-            For a design mode or a duration out of bounds (naming the field, value and bound).
-        ModelError
-            For a design that fails.
-        """
+        """A shaper stage within the command bounds of ``model`` (default: the one in use); allocates,
+        never on the loop thread. Raises as :func:`piezo_hil.loop.models.shaper_stage_for`."""
         if model is None:
             return shaper_stage_for(name, omega_n, zeta, self._model, self.command_limits, self._shaper_history,
                                     self._fs)
@@ -365,7 +350,7 @@ class ControlLoop:
             sys.setswitchinterval(switch_interval)
             self._flush()
             self._close_run("shutdown")
-            self._drain_inbox("the daemon is shutting down")
+            handlers.drain(self, "the daemon is shutting down")
             gc.unfreeze()
             self.driver.close()
 
@@ -389,7 +374,7 @@ class ControlLoop:
             if self._inbox and not self._stop_requested:
                 self.waiting = True
                 try:
-                    self._apply_commands(k)
+                    handlers.apply_waiting(self, k)
                 except Exception as err:
                     self._internal_error(err)
                 finally:
@@ -412,7 +397,7 @@ class ControlLoop:
 
     def _block(self, k: int, late_flag: int) -> None:
         if self._inbox:
-            self._apply_commands(k)
+            handlers.apply_waiting(self, k)
         external = self._external
         if external is not None and self.state != "fault":
             self._fault_now(k, external[0], external[1], k)
@@ -461,22 +446,11 @@ class ControlLoop:
         io = time.monotonic() - t_io
         if io > self._count.io_max_s:
             self._count.io_max_s = io
-        code = sensor_kernel(defl, self._sensor_lo, self._sensor_hi, self._deflection_limit, self._max_invalid,
-                              self._stuck, self._sensor_state, T.FLAG_SENSOR_INVALID, flags)
+        code = self._sensor.check(defl, flags)
         if self._armed:
-            if code == 3:
-                worst = float(np.max(np.abs(np.where(np.isfinite(defl), defl, 0.0))))
-                self._fault_now(k, "deflection_limit", f"deflection {worst:.4g} um at sample {k + self._n - 1} is beyond "
-                                f"sensor.limit_um = {self._deflection_limit:.4g} um", k + self._n)
-            elif code == 1:
-                self._fault_now(k, "sensor", f"{int(self._sensor_state[0])} consecutive invalid sensor samples "
-                                f"(nan or outside {list(self.config.sensor.range_um)} um) at sample {k + self._n - 1}, "
-                                f"more than sensor.max_invalid_samples = {self.config.sensor.max_invalid_samples}",
-                                k + self._n)
-            elif code == 2:
-                self._fault_now(k, "sensor", f"sensor stuck: {int(self._sensor_state[1]) + 1} identical samples at "
-                                f"sample {k + self._n - 1} (sensor.stuck_samples = {self.config.sensor.stuck_samples})",
-                                k + self._n)
+            if code:
+                kind, cause = self._sensor.fault(code, defl, k + self._n - 1)
+                self._fault_now(k, kind, cause, k + self._n)
             if io > self._io_timeout_s:
                 self._fault_now(k, "watchdog", f"driver I/O took {io * 1e3:.1f} ms at sample {k}, more than "
                                 f"watchdog.io_timeout_ms = {self.config.watchdog.io_timeout_ms}", k + self._n)
@@ -648,71 +622,6 @@ class ControlLoop:
 
     # ------------------------------------------------------------------ applying commands
 
-    def _drain_inbox(self, why: str) -> None:
-        disarms, items = self._inbox.drain()
-        for item in disarms:  # never shed: the output is at 0 V (or the driver cannot output)
-            self._apply_one(item, self._sample)
-        for item in items:
-            if item.reply is None and item._claim():
-                item._finish(error_reply(f"shed: {why}", shed="stopping"))
-            self._discard_unused(item)
-
-    def _apply_disarms(self, k: int) -> None:
-        """Apply the disarms that arrived, before anything queued; cancel what arrived before them."""
-        for item in self._inbox.take_disarms():  # recorded in arrival order
-            if isinstance(item.command, Disarm):
-                self._apply_one(item, k)
-                continue
-            if item._claim():
-                self._inbox.counters["cancelled"] += 1
-                item._finish(cancelled_reply(sample=k))
-                self._safe_sink("on_command", {"command": item.command.to_dict(), "reply": item.reply, "sample": k})
-            else:
-                self._inbox.counters["timeouts"] += 1
-            self._discard_unused(item)
-
-    def _apply_commands(self, k: int) -> None:
-        if self._batch.blocks:  # a command's sample starts a telemetry block; a run cut is exact
-            self._flush()
-        inbox = self._inbox
-        if inbox.disarm_pending:
-            self._apply_disarms(k)
-        while (item := inbox.take()) is not None:
-            if item._cancelled:  # the caller gave up waiting
-                inbox.counters["timeouts"] += 1
-                self._discard_unused(item)
-                continue
-            if item.reply is not None:  # refused before reaching us: only recorded
-                self._safe_sink("on_command", {"command": item.command, "reply": item.reply, "sample": k})
-                continue
-            self._apply_one(item, k)
-
-    def _apply_one(self, item: PendingCommand, k: int) -> None:
-        try:
-            self._apply_claimed(item, k)
-        finally:
-            self._discard_unused(item)
-
-    def _apply_claimed(self, item: PendingCommand, k: int) -> None:
-        if not item._claim():
-            self._inbox.counters["timeouts"] += 1
-            return
-        cmd = item.command
-        try:
-            reply = handlers.apply(self, cmd, item.prepared, k)
-        except (PiezoHilError, ValueError) as err:
-            reply = error_reply(f"{cmd.type}: {err}", sample=k)
-        except Exception as err:
-            self._count.internal_errors += 1
-            reply = error_reply(f"{cmd.type}: internal error {type(err).__name__}: {err}", sample=k)
-        if reply.get("ok"):
-            self._inbox.counters["applied"] += 1
-        else:
-            self._inbox.counters["refused"] += 1
-        item._finish(reply)
-        recorded = reply if not isinstance(cmd, Status) else {key: reply.get(key) for key in _STATUS_RECORD_KEYS}
-        self._safe_sink("on_command", {"command": cmd.to_dict(), "reply": recorded, "sample": k})
-
     def _bumpless(self, input_um: float) -> dict[str, Any]:
         """Start a bumpless transfer to the chain now installed: its compensator's input is
         ``input_um`` at the next sample, fading to the shaped reference over ``compensation.transfer_ms``."""
@@ -724,64 +633,6 @@ class ControlLoop:
         start_transfer(self._scratch, offset, self._transfer_n)
         return {"transfer_offset_um": offset, "transfer_samples": self._transfer_n}
 
-    def _arm(self, label: str, k: int, prepared: PreparedRun | None = None) -> dict[str, Any]:
-        if self._armed:
-            return {"state": "armed", "run": self._runs.path, "note": "already armed"}
-        if self._external is not None:
-            raise CommandError(f"refused: {self._external[1]}")
-        if self._io_error is not None:
-            raise CommandError(f"refused: the driver failed on the last block ({self._io_error})")
-        if self._ramping:
-            raise CommandError(f"refused: the output is still ramping to 0 V (until sample "
-                               f"{self._ramp_start + self._ramp_n}); send arm again once it is at 0 V")
-        health = self._driver_health
-        try:
-            self._driver_health = health = driver_health(self.driver)
-        except Exception as err:
-            raise CommandError(f"refused: driver health() raised {type(err).__name__}: {err}") from None
-        if not health["ok"]:
-            raise CommandError(f"refused: driver not healthy ({health['message']})")
-        if self._sensor_state[0] > 0:
-            raise CommandError(f"refused: the sensor's last {int(self._sensor_state[0])} samples are invalid "
-                               f"(nan or outside {list(self.config.sensor.range_um)} um)")
-        # bumpless: start the reference where the model says the actuator rests, the
-        # compensator from the matching state, so the first voltage is the current one
-        z = self._tracker.state
-        lo, hi = self._refgen.range_um
-        start = min(max(self._tracker.output(), lo), hi) if self._hyst else min(max(0.0, lo), hi)
-        pi = PIStage.inverse_of(self._model.pi, z) if self._hyst else None
-        path = self._open_run(label, k, prepared)  # RecordingError: refused, nothing changed
-        self._runs.session_label = label
-        self._pi = pi
-        start_transfer(self._scratch, 0.0, 0)  # the chain starts bumpless: no transfer left from before
-        self._refgen.start(hold_program(start), k)
-        self._shaper_stage.reset(start)
-        self._sensor_state[1] = 0.0
-        previous = self._fault
-        self._fault = None
-        self.state = "armed"
-        self._armed = True
-        self._publish_now = True
-        self._event(k, "arm", label=label, reference_um=start, cleared_fault=previous)
-        return {"state": "armed", "run": path, "reference_um": start}
-
-    def _disarm(self, k: int) -> dict[str, Any]:
-        was = self.state
-        self._publish_now = self._publish_now or was != "disarmed"  # a disarm flood publishes no status flood
-        if self._armed:
-            self.state = "disarmed"
-            self._start_ramp(k)
-        elif self.state == "fault":
-            self.state = "disarmed"
-            self._fault = None
-        self._event(k, "disarm", previous_state=was)
-        reply: dict[str, Any] = {"state": "disarmed", "previous_state": was}
-        if self._ramping:
-            reply["ramp_end_sample"] = self._ramp_start + self._ramp_n
-        if self._runs.current:
-            reply["run"] = self._runs.current["path"]
-        return reply
-
     # ------------------------------------------------------------------ status
 
     def lateness_percentiles_us(self, quantiles=(0.5, 0.99, 0.999)) -> dict[str, float | None]:
@@ -790,7 +641,7 @@ class ControlLoop:
 
     def stats(self) -> dict[str, Any]:
         """Loop statistics (published in status, recorded in runs)."""
-        return self._count.stats(self._sample, self._n, self._pacing, int(self._sensor_state[3]), self._inbox.stats())
+        return self._count.stats(self._sample, self._n, self._pacing, self._sensor.invalid_total, self._inbox.stats())
 
     def status(self) -> dict[str, Any]:
         """The daemon's state, as published on ``status`` and returned by the status command."""

@@ -23,18 +23,22 @@ from ..commands import (
     Status,
     Step,
     Trajectory,
+    error_reply,
 )
-from ..errors import CommandError, RecordingError
+from ..errors import CommandError, PiezoHilError, RecordingError
 from ..modelfile import CompensationModel, load_model
 from ..reference import hold_program, sine_program, trajectory_program
 from ..stages import PIStage, ShaperStage
+from ..chain import start_transfer
 from ..stages.pi import carry_play_state
-from .stats import model_info, shaper_info
+from .inbox import PendingCommand, cancelled_reply
+from .runs import PreparedRun
+from .stats import driver_health, model_info, shaper_info
 
 if TYPE_CHECKING:
     from .core import ControlLoop
 
-__all__ = ["Handler", "HANDLERS", "prepare", "apply"]
+__all__ = ["Handler", "HANDLERS", "prepare", "apply", "apply_waiting", "drain"]
 
 
 class Handler(NamedTuple):
@@ -102,12 +106,65 @@ def _prepare_run(loop: ControlLoop, cmd: Arm | RunStart | RunStop):
     return loop._runs.prepare(label, loop._model)
 
 
-def _apply_arm(loop: ControlLoop, cmd: Arm, prepared, k: int) -> dict[str, Any]:
-    return loop._arm(cmd.label, k, prepared)
+def _apply_arm(loop: ControlLoop, cmd: Arm, prepared: PreparedRun | None, k: int) -> dict[str, Any]:
+    label = cmd.label
+    if loop._armed:
+        return {"state": "armed", "run": loop._runs.path, "note": "already armed"}
+    if loop._external is not None:
+        raise CommandError(f"refused: {loop._external[1]}")
+    if loop._io_error is not None:
+        raise CommandError(f"refused: the driver failed on the last block ({loop._io_error})")
+    if loop._ramping:
+        raise CommandError(f"refused: the output is still ramping to 0 V (until sample "
+                           f"{loop._ramp_start + loop._ramp_n}); send arm again once it is at 0 V")
+    health = loop._driver_health
+    try:
+        loop._driver_health = health = driver_health(loop.driver)
+    except Exception as err:
+        raise CommandError(f"refused: driver health() raised {type(err).__name__}: {err}") from None
+    if not health["ok"]:
+        raise CommandError(f"refused: driver not healthy ({health['message']})")
+    refusal = loop._sensor.arm_refusal()
+    if refusal is not None:
+        raise CommandError(refusal)
+    # bumpless: start the reference where the model says the actuator rests, the
+    # compensator from the matching state, so the first voltage is the current one
+    z = loop._tracker.state
+    lo, hi = loop._refgen.range_um
+    start = min(max(loop._tracker.output(), lo), hi) if loop._hyst else min(max(0.0, lo), hi)
+    pi = PIStage.inverse_of(loop._model.pi, z) if loop._hyst else None
+    path = loop._open_run(label, k, prepared)  # RecordingError: refused, nothing changed
+    loop._runs.session_label = label
+    loop._pi = pi
+    start_transfer(loop._scratch, 0.0, 0)  # the chain starts bumpless: no transfer left from before
+    loop._refgen.start(hold_program(start), k)
+    loop._shaper_stage.reset(start)
+    loop._sensor.restart()
+    previous = loop._fault
+    loop._fault = None
+    loop.state = "armed"
+    loop._armed = True
+    loop._publish_now = True
+    loop._event(k, "arm", label=label, reference_um=start, cleared_fault=previous)
+    return {"state": "armed", "run": path, "reference_um": start}
 
 
 def _apply_disarm(loop: ControlLoop, cmd: Disarm, prepared: None, k: int) -> dict[str, Any]:
-    return loop._disarm(k)
+    was = loop.state
+    loop._publish_now = loop._publish_now or was != "disarmed"  # a disarm flood publishes no status flood
+    if loop._armed:
+        loop.state = "disarmed"
+        loop._start_ramp(k)
+    elif loop.state == "fault":
+        loop.state = "disarmed"
+        loop._fault = None
+    loop._event(k, "disarm", previous_state=was)
+    reply: dict[str, Any] = {"state": "disarmed", "previous_state": was}
+    if loop._ramping:
+        reply["ramp_end_sample"] = loop._ramp_start + loop._ramp_n
+    if loop._runs.current:
+        reply["run"] = loop._runs.current["path"]
+    return reply
 
 
 def _apply_run_cut(loop: ControlLoop, cmd: RunStart | RunStop, prepared, k: int) -> dict[str, Any]:
@@ -231,3 +288,80 @@ def apply(loop: ControlLoop, command: Any, prepared: Any, k: int) -> dict[str, A
     if handler is None:
         raise CommandError(f"unsupported command type {command.type!r}")
     return {"ok": True, "sample": k, **handler.apply(loop, command, prepared, k)}
+
+
+# ---------------------------------------------------------------------------- dispatch (loop thread)
+
+_STATUS_RECORD_KEYS = ("ok", "sample", "state")
+
+
+def drain(loop: ControlLoop, why: str) -> None:
+    """At the end: apply the disarms left (never shed), shed everything else with ``why``."""
+    disarms, items = loop._inbox.drain()
+    for item in disarms:  # never shed: the output is at 0 V (or the driver cannot output)
+        _apply_one(loop, item, loop._sample)
+    for item in items:
+        if item.reply is None and item._claim():
+            item._finish(error_reply(f"shed: {why}", shed="stopping"))
+        loop._discard_unused(item)
+
+
+def _apply_disarms(loop: ControlLoop, k: int) -> None:
+    """Apply the disarms that arrived, before anything queued; cancel what arrived before them."""
+    for item in loop._inbox.take_disarms():  # recorded in arrival order
+        if isinstance(item.command, Disarm):
+            _apply_one(loop, item, k)
+            continue
+        if item._claim():
+            loop._inbox.counters["cancelled"] += 1
+            item._finish(cancelled_reply(sample=k))
+            loop._safe_sink("on_command", {"command": item.command.to_dict(), "reply": item.reply, "sample": k})
+        else:
+            loop._inbox.counters["timeouts"] += 1
+        loop._discard_unused(item)
+
+
+def apply_waiting(loop: ControlLoop, k: int) -> None:
+    """At a block boundary (sample ``k``): the disarms first, then up to ``commands.max_per_block`` queued."""
+    if loop._batch.blocks:  # a command's sample starts a telemetry block; a run cut is exact
+        loop._flush()
+    inbox = loop._inbox
+    if inbox.disarm_pending:
+        _apply_disarms(loop, k)
+    while (item := inbox.take()) is not None:
+        if item._cancelled:  # the caller gave up waiting
+            inbox.counters["timeouts"] += 1
+            loop._discard_unused(item)
+            continue
+        if item.reply is not None:  # refused before reaching us: only recorded
+            loop._safe_sink("on_command", {"command": item.command, "reply": item.reply, "sample": k})
+            continue
+        _apply_one(loop, item, k)
+
+
+def _apply_one(loop: ControlLoop, item: PendingCommand, k: int) -> None:
+    try:
+        _apply_claimed(loop, item, k)
+    finally:
+        loop._discard_unused(item)
+
+
+def _apply_claimed(loop: ControlLoop, item: PendingCommand, k: int) -> None:
+    if not item._claim():
+        loop._inbox.counters["timeouts"] += 1
+        return
+    cmd = item.command
+    try:
+        reply = apply(loop, cmd, item.prepared, k)
+    except (PiezoHilError, ValueError) as err:
+        reply = error_reply(f"{cmd.type}: {err}", sample=k)
+    except Exception as err:
+        loop._count.internal_errors += 1
+        reply = error_reply(f"{cmd.type}: internal error {type(err).__name__}: {err}", sample=k)
+    if reply.get("ok"):
+        loop._inbox.counters["applied"] += 1
+    else:
+        loop._inbox.counters["refused"] += 1
+    item._finish(reply)
+    recorded = reply if not isinstance(cmd, Status) else {key: reply.get(key) for key in _STATUS_RECORD_KEYS}
+    loop._safe_sink("on_command", {"command": cmd.to_dict(), "reply": recorded, "sample": k})
