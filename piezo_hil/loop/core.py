@@ -1,4 +1,13 @@
-"""The control loop's core: the block cycle and the state machine (see :mod:`piezo_hil.loop`)."""
+"""The control loop's core: the block cycle and the state machine (see :mod:`piezo_hil.loop`).
+
+Its collaborators, one a file in this package: :mod:`~piezo_hil.loop.pacing` (the clock and
+lateness), :mod:`~piezo_hil.loop.inbox` (commands on their way in, the disarm flag),
+:mod:`~piezo_hil.loop.handlers` (the table from command type to prepare/apply, and applying
+what waits), :mod:`~piezo_hil.loop.compensation` (the chain's stages and state),
+:mod:`~piezo_hil.loop.faults` (sensor supervision), :mod:`~piezo_hil.loop.runs` (run
+cutting), :mod:`~piezo_hil.loop.stats` (counters, stats and status),
+:mod:`~piezo_hil.loop.models` (command bounds, shaper designs, the model folder).
+"""
 
 from __future__ import annotations
 
@@ -13,20 +22,19 @@ import numpy as np
 
 from .. import telemetry as T
 from ..batch import BlockBatch, batch_blocks
-from ..chain import chain_scratch, compensate_block, output_block, start_transfer, undo_block
-from ..commands import Disarm, error_reply
+from ..chain import compensate_block, output_block, undo_block
+from ..commands import CommandLimits, Disarm, error_reply
 from ..config import DaemonConfig
 from ..driver import Driver
-from ..errors import CommandError, ConfigError, ModelError, RecordingError
+from ..errors import RecordingError
 from ..modelfile import CompensationModel
-from ..reference import ReferenceGenerator, hold_program
-from ..stages import LimiterStage, PIStage, ShaperStage
+from ..stages import LimiterStage
 from ..stages.idle import idle_kernel
-from ..stages.sensor import sensor_kernel
-from .faults import SensorCheck
 from . import handlers
+from .compensation import Compensation
+from .faults import SensorCheck
 from .inbox import CommandInbox, PendingCommand
-from .models import ModelFolder, limits_for, shaper_stage_for
+from .models import ModelFolder
 from .pacing import Pacing
 from .runs import PreparedRun, Runs
 from .sink import LoopSink, NullSink
@@ -38,13 +46,6 @@ log = logging.getLogger("piezo_hil.loop")
 
 STATES = ("disarmed", "armed", "fault")
 """Loop states, as published."""
-
-
-
-# ------------------------------------------------------------------------------ commands
-
-
-# ------------------------------------------------------------------------------ the loop
 
 
 class ControlLoop:
@@ -86,27 +87,14 @@ class ControlLoop:
         self._batch = BlockBatch(n, batch_blocks(n, paced=False))
         self._set_pacing()
         self._cur = self._batch.rows[0]  # the rows of the block computed last
-        self._vcmd = np.zeros(n)
-        lim = config.limits
-        self._limiter = LimiterStage(lim.v_min, lim.v_max, lim.slew_v_per_s, fs,
-                                     clamped_flag=T.FLAG_VOLTAGE_CLAMPED, slew_flag=T.FLAG_SLEW_LIMITED)
         self._sensor = SensorCheck(config)
-        comp = config.compensation
-        self._shaper_override = (comp.omega_n_rad_s, comp.zeta)
-        self._hyst = comp.hysteresis_compensation
-        self._transfer_n = max(1, int(round(comp.transfer_ms * fs / 1000.0)))
         self._sample = 0
         self._written = 0
         self._publish_now = False
         self._io_error: str | None = None
-        self._install_model(model, model_path)
+        self._comp = Compensation(config, model, model_path)  # ConfigError: the shaper cannot be built
+        self._sensor.set_envelope(model.output_range_um)
         self._model_folder = ModelFolder(config, model_path)  # where reload_model may read
-        try:
-            self._shaper_stage = self._shaper_stage_for(comp.shaper, *self._shaper_override)
-        except (ModelError, CommandError) as err:
-            raise ConfigError(f"compensation.shaper: {err}") from None
-        self._shaper_stage.reset(self._hold_ref)
-        self._pi: PIStage | None = None
         # state machine
         self.state = "disarmed"
         self._armed = False
@@ -138,32 +126,13 @@ class ControlLoop:
     # ------------------------------------------------------------------ model and shaper
 
     def _install_model(self, model: CompensationModel, path: str | None, state: np.ndarray | None = None) -> None:
-        lo, hi = float(model.output_range_um[0]), float(model.output_range_um[1])
-        self._model = model
-        self._model_path = path
-        self._tracker = PIStage(model.pi, state)
-        self._scratch = chain_scratch(self._n, self._tracker)
-        self._inv_gain = 1.0 / float(model.gain_um_per_v)
-        self._refgen = ReferenceGenerator(self._fs, (lo, hi), T.FLAG_REFERENCE_LIMITED)
-        self._hold_ref = self._hold_shaped = min(max(self._tracker.output(), lo), hi)
-        self._refgen.start(hold_program(self._hold_ref), self._sample)
-        self.command_limits, self._shaper_history = limits_for(self.config, model)
+        self._comp.install(model, path, state, self._sample)
         self._sensor.set_envelope(model.output_range_um)
-
-    def _shaper_stage_for(self, name: str, omega_n: float | None, zeta: float | None,
-                          model: CompensationModel | None = None) -> ShaperStage:
-        """A shaper stage within the command bounds of ``model`` (default: the one in use); allocates,
-        never on the loop thread. Raises as :func:`piezo_hil.loop.models.shaper_stage_for`."""
-        if model is None:
-            return shaper_stage_for(name, omega_n, zeta, self._model, self.command_limits, self._shaper_history,
-                                    self._fs)
-        limits, history = limits_for(self.config, model)
-        return shaper_stage_for(name, omega_n, zeta, model, limits, history, self._fs)
 
     @property
     def model(self) -> CompensationModel:
         """The compensation model in use."""
-        return self._model
+        return self._comp.model
 
     @property
     def sample(self) -> int:
@@ -178,7 +147,19 @@ class ControlLoop:
     @property
     def limiter(self) -> LimiterStage:
         """The output limiter (for inspection)."""
-        return self._limiter
+        return self._comp.limiter
+
+    @property
+    def command_limits(self) -> CommandLimits:
+        """The bounds commands are parsed against (they follow the model in use)."""
+        return self._comp.command_limits
+
+    # the chain's stages, for inspection (tests, tools/bench_shaper_switch.py)
+    _shaper_stage = property(lambda self: self._comp.shaper_stage)
+    _tracker = property(lambda self: self._comp.tracker)
+    _refgen = property(lambda self: self._comp.refgen)
+    _limiter = property(lambda self: self._comp.limiter)
+    _scratch = property(lambda self: self._comp.scratch)
 
     # ------------------------------------------------------------------ commands (any thread)
 
@@ -275,7 +256,7 @@ class ControlLoop:
         DriverError
             If the driver cannot be opened.
         """
-        self._warm_up()
+        self._comp.warm_up(self._ramp_n)
         self.driver.open(self._fs, self._n)
         self._set_pacing()  # a driver may learn at open whether it has its own clock
         self._running = True
@@ -380,21 +361,6 @@ class ControlLoop:
                 finally:
                     self.waiting = False
 
-    def _warm_up(self) -> None:
-        """Call every kernel of the block path once, so the first real block is not a compile."""
-        n = self._n
-        x, out, out2, out3 = np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n)
-        flags = np.zeros(n, np.uint8)
-        gen = ReferenceGenerator(self._fs, self._refgen.range_um, T.FLAG_REFERENCE_LIMITED)
-        limiter, tracker = LimiterStage(-1.0, 1.0, 1.0, self._fs), PIStage(self._model.pi)
-        scratch = chain_scratch(n, tracker)
-        stage = ShaperStage(self._shaper_stage.shaper, self._fs, self._shaper_stage.history)
-        compensate_block(gen, stage, PIStage(self._model.pi), self._inv_gain, limiter, tracker, 0, 0,
-                         x, out, out2, flags, scratch)
-        idle_kernel(0.0, 0, self._ramp_n, 0.0, 0.0, 0, T.FLAG_RAMPING, x, out, out2, flags)
-        output_block(limiter, tracker, x, out, flags, scratch)
-        sensor_kernel(out3, -1.0, 1.0, 1.0, 1.0, 0.0, np.zeros(4), T.FLAG_SENSOR_INVALID, flags)
-
     def _block(self, k: int, late_flag: int) -> None:
         if self._inbox:
             handlers.apply_waiting(self, k)
@@ -405,26 +371,27 @@ class ControlLoop:
         slot = batch.blocks
         self._cur = rows = batch.rows[slot]
         ref, shaped, volt, defl, flags = rows
-        scratch = self._scratch
+        c = self._comp
+        scratch = c.scratch
         # the stages in one numba call (piezo_hil.chain); the tracker advances with the limiter,
         # and both are taken back if the driver refuses the block
         if self._armed:
-            bad = compensate_block(self._refgen, self._shaper_stage, self._pi, self._inv_gain, self._limiter,
-                                   self._tracker, k, T.FLAG_ARMED | late_flag, ref, shaped, volt, flags, scratch)
+            bad = compensate_block(c.refgen, c.shaper_stage, c.pi, c.inv_gain, c.limiter, c.tracker, k,
+                                   T.FLAG_ARMED | late_flag, ref, shaped, volt, flags, scratch)
             if bad >= 0:
                 self._non_finite(k, bad, rows)  # the block becomes the start of the ramp to 0 V
         if not self._armed:
             base = late_flag | (T.FLAG_FAULT if self.state == "fault" else 0)
-            idle_kernel(self._ramp_v0, k - self._ramp_start, self._ramp_n, self._hold_ref, self._hold_shaped,
-                         base, T.FLAG_RAMPING, ref, shaped, self._vcmd, flags)
-            output_block(self._limiter, self._tracker, self._vcmd, volt, flags, scratch)
+            idle_kernel(self._ramp_v0, k - self._ramp_start, self._ramp_n, c.hold_ref, c.hold_shaped,
+                         base, T.FLAG_RAMPING, ref, shaped, c.vcmd, flags)
+            output_block(c.limiter, c.tracker, c.vcmd, volt, flags, scratch)
         driver = self.driver
         t_io = time.monotonic()
         try:
             driver.write_block(k, volt)
         except Exception as err:
             # nothing went out: the block is redone at the same index, its samples are lost
-            undo_block(self._limiter, self._tracker, scratch)
+            undo_block(c.limiter, c.tracker, scratch)
             self._count.lost += self._n
             self._count.driver_errors += 1
             self._pacing.skip_block()
@@ -473,13 +440,13 @@ class ControlLoop:
         it), so the caller recomputes it as the first block of the ramp.
         """
         ref, shaped, volt = rows[0], rows[1], rows[2]
-        vcmd = self._scratch[1 + self._tracker.kernel_args[0].shape[1]:][i]
+        vcmd = self._comp.last_vcmd(i)
         signal, value = next((name, float(x)) for name, x in (("shaped reference", shaped[i]),
                               ("commanded voltage", vcmd), ("voltage", volt[i])) if not math.isfinite(x))
-        undo_block(self._limiter, self._tracker, self._scratch)
+        undo_block(self._comp.limiter, self._comp.tracker, self._comp.scratch)
         shaped[:] = ref  # what the ramp holds (the shaper's output is not to be trusted)
         self._fault_now(k, "non_finite", f"{signal} = {value} at sample {k + i} (reference {float(ref[i])} um, "
-                        f"shaper {self._shaper_stage.shaper.name!r}); the output ramps to 0 V from sample {k}", k)
+                        f"shaper {self._comp.shaper_stage.shaper.name!r}); the output ramps to 0 V from sample {k}", k)
 
     def _move_block(self, src: tuple, dst: tuple) -> None:
         for a, b in zip(src, dst):
@@ -547,7 +514,7 @@ class ControlLoop:
             if self.state == "fault":  # handing the batch on failed: that fault came first
                 return
         fault = {"kind": kind, "cause": cause, "sample": k, "state": self.state, "time": time.time(),
-                 "voltage_v": self._limiter.last_v}
+                 "voltage_v": self._comp.limiter.last_v}
         self._publish_now = True
         was_armed = self._armed
         self.state = "fault"
@@ -558,24 +525,20 @@ class ControlLoop:
 
     def _start_ramp(self, start: int) -> None:
         self._armed = False
-        self._pi = None
-        self._hold_ref = self._refgen.last_um
+        self._comp.pi = None
+        self._comp.hold_ref = self._comp.refgen.last_um
         shaped = float(self._cur[1][-1])
-        self._hold_shaped = shaped if math.isfinite(shaped) else self._hold_ref
-        self._ramp_v0 = self._limiter.last_v
+        self._comp.hold_shaped = shaped if math.isfinite(shaped) else self._comp.hold_ref
+        self._ramp_v0 = self._comp.limiter.last_v
         self._ramp_start = start
         self._ramping = True
 
     def _end_ramp(self, sample: int) -> None:
         self._ramping = False
         self._publish_now = True
-        self._hold_ref = self._hold_shaped = self._rest_reference()
-        self._event(sample, "ramp_end", voltage_v=self._limiter.last_v)
+        self._comp.hold_ref = self._comp.hold_shaped = self._comp.rest_reference()
+        self._event(sample, "ramp_end", voltage_v=self._comp.limiter.last_v)
         self._close_run("fault" if self.state == "fault" else ("shutdown" if self._stop_requested else "disarm"))
-
-    def _rest_reference(self) -> float:
-        lo, hi = self._refgen.range_um
-        return min(max(self._tracker.output(), lo), hi)
 
     def _begin_shutdown(self) -> None:
         if self._armed:
@@ -594,10 +557,11 @@ class ControlLoop:
 
     def _open_run(self, label: str, k: int, prepared: PreparedRun | None = None) -> str:
         self._flush()  # the samples before the run go to no run
-        path = self._runs.open(label, k, self._model, prepared)
+        path = self._runs.open(label, k, self._comp.model, prepared)
         # The settings in force when the run opens, so a run cut by run_start is analysable alone.
-        self._event(k, "run_open", label=label, shaper=shaper_info(self._shaper_stage.shaper, self._shaper_stage),
-                    hysteresis_compensation=self._hyst)
+        stage = self._comp.shaper_stage
+        self._event(k, "run_open", label=label, shaper=shaper_info(stage.shaper, stage),
+                    hysteresis_compensation=self._comp.hyst)
         return path
 
     def _discard_unused(self, item: PendingCommand) -> None:
@@ -619,19 +583,6 @@ class ControlLoop:
             self._count.sink_errors += 1
             if self._count.sink_errors <= 3:
                 log.error("sink.%s failed: %r", method, err)
-
-    # ------------------------------------------------------------------ applying commands
-
-    def _bumpless(self, input_um: float) -> dict[str, Any]:
-        """Start a bumpless transfer to the chain now installed: its compensator's input is
-        ``input_um`` at the next sample, fading to the shaped reference over ``compensation.transfer_ms``."""
-        stage = self._shaper_stage
-        shaped_um = float(np.dot(stage.weights, stage.state[-1 - stage.delays]))  # its last output
-        offset = input_um - shaped_um
-        if not math.isfinite(offset):
-            offset = 0.0
-        start_transfer(self._scratch, offset, self._transfer_n)
-        return {"transfer_offset_um": offset, "transfer_samples": self._transfer_n}
 
     # ------------------------------------------------------------------ status
 

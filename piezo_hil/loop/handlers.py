@@ -92,7 +92,7 @@ def _prepare_trajectory(loop: ControlLoop, cmd: Trajectory):
 
 def _apply_reference(loop: ControlLoop, cmd: Any, program, k: int) -> dict[str, Any]:
     _refuse_unless_armed(loop)
-    loop._refgen.start(program, k)
+    loop._comp.refgen.start(program, k)
     return {"reference": program.description, "end_sample": k + program.n_samples}
 
 
@@ -103,7 +103,7 @@ def _prepare_run(loop: ControlLoop, cmd: Arm | RunStart | RunStop):
     if loop._armed == isinstance(cmd, Arm):
         return None  # nothing to open (if the state changes first, the loop opens the file itself)
     label = cmd.label if isinstance(cmd, (Arm, RunStart)) else loop._runs.session_label
-    return loop._runs.prepare(label, loop._model)
+    return loop._runs.prepare(label, loop._comp.model)
 
 
 def _apply_arm(loop: ControlLoop, cmd: Arm, prepared: PreparedRun | None, k: int) -> dict[str, Any]:
@@ -129,16 +129,16 @@ def _apply_arm(loop: ControlLoop, cmd: Arm, prepared: PreparedRun | None, k: int
         raise CommandError(refusal)
     # bumpless: start the reference where the model says the actuator rests, the
     # compensator from the matching state, so the first voltage is the current one
-    z = loop._tracker.state
-    lo, hi = loop._refgen.range_um
-    start = min(max(loop._tracker.output(), lo), hi) if loop._hyst else min(max(0.0, lo), hi)
-    pi = PIStage.inverse_of(loop._model.pi, z) if loop._hyst else None
+    z = loop._comp.tracker.state
+    lo, hi = loop._comp.refgen.range_um
+    start = min(max(loop._comp.tracker.output(), lo), hi) if loop._comp.hyst else min(max(0.0, lo), hi)
+    pi = PIStage.inverse_of(loop._comp.model.pi, z) if loop._comp.hyst else None
     path = loop._open_run(label, k, prepared)  # RecordingError: refused, nothing changed
     loop._runs.session_label = label
-    loop._pi = pi
-    start_transfer(loop._scratch, 0.0, 0)  # the chain starts bumpless: no transfer left from before
-    loop._refgen.start(hold_program(start), k)
-    loop._shaper_stage.reset(start)
+    loop._comp.pi = pi
+    start_transfer(loop._comp.scratch, 0.0, 0)  # the chain starts bumpless: no transfer left from before
+    loop._comp.refgen.start(hold_program(start), k)
+    loop._comp.shaper_stage.reset(start)
     loop._sensor.restart()
     previous = loop._fault
     loop._fault = None
@@ -186,19 +186,19 @@ def _apply_run_cut(loop: ControlLoop, cmd: RunStart | RunStop, prepared, k: int)
 
 
 def _prepare_shaper(loop: ControlLoop, cmd: ShaperCommand) -> ShaperStage:
-    return loop._shaper_stage_for(cmd.name, cmd.omega_n_rad_s, cmd.zeta)  # the loop thread only swaps it in
+    return loop._comp.stage_for(cmd.name, cmd.omega_n_rad_s, cmd.zeta)  # the loop thread only swaps it in
 
 
 def _apply_shaper(loop: ControlLoop, cmd: ShaperCommand, stage: ShaperStage, k: int) -> dict[str, Any]:
     # built off the loop thread: no design, no allocation here
     if loop._armed:
-        stage.take_history(loop._shaper_stage)  # bumpless: an in-place copy of the ring
+        stage.take_history(loop._comp.shaper_stage)  # bumpless: an in-place copy of the ring
     else:
-        stage.reset(loop._hold_ref)
-    loop._shaper_stage = stage
-    loop._shaper_override = (cmd.omega_n_rad_s, cmd.zeta)
+        stage.reset(loop._comp.hold_ref)
+    loop._comp.shaper_stage = stage
+    loop._comp.shaper_override = (cmd.omega_n_rad_s, cmd.zeta)
     if loop._armed:  # bumpless: the compensator's input goes on from its last value
-        loop._bumpless(float(loop._cur[1][-1]))
+        loop._comp.bumpless(float(loop._cur[1][-1]))
     info = shaper_info(stage.shaper, stage)
     loop._event(k, "shaper", shaper=info)
     return {"shaper": info}
@@ -206,16 +206,16 @@ def _apply_shaper(loop: ControlLoop, cmd: ShaperCommand, stage: ShaperStage, k: 
 
 def _apply_hysteresis(loop: ControlLoop, cmd: HysteresisCompensation, prepared: None, k: int) -> dict[str, Any]:
     transfer: dict[str, Any] = {}
-    if loop._armed and cmd.enabled != loop._hyst:
+    if loop._armed and cmd.enabled != loop._comp.hyst:
         # bumpless: the new compensator's input starts where it gives the voltage on the
         # actuator now (the inverse from the matched state maps the tracked deflection to
         # it), then fades to the shaped reference (piezo_hil.chain)
-        model, tracker = loop._model, loop._tracker
+        model, tracker = loop._comp.model, loop._comp.tracker
         pi = PIStage.inverse_of(model.pi, tracker.state) if cmd.enabled else None
-        now_um = tracker.output() if cmd.enabled else loop._limiter.last_v * model.gain_um_per_v
-        loop._pi = pi
-        transfer = loop._bumpless(now_um)
-    loop._hyst = cmd.enabled
+        now_um = tracker.output() if cmd.enabled else loop._comp.limiter.last_v * model.gain_um_per_v
+        loop._comp.pi = pi
+        transfer = loop._comp.bumpless(now_um)
+    loop._comp.hyst = cmd.enabled
     loop._event(k, "hysteresis_compensation", enabled=cmd.enabled, **transfer)
     return {"enabled": cmd.enabled, **transfer}
 
@@ -225,23 +225,23 @@ def _prepare_reload(loop: ControlLoop, cmd: ReloadModel) -> PreparedModel:
     path = loop._model_folder.file_for(cmd.path)
     model = load_model(path, max_bytes=loop.config.commands.max_model_bytes,
                        bound="commands.max_model_bytes", quiet=True, shown=cmd.path)
-    name, override = loop._shaper_stage.shaper.name, loop._shaper_override
-    stage = loop._shaper_stage_for(name, *override, model=model)
+    name, override = loop._comp.shaper_stage.shaper.name, loop._comp.shaper_override
+    stage = loop._comp.stage_for(name, *override, model=model)
     return PreparedModel(model, str(path), stage, (name, override))
 
 
 def _apply_reload(loop: ControlLoop, cmd: ReloadModel, prepared: PreparedModel, k: int) -> dict[str, Any]:
     _refuse_reload_unless_at_rest(loop)  # the state may have changed since it was prepared
-    if prepared.shaper_key != (loop._shaper_stage.shaper.name, loop._shaper_override):
+    if prepared.shaper_key != (loop._comp.shaper_stage.shaper.name, loop._comp.shaper_override):
         raise CommandError("refused: the shaper changed while the model file was read; send reload_model again")
     # what can fail comes first, so a refused reload changes nothing
     model = prepared.model
-    state = carry_play_state(loop._model.pi.thresholds, loop._tracker.state, model.pi.thresholds)
+    state = carry_play_state(loop._comp.model.pi.thresholds, loop._comp.tracker.state, model.pi.thresholds)
     loop._install_model(model, prepared.path, state)
-    loop._shaper_stage = prepared.stage
-    loop._shaper_stage.reset(loop._hold_ref)
+    loop._comp.shaper_stage = prepared.stage
+    loop._comp.shaper_stage.reset(loop._comp.hold_ref)
     loop._event(k, "reload_model", path=prepared.path)
-    return {"model": model_info(loop._model, loop._model_path)}
+    return {"model": model_info(loop._comp.model, loop._comp.model_path)}
 
 
 HANDLERS: dict[type, Handler] = {

@@ -95,8 +95,8 @@ def driver_health(driver) -> dict[str, Any]:
 def loop_status(loop: ControlLoop) -> dict[str, Any]:
     """The daemon's state (see :meth:`piezo_hil.loop.ControlLoop.status`)."""
     lim = loop.limiter
-    refgen = loop._refgen
-    stage = loop._shaper_stage
+    refgen = loop._comp.refgen
+    stage = loop._comp.shaper_stage
     model_dir = loop._model_folder.dir
     return {
         "rig": loop.config.rig,
@@ -107,8 +107,8 @@ def loop_status(loop: ControlLoop) -> dict[str, Any]:
         "block_size": loop.config.block_size,
         "time": time.time(),
         "shaper": shaper_info(stage.shaper, stage),
-        "hysteresis_compensation": loop._hyst,
-        "model": model_info(loop.model, loop._model_path),
+        "hysteresis_compensation": loop._comp.hyst,
+        "model": model_info(loop.model, loop._comp.model_path),
         "reference": {**refgen.program.description, "start_sample": refgen.start_sample,
                       "value_um": float(refgen.last_um)},
         "output_v": lim.last_v,
