@@ -352,7 +352,7 @@ class ControlLoop:
             if wait <= 0.0 or not wake.wait(wait):
                 return
             wake.clear()
-            if self._inbox and not self._stop_requested:
+            if (self._inbox.disarm_pending or self._inbox.queue) and not self._stop_requested:
                 self.waiting = True
                 try:
                     handlers.apply_waiting(self, k)
@@ -362,7 +362,8 @@ class ControlLoop:
                     self.waiting = False
 
     def _block(self, k: int, late_flag: int) -> None:
-        if self._inbox:
+        inbox = self._inbox
+        if inbox.disarm_pending or inbox.queue:
             handlers.apply_waiting(self, k)
         external = self._external
         if external is not None and self.state != "fault":

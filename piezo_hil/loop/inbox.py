@@ -111,7 +111,8 @@ class CommandInbox:
     """
 
     def __init__(self, queue_size: int, max_per_block: int, stopped: Callable[[], bool]) -> None:
-        self._queue: collections.deque[PendingCommand] = collections.deque()
+        self.queue: collections.deque[PendingCommand] = collections.deque()
+        """The commands waiting, in arrival order (read lock-free by the loop at every block boundary)."""
         self._lock = threading.Lock()
         self.wake = threading.Event()
         """Set when a command arrives: the sleeping loop applies it at once."""
@@ -129,10 +130,6 @@ class CommandInbox:
                          "cancelled": 0}
         self._shed_reasons: collections.Counter[str] = collections.Counter()
 
-    def __bool__(self) -> bool:
-        """True while anything waits (a queued command or a disarm)."""
-        return self.disarm_pending or bool(self._queue)
-
     def ticket(self) -> int:
         """An arrival ticket (thread-safe, increasing)."""
         return next(self._tickets)
@@ -149,11 +146,11 @@ class CommandInbox:
             if self._stopped():
                 self._shed(pending, "stopping", "the daemon is shutting down")
                 return False
-            if len(self._queue) >= self._queue_size:
+            if len(self.queue) >= self._queue_size:
                 self._shed(pending, "queue_full",
                            f"command queue full ({self._queue_size} waiting, commands.queue_size); retry later")
                 return False
-            self._queue.append(pending)
+            self.queue.append(pending)
             self.wake.set()
             return True
 
@@ -175,8 +172,8 @@ class CommandInbox:
         with self._lock:
             self.counters["received"] += 1
             self.counters["invalid"] += 1
-            if len(self._queue) < self._queue_size:
-                self._queue.append(PendingCommand(command, reply=reply))
+            if len(self.queue) < self._queue_size:
+                self.queue.append(PendingCommand(command, reply=reply))
                 self.wake.set()
             else:
                 self._shed_reasons["unrecorded_refusal"] += 1
@@ -203,10 +200,10 @@ class CommandInbox:
 
     def take(self) -> PendingCommand | None:
         """The next queued command, or None if none waits or this block's budget is spent."""
-        if self._budget <= 0 or not self._queue:
+        if self._budget <= 0 or not self.queue:
             return None
         self._budget -= 1
-        return self._queue.popleft()
+        return self.queue.popleft()
 
     def take_disarms(self) -> list[PendingCommand]:
         """The disarms that arrived and the commands that arrived before them, in arrival order."""
@@ -214,20 +211,20 @@ class CommandInbox:
             disarms, self._disarms = self._disarms, []
             self.disarm_pending = False
             last = self._disarm_ticket
-            before = [item for item in self._queue if item.ticket < last and item.reply is None]
+            before = [item for item in self.queue if item.ticket < last and item.reply is None]
             if before:
-                self._queue = collections.deque(item for item in self._queue
+                self.queue = collections.deque(item for item in self.queue
                                                 if not (item.ticket < last and item.reply is None))
         return sorted(before + disarms, key=lambda item: item.ticket)
 
     def drain(self) -> tuple[list[PendingCommand], list[PendingCommand]]:
         """Everything left at the end: ``(disarms, queued)``."""
         with self._lock:
-            items, self._queue = list(self._queue), collections.deque()
+            items, self.queue = list(self.queue), collections.deque()
             disarms, self._disarms = self._disarms, []
             self.disarm_pending = False
         return disarms, items
 
     def stats(self) -> dict[str, Any]:
         """The counters, as published under ``loop.commands``."""
-        return {**self.counters, "queued": len(self._queue), "shed_reasons": dict(self._shed_reasons)}
+        return {**self.counters, "queued": len(self.queue), "shed_reasons": dict(self._shed_reasons)}
