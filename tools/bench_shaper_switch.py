@@ -2,10 +2,11 @@
 
 The caller's thread designs the shaper and builds its stage (``ControlLoop._prepare``); the
 loop thread only takes the history over (an in-place copy of the ring) and swaps the stage
-in (``ControlLoop._apply``). This times both for every registry shaper at the edges of the
-design band (a quarter, 1 and 4 times the model's omega_n), the first design (the EI family
-solves its design then, cached after) and the best of repeats, against one armed 20-sample
-block through the fused chain, and prints the largest ring a command can allocate.
+in (the ``shaper`` handler in :mod:`piezo_hil.loop.handlers`). This times both for every
+registry shaper at the edges of the design band (a quarter, 1 and 4 times the model's
+omega_n), the first design (the EI family solves its design then, cached after) and the best
+of repeats, against one armed 20-sample block through the fused chain, and prints the
+largest ring a command can allocate.
 
 Usage::
 

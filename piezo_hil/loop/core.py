@@ -30,7 +30,7 @@ from ..errors import RecordingError
 from ..modelfile import CompensationModel
 from ..stages import LimiterStage
 from ..stages.idle import idle_kernel
-from . import handlers
+from . import faults, handlers
 from .compensation import Compensation
 from .faults import SensorCheck
 from .inbox import CommandInbox, PendingCommand
@@ -38,7 +38,7 @@ from .models import ModelFolder
 from .pacing import Pacing
 from .runs import PreparedRun, Runs
 from .sink import LoopSink, NullSink
-from .stats import LoopCounters, driver_health, loop_status, shaper_info
+from .stats import LoopCounters, loop_status, shaper_info
 
 __all__ = ["ControlLoop", "PendingCommand", "STATES"]
 
@@ -306,18 +306,18 @@ class ControlLoop:
                     if lateness > pacing.block_s:
                         late_flag = T.FLAG_LATE
                         if lateness > pacing.buffer_s:
-                            self._overrun(k, lateness, now)
+                            faults.overrun(self, k, lateness, now)
                 # ---- one block
                 try:
                     self._block(k, late_flag)
                 except Exception as err:  # the loop never dies of a bug: fault and carry on
-                    self._internal_error(err)
+                    faults.internal_error(self, err)
                 end = mono()
                 pacing.block_done(end - now)
                 # ---- housekeeping, a few times a second
                 if end >= next_health:
                     next_health = end + self._health_every_s
-                    self._poll_health()
+                    faults.poll_health(self)
                 if end >= next_status or self._publish_now:
                     next_status = end + self._status_every_s
                     self._publish_now = False
@@ -357,7 +357,7 @@ class ControlLoop:
                 try:
                     handlers.apply_waiting(self, k)
                 except Exception as err:
-                    self._internal_error(err)
+                    faults.internal_error(self, err)
                 finally:
                     self.waiting = False
 
@@ -380,7 +380,7 @@ class ControlLoop:
             bad = compensate_block(c.refgen, c.shaper_stage, c.pi, c.inv_gain, c.limiter, c.tracker, k,
                                    T.FLAG_ARMED | late_flag, ref, shaped, volt, flags, scratch)
             if bad >= 0:
-                self._non_finite(k, bad, rows)  # the block becomes the start of the ramp to 0 V
+                faults.non_finite(self, k, bad, rows)  # the block becomes the start of the ramp to 0 V
         if not self._armed:
             base = late_flag | (T.FLAG_FAULT if self.state == "fault" else 0)
             idle_kernel(self._ramp_v0, k - self._ramp_start, self._ramp_n, c.hold_ref, c.hold_shaped,
@@ -434,21 +434,6 @@ class ControlLoop:
         if self._ramping and self._sample >= self._ramp_start + self._ramp_n:
             self._end_ramp(self._sample)
 
-    def _non_finite(self, k: int, i: int, rows: tuple) -> None:
-        """A stage produced nan or inf at sample ``k + i``: fault, the ramp to 0 V starts at ``k``.
-
-        The block is taken back before anything is written (limiter and tracker as before
-        it), so the caller recomputes it as the first block of the ramp.
-        """
-        ref, shaped, volt = rows[0], rows[1], rows[2]
-        vcmd = self._comp.last_vcmd(i)
-        signal, value = next((name, float(x)) for name, x in (("shaped reference", shaped[i]),
-                              ("commanded voltage", vcmd), ("voltage", volt[i])) if not math.isfinite(x))
-        undo_block(self._comp.limiter, self._comp.tracker, self._comp.scratch)
-        shaped[:] = ref  # what the ramp holds (the shaper's output is not to be trusted)
-        self._fault_now(k, "non_finite", f"{signal} = {value} at sample {k + i} (reference {float(ref[i])} um, "
-                        f"shaper {self._comp.shaper_stage.shaper.name!r}); the output ramps to 0 V from sample {k}", k)
-
     def _move_block(self, src: tuple, dst: tuple) -> None:
         for a, b in zip(src, dst):
             b[:] = a
@@ -469,39 +454,6 @@ class ControlLoop:
             self._count.sink_errors += 1
             if self._count.sink_errors <= 3:
                 log.error("sink error at sample %d: %r", k, err)
-
-    # ------------------------------------------------------------------ timing faults
-
-    def _overrun(self, k: int, lateness: float, now: float) -> None:
-        lost, text = self._pacing.resync(k, lateness, now)
-        self._count.lost += lost
-        if self._pacing.overrun_faults and (self._armed or self._ramping):
-            self._fault_now(k, "overrun", text, k)
-        else:
-            self._event(k, "overrun", detail=text, lost_samples=lost)
-
-    def _internal_error(self, err: Exception) -> None:
-        self._count.internal_errors += 1
-        if self._count.internal_errors <= 3:
-            log.exception("internal error at sample %d", self._sample)
-        if self._written > self._sample:  # the block went out but was not published
-            self._count.lost += self._written - self._sample
-            self._sample = self._written
-        try:
-            self._fault_now(self._sample, "internal", f"{type(err).__name__}: {err}", self._sample)
-        except Exception:
-            pass
-        if self._count.internal_errors > 100:
-            time.sleep(self._block_s)  # do not spin on a persistent bug
-
-    def _poll_health(self) -> None:
-        try:
-            self._driver_health = driver_health(self.driver)
-        except Exception as err:
-            self._driver_health = {"ok": False, "message": f"health() raised {type(err).__name__}: {err}", "details": {}}
-        if not self._driver_health["ok"] and self.state != "fault":
-            self._fault_now(self._sample, "driver", f"driver health: {self._driver_health['message']}",
-                            self._sample)
 
     # ------------------------------------------------------------------ state machine
 

@@ -1,21 +1,33 @@
-"""The loop's sensor supervision: the per-block check and the texts of the faults it raises.
+"""Where the loop's faults come from: the sensor check, overruns, internal errors, driver health, nan.
 
-The check itself is a numba kernel (:mod:`piezo_hil.stages.sensor`); this class owns its
-state and its bounds (``sensor.*`` and the deflection envelope of the model in use), and
-words a fault the way it is published and recorded.
+The sensor check is a numba kernel (:mod:`piezo_hil.stages.sensor`); :class:`SensorCheck`
+owns its state and its bounds (``sensor.*`` and the deflection envelope of the model in
+use) and words a fault the way it is published and recorded. The functions below turn the
+other sources into a fault (:meth:`piezo_hil.loop.ControlLoop._fault_now`, the state
+machine's one entry to the fault state) or an event; all run on the loop thread.
 """
 
 from __future__ import annotations
 
+import logging
 import math
+import time
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .. import telemetry as T
+from ..chain import undo_block
 from ..config import DaemonConfig
 from ..stages.sensor import sensor_kernel
+from .stats import driver_health
 
-__all__ = ["SensorCheck"]
+if TYPE_CHECKING:
+    from .core import ControlLoop
+
+__all__ = ["SensorCheck", "non_finite", "overrun", "internal_error", "poll_health"]
+
+log = logging.getLogger("piezo_hil.loop")
 
 
 class SensorCheck:
@@ -79,3 +91,60 @@ class SensorCheck:
     def invalid_total(self) -> int:
         """Invalid samples since the start."""
         return int(self.state[3])
+
+
+# ---------------------------------------------------------------------------- the loop's fault sources
+
+
+def non_finite(loop: ControlLoop, k: int, i: int, rows: tuple) -> None:
+    """A stage produced nan or inf at sample ``k + i``: fault, the ramp to 0 V starts at ``k``.
+
+    The block is taken back before anything is written (limiter and tracker as before
+    it), so the caller recomputes it as the first block of the ramp.
+    """
+    ref, shaped, volt = rows[0], rows[1], rows[2]
+    vcmd = loop._comp.last_vcmd(i)
+    signal, value = next((name, float(x)) for name, x in (("shaped reference", shaped[i]),
+                          ("commanded voltage", vcmd), ("voltage", volt[i])) if not math.isfinite(x))
+    undo_block(loop._comp.limiter, loop._comp.tracker, loop._comp.scratch)
+    shaped[:] = ref  # what the ramp holds (the shaper's output is not to be trusted)
+    loop._fault_now(k, "non_finite", f"{signal} = {value} at sample {k + i} (reference {float(ref[i])} um, "
+                    f"shaper {loop._comp.shaper_stage.shaper.name!r}); the output ramps to 0 V from sample {k}", k)
+
+
+def overrun(loop: ControlLoop, k: int, lateness: float, now: float) -> None:
+    """Block ``k`` started ``lateness`` s late, beyond ``overrun.buffer_ms``: resynchronise, then
+    fault (``overrun.action = "fault"`` while the output is live) or record an event."""
+    lost, text = loop._pacing.resync(k, lateness, now)
+    loop._count.lost += lost
+    if loop._pacing.overrun_faults and (loop._armed or loop._ramping):
+        loop._fault_now(k, "overrun", text, k)
+    else:
+        loop._event(k, "overrun", detail=text, lost_samples=lost)
+
+
+def internal_error(loop: ControlLoop, err: Exception) -> None:
+    """A bug raised ``err`` in the loop (called while it is handled): fault, count, never die."""
+    loop._count.internal_errors += 1
+    if loop._count.internal_errors <= 3:
+        log.exception("internal error at sample %d", loop._sample)
+    if loop._written > loop._sample:  # the block went out but was not published
+        loop._count.lost += loop._written - loop._sample
+        loop._sample = loop._written
+    try:
+        loop._fault_now(loop._sample, "internal", f"{type(err).__name__}: {err}", loop._sample)
+    except Exception:
+        pass
+    if loop._count.internal_errors > 100:
+        time.sleep(loop._block_s)  # do not spin on a persistent bug
+
+
+def poll_health(loop: ControlLoop) -> None:
+    """Ask the driver how it is; an unhealthy driver faults the loop."""
+    try:
+        loop._driver_health = driver_health(loop.driver)
+    except Exception as err:
+        loop._driver_health = {"ok": False, "message": f"health() raised {type(err).__name__}: {err}", "details": {}}
+    if not loop._driver_health["ok"] and loop.state != "fault":
+        loop._fault_now(loop._sample, "driver", f"driver health: {loop._driver_health['message']}",
+                        loop._sample)
