@@ -16,7 +16,7 @@ import logging
 import math
 import sys
 import time
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -321,11 +321,11 @@ class ControlLoop:
                 if end >= next_status or self._publish_now:
                     next_status = end + self._status_every_s
                     self._publish_now = False
-                    self._safe_sink("on_status", self.status())
+                    self._safe_sink(self.sink.on_status, self.status())
                 if end >= next_stats:
                     next_stats = end + self._stats_every_s
                     if self._runs.current is not None:
-                        self._safe_sink("on_stats", self.stats())
+                        self._safe_sink(self.sink.on_stats, self.stats())
         finally:
             self._running = False
             sys.setswitchinterval(switch_interval)
@@ -474,7 +474,7 @@ class ControlLoop:
         self._fault = self._last_fault = fault
         if was_armed:
             self._start_ramp(ramp_from)
-        self._safe_sink("on_fault", fault)
+        self._safe_sink(self.sink.on_fault, fault)
 
     def _start_ramp(self, start: int) -> None:
         self._armed = False
@@ -521,13 +521,14 @@ class ControlLoop:
         self._runs.discard(item.prepared)
 
     def _event(self, k: int, kind: str, **fields: Any) -> None:
-        self._safe_sink("on_event", {"event": kind, "sample": k, **fields})
+        self._safe_sink(self.sink.on_event, {"event": kind, "sample": k, **fields})
 
-    def _safe_sink(self, method: str, payload: dict) -> None:
+    def _safe_sink(self, method: Callable[[dict], None], payload: dict) -> None:
+        """Call the sink's ``method`` with ``payload`` after the samples before it; never raises."""
         if self._batch.blocks:  # the samples before it come first
             self._flush()
         try:
-            getattr(self.sink, method)(payload)
+            method(payload)
         except RecordingError as err:
             self._count.sink_errors += 1
             if self._runs.current is not None:
@@ -535,7 +536,7 @@ class ControlLoop:
         except Exception as err:
             self._count.sink_errors += 1
             if self._count.sink_errors <= 3:
-                log.error("sink.%s failed: %r", method, err)
+                log.error("sink.%s failed: %r", getattr(method, "__name__", method), err)
 
     # ------------------------------------------------------------------ status
 

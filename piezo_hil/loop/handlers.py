@@ -315,7 +315,7 @@ def _apply_disarms(loop: ControlLoop, k: int) -> None:
         if item._claim():
             loop._inbox.counters["cancelled"] += 1
             item._finish(cancelled_reply(sample=k))
-            loop._safe_sink("on_command", {"command": item.command.to_dict(), "reply": item.reply, "sample": k})
+            loop._safe_sink(loop.sink.on_command, {"command": item.command.to_dict(), "reply": item.reply, "sample": k})
         else:
             loop._inbox.counters["timeouts"] += 1
         loop._discard_unused(item)
@@ -334,7 +334,7 @@ def apply_waiting(loop: ControlLoop, k: int) -> None:
             loop._discard_unused(item)
             continue
         if item.reply is not None:  # refused before reaching us: only recorded
-            loop._safe_sink("on_command", {"command": item.command, "reply": item.reply, "sample": k})
+            loop._safe_sink(loop.sink.on_command, {"command": item.command, "reply": item.reply, "sample": k})
             continue
         _apply_one(loop, item, k)
 
@@ -364,4 +364,4 @@ def _apply_claimed(loop: ControlLoop, item: PendingCommand, k: int) -> None:
         loop._inbox.counters["refused"] += 1
     item._finish(reply)
     recorded = reply if not isinstance(cmd, Status) else {key: reply.get(key) for key in _STATUS_RECORD_KEYS}
-    loop._safe_sink("on_command", {"command": cmd.to_dict(), "reply": recorded, "sample": k})
+    loop._safe_sink(loop.sink.on_command, {"command": cmd.to_dict(), "reply": recorded, "sample": k})
