@@ -43,7 +43,7 @@ import numpy as np
 from numba import njit
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from piezo_hil.driver import DriverHealth
+from piezo_hil.edges.driver import DriverHealth
 from piezo_hil.errors import ConfigError, DriverError, validation_message
 
 __all__ = [
@@ -502,7 +502,7 @@ class LoopbackBoard:
     self_clocked = False
 
     def __init__(self, config: DSpaceConfig, options: LoopbackOptions) -> None:
-        from piezo_hil.driver import load_driver
+        from piezo_hil.edges.driver import load_driver
 
         self._config = config
         self._options = options

@@ -40,8 +40,8 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
-from piezo_hil import strictjson
-from piezo_hil.blockproto import (  # noqa: F401  (re-exported: the protocol's names, as before)
+from piezo_hil.edges import strictjson
+from piezo_hil.service.blockproto import (  # noqa: F401  (re-exported: the protocol's names, as before)
     DEFAULT_PLANT_ENDPOINT,
     DTYPES,
     FLAG_ERROR,
@@ -56,7 +56,7 @@ from piezo_hil.blockproto import (  # noqa: F401  (re-exported: the protocol's n
     encode_plant_block,
     plant_key,
 )
-from piezo_hil.driver import DriverHealth
+from piezo_hil.edges.driver import DriverHealth
 from piezo_hil.errors import ConfigError, DriverError, validation_message
 
 __all__ = [
@@ -198,7 +198,7 @@ class RemoteDriver:
             self.close()
         import zenoh
 
-        from piezo_hil.zenoh_session import open_session
+        from piezo_hil.service.zenoh_session import open_session
 
         o = self._opts
         try:

@@ -30,11 +30,11 @@ import numpy as np
 from numba import njit
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from piezo_hil.driver import DriverHealth
+from piezo_hil.edges.driver import DriverHealth
 from piezo_hil.errors import ConfigError, DriverError, validation_message
 from piezo_hil.paths import config_path
 
-from ._cantilever import (
+from drivers._cantilever import (
     MAX_SAMPLE_RATE_HZ,
     MIN_SAMPLE_RATE_HZ,
     CantileverParams,

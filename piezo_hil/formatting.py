@@ -16,7 +16,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from .errors import RecordingError
+from piezo_hil.errors import RecordingError
 
 __all__ = ["format_number", "text_table", "json_ready", "json_dumps"]
 

@@ -25,8 +25,8 @@ from typing import IO, Any, Callable
 
 import numpy as np
 
-from .errors import RecordingError
-from .loop.sink import NullSink
+from piezo_hil.errors import RecordingError
+from piezo_hil.loop.sink import NullSink
 
 __all__ = ["free_port", "DaemonProcess", "MemorySink", "make_model"]
 
@@ -132,7 +132,8 @@ class DaemonProcess:
         RuntimeError
             If the daemon exits first or ``timeout_s`` passes (with the tail of its output).
         """
-        from .client import Client, DaemonUnreachable
+        from piezo_hil.service.client import Client
+        from piezo_hil.service.client import DaemonUnreachable
 
         deadline = time.monotonic() + timeout_s
         c = None
@@ -287,9 +288,9 @@ def make_model(gain_um_per_v: float = 0.375, provenance: dict[str, Any] | None =
     provenance : dict, optional
         Default ``{"tool": "piezo_hil.testing"}``.
     """
-    from .dynamics import SecondOrder
-    from .hysteresis import PIModel
-    from .modelfile import CompensationModel
+    from piezo_hil.numerics.dynamics import SecondOrder
+    from piezo_hil.numerics.hysteresis import PIModel
+    from piezo_hil.edges.modelfile import CompensationModel
 
     r = np.array([0.0, 5.0, 10.0, 15.0, 20.0, 25.0])
     h = np.array([0.24, 0.05, 0.04, 0.03, 0.02, 0.01])

@@ -127,8 +127,8 @@ class InProcessDaemon:
     """A :class:`~piezo_hil.daemon.Daemon` serving from a thread of this process (its driver reachable)."""
 
     def __init__(self, config: Path, overrides: dict[str, Any] | None = None) -> None:
-        from piezo_hil.config import load_config
-        from piezo_hil.daemon import Daemon
+        from piezo_hil.edges.config import load_config
+        from piezo_hil.service.daemon import Daemon
 
         self.config = load_config(config, overrides)
         self.daemon = Daemon.from_config(self.config)
@@ -155,7 +155,7 @@ class Observer:
     """A :class:`piezo_hil.client.Client` that also keeps every status (and optionally telemetry)."""
 
     def __init__(self, port: int, rig: str, telemetry: bool = False, **client_kw: Any) -> None:
-        from piezo_hil.client import Client
+        from piezo_hil.service.client import Client
 
         self.client = Client(rig, f"tcp/127.0.0.1:{port}", **client_kw)
         self.rig = rig
@@ -209,7 +209,7 @@ def wait_for(predicate: Callable[[], Any], timeout_s: float = 20.0, what: str = 
 
 def closed_run(path: str | Path, timeout_s: float = 30.0):
     """The :class:`~piezo_hil.runfile.RunFile` once the daemon has finished writing it (footer present)."""
-    from piezo_hil.runfile import RunFile
+    from piezo_hil.edges.runfile import RunFile
 
     def done():
         if not Path(path).exists():
@@ -222,7 +222,7 @@ def closed_run(path: str | Path, timeout_s: float = 30.0):
 
 def telemetry_arrays(payloads: list[bytes]) -> dict[str, np.ndarray]:
     """Telemetry blocks merged by sample index: ``sample`` and one array per signal (gaps stay gaps)."""
-    from piezo_hil import telemetry as T
+    from piezo_hil.edges import telemetry as T
 
     blocks = sorted((T.decode_block(p) for p in list(payloads)), key=lambda b: b["first_sample"])
     out: dict[str, list] = {k: [] for k in ("sample", *T.SIGNALS, "flags")}

@@ -22,11 +22,15 @@ import time
 
 import pytest
 
-from piezo_hil.client import Client, DaemonUnreachable
-from piezo_hil.config import load_config
+from piezo_hil.service.client import Client
+from piezo_hil.service.client import DaemonUnreachable
+from piezo_hil.edges.config import load_config
 from piezo_hil.errors import ConfigError
-from piezo_hil.security import access_control, client_credentials, read_dictionary, session_options
-from piezo_hil.zenoh_session import open_session
+from piezo_hil.service.security import access_control
+from piezo_hil.service.security import client_credentials
+from piezo_hil.service.security import read_dictionary
+from piezo_hil.service.security import session_options
+from piezo_hil.service.zenoh_session import open_session
 from tests.conftest import ROOT, DaemonProcess, Observer, daemon_config, free_port, wait_for
 
 USERS = {"operator": "s3cret-op", "viewer": "look-only"}
@@ -171,7 +175,7 @@ def test_a_duplicate_rig_is_seen_through_access_control(secured, tmp_path):
 def test_security_config_is_checked_before_the_daemon_starts(tmp_path):
     users = secret_file(tmp_path / "users.txt", "alice:pw\nbob:pw2\n")
     base = {"rig": "lab", "security": {"enabled": True, "dictionary_file": str(users), "operators": ["alice"]}}
-    from piezo_hil.config import config_from_dict
+    from piezo_hil.edges.config import config_from_dict
 
     opts = session_options(config_from_dict(base))
     assert opts["transport/auth/usrpwd"] == {"dictionary_file": str(users.resolve())}

@@ -16,8 +16,9 @@ from piezo_hil.analysis.harmonic import harmonic_response
 from piezo_hil.analysis.session import AnalysisOptions, analyze_run, build_json
 from piezo_hil.cli import main
 from piezo_hil.errors import ModelError, RecordingError
-from piezo_hil.recording import RunWriter
-from piezo_hil.telemetry import FLAG_ARMED, FLAG_LATE
+from piezo_hil.edges.recording import RunWriter
+from piezo_hil.edges.telemetry import FLAG_ARMED
+from piezo_hil.edges.telemetry import FLAG_LATE
 
 FS = 20_000.0
 DT = 1.0 / FS

@@ -39,10 +39,13 @@ import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from piezo_hil.commands import COMMAND_TYPES, CommandLimits, mode_gain, parse_command
+from piezo_hil.edges.commands import COMMAND_TYPES
+from piezo_hil.edges.commands import CommandLimits
+from piezo_hil.edges.commands import mode_gain
+from piezo_hil.edges.commands import parse_command
 from piezo_hil.errors import CommandError
-from piezo_hil.modelfile import load_model
-from piezo_hil.shaping import shaper_names
+from piezo_hil.edges.modelfile import load_model
+from piezo_hil.numerics.shaping import shaper_names
 from tests.conftest import (
     FS,
     ROOT,
@@ -367,7 +370,7 @@ def _flood(obs: Observer) -> None:
     assert not s["truncated"] and len(s["voltage_v"]) > 2 * window_s * FS
     assert s["first_sample"] == cut["sample"]
     assert_limits(s["voltage_v"], V_MIN, V_MAX, SLEW)
-    from piezo_hil import telemetry as T
+    from piezo_hil.edges import telemetry as T
 
     assert (s["flags"] & T.FLAG_VOLTAGE_CLAMPED).any() and (s["flags"] & T.FLAG_SLEW_LIMITED).any(), \
         "the flood drove the output into both limits"

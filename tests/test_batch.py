@@ -13,11 +13,13 @@ import time
 import numpy as np
 import pytest
 
-from piezo_hil.batch import BATCH_SAMPLES, BlockBatch, batch_blocks
+from piezo_hil.loop.batch import BATCH_SAMPLES
+from piezo_hil.loop.batch import BlockBatch
+from piezo_hil.loop.batch import batch_blocks
 from piezo_hil.errors import RecordingError
 from piezo_hil.loop import NullSink
 
-from .test_loop import FS, N, make_loop, running, send
+from tests.test_loop import FS, N, make_loop, running, send
 
 
 def test_batch_blocks_one_when_paced_else_whole_blocks_within_the_batch():

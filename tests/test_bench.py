@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from piezo_hil import bench as B
-from piezo_hil.hysteresis import PIModel
-from piezo_hil.recording import RunWriter
-from piezo_hil.shaping import shaper
+from piezo_hil.numerics.hysteresis import PIModel
+from piezo_hil.edges.recording import RunWriter
+from piezo_hil.numerics.shaping import shaper
 from piezo_hil.stages import LimiterStage, PIStage, ShaperStage
 
 FS = 20_000.0

@@ -18,11 +18,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from piezo_hil.calibrate import CalibrationPlan, Thresholds, default_model_path, demag_path
+from piezo_hil.apps.calibrate import CalibrationPlan
+from piezo_hil.apps.calibrate import Thresholds
+from piezo_hil.apps.calibrate import default_model_path
+from piezo_hil.apps.calibrate import demag_path
 from piezo_hil.cli import main
 from piezo_hil.errors import ModelError
-from piezo_hil.hysteresis import PIModel
-from piezo_hil.modelfile import load_model
+from piezo_hil.numerics.hysteresis import PIModel
+from piezo_hil.edges.modelfile import load_model
 from piezo_hil.paths import config_path
 from piezo_hil.testing import DaemonProcess, free_port
 
@@ -50,7 +53,7 @@ def daemon(tmp_path_factory):
 
 
 def status(d: DaemonProcess) -> dict:
-    from piezo_hil.client import Client
+    from piezo_hil.service.client import Client
 
     with Client(d.rig, d.endpoint) as c:
         return c.status()
@@ -121,7 +124,7 @@ def test_calibrate_on_a_fresh_daemon_writes_a_model_meeting_the_bounds(daemon, t
                     assert match[0][key] == row[key], (role, key)
 
     # the same identification as the demo's (offline, on a fresh simulated cantilever)
-    from piezo_hil.demo import identify_simulated
+    from piezo_hil.apps.demo import identify_simulated
 
     demo_model, _ = identify_simulated(20_000.0, seed=1)
     u = 40.0 * np.sin(2 * np.pi * np.arange(40_000) / 20_000.0)
@@ -170,7 +173,7 @@ def test_a_model_that_cannot_be_written_is_not_left_loaded(daemon, tmp_path, cap
 
 
 def test_an_armed_daemon_is_refused_untouched(daemon, capsys):
-    from piezo_hil.client import Client
+    from piezo_hil.service.client import Client
 
     with Client(daemon.rig, daemon.endpoint) as c:
         assert c.command({"type": "arm", "label": "someone"})["ok"]
@@ -262,7 +265,7 @@ def test_default_model_path_is_timestamped_in_configs():
 
 def _loop(shaper_name: str, model_dir: Path):
     from drivers.sim import create as create_sim
-    from piezo_hil.config import config_from_dict
+    from piezo_hil.edges.config import config_from_dict
     from piezo_hil.loop import ControlLoop
 
     cfg = config_from_dict({"pacing": {"enabled": False}, "compensation": {"shaper": shaper_name},
@@ -271,7 +274,7 @@ def _loop(shaper_name: str, model_dir: Path):
 
 
 def _send(loop, obj) -> dict:
-    from piezo_hil.commands import parse_command
+    from piezo_hil.edges.commands import parse_command
 
     return loop.submit(parse_command(json.dumps(obj), loop.command_limits), timeout_s=10)
 
@@ -301,8 +304,8 @@ def running_loop(tmp_path):
 
 
 def test_a_refused_reload_changes_nothing(running_loop, tmp_path):
-    from piezo_hil.dynamics import SecondOrder
-    from piezo_hil.modelfile import save_model
+    from piezo_hil.numerics.dynamics import SecondOrder
+    from piezo_hil.edges.modelfile import save_model
 
     loop = running_loop("ei")  # the EI family is designed for zeta <= 0.15
     shipped = load_model(config_path("model_sim.json"))
@@ -315,7 +318,7 @@ def test_a_refused_reload_changes_nothing(running_loop, tmp_path):
 
 
 def test_reload_at_rest_keeps_the_tracked_remanence_and_the_next_arm_is_bumpless(running_loop, tmp_path):
-    from piezo_hil.modelfile import save_model
+    from piezo_hil.edges.modelfile import save_model
 
     loop = running_loop()
     _send(loop, {"type": "arm"})
@@ -366,7 +369,7 @@ def clean_env(monkeypatch):
 
 
 def test_calibrate_reaches_a_secured_daemon_with_user_and_password_file(tmp_path, capsys, clean_env):
-    from piezo_hil.client import Client
+    from piezo_hil.service.client import Client
     from tests.conftest import DaemonProcess, daemon_config
 
     (tmp_path / "users.txt").write_text("operator:s3cret-op\n")

@@ -437,7 +437,7 @@ def _overshoot_and_settling(y: np.ndarray, fs: float) -> tuple[float, float]:
 
 def test_characterisation_matches_the_paper():
     """Measured through the noisy sensor, as the identification will see it."""
-    from piezo_hil.hysteresis import hysteresis_percent
+    from piezo_hil.numerics.hysteresis import hysteresis_percent
 
     p = _params()
     assert p.hysteresis.law == "operators", "the shipped truth"
@@ -469,7 +469,7 @@ def test_characterisation_matches_the_paper():
 def test_bouc_wen_still_gives_the_paper_loop_when_selected():
     """The shipped Bouc-Wen section keeps its tuning: 15 um, 18.6 % (the lag is tuned for the
     operator law, so its step overshoots a little more: about 52 %)."""
-    from piezo_hil.hysteresis import hysteresis_percent
+    from piezo_hil.numerics.hysteresis import hysteresis_percent
 
     p = _law("bouc_wen")
     n = int(2 * FS)

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from piezo_hil import telemetry as T
-from piezo_hil.chain import (
+from piezo_hil.edges import telemetry as T
+from piezo_hil.stages.chain import (
     _chain_kernel_py,
     _output_kernel_py,
     chain_kernel,
@@ -18,9 +18,10 @@ from piezo_hil.chain import (
     transfer_left,
     undo_block,
 )
-from piezo_hil.hysteresis import PIModel
-from piezo_hil.reference import ReferenceGenerator, sine_program
-from piezo_hil.shaping import shaper
+from piezo_hil.numerics.hysteresis import PIModel
+from piezo_hil.stages.reference import ReferenceGenerator
+from piezo_hil.stages.reference import sine_program
+from piezo_hil.numerics.shaping import shaper
 from piezo_hil.stages import LimiterStage, PIStage, ShaperStage
 
 FS = 20_000.0

@@ -29,7 +29,7 @@ def test_every_subcommand_has_help(name, capsys):
 # ----------------------------------------------------------------------------- user errors (issue 9, finding 14)
 
 from piezo_hil.testing import free_port as _free_port  # noqa: E402
-from piezo_hil.zenoh_session import open_session  # noqa: E402
+from piezo_hil.service.zenoh_session import open_session  # noqa: E402
 
 
 def _run(argv, capsys) -> tuple[int, str]:

@@ -21,16 +21,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from piezo_hil import cli, telemetry
-from piezo_hil.client import Client, DaemonUnreachable, parse_fields
-from piezo_hil.config import config_from_dict
-from piezo_hil.driver import load_driver
+from piezo_hil import cli
+from piezo_hil.edges import telemetry
+from piezo_hil.service.client import Client
+from piezo_hil.service.client import DaemonUnreachable
+from piezo_hil.service.client import parse_fields
+from piezo_hil.edges.config import config_from_dict
+from piezo_hil.edges.driver import load_driver
 from piezo_hil.errors import CommandError
-from piezo_hil.modelfile import save_model
+from piezo_hil.edges.modelfile import save_model
 from piezo_hil.paths import config_path
 from piezo_hil.testing import DaemonProcess, make_model
 from piezo_hil.testing import free_port as _free_port
-from piezo_hil.zenoh_session import open_session
+from piezo_hil.service.zenoh_session import open_session
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -120,7 +123,7 @@ def test_parse_fields_refuses(bad):
 
 def test_a_reply_with_a_key_given_twice_is_refused():
     """Issue 9, finding 12: {"ok": false, "ok": true} must not read as a success."""
-    from piezo_hil.client import _as_reply
+    from piezo_hil.service.client import _as_reply
 
     reply = _as_reply(b'{"ok": false, "ok": true}')
     assert reply == {"ok": False, "error": "reply refused: duplicate key 'ok' in a JSON object; each key may appear once"}
@@ -350,10 +353,9 @@ def test_cli_against_real_daemon_with_remote_plant(tmp_path, capsys):
         rc, out, _ = _cli(capsys, "runs", "--runs", str(runs))
         assert rc == 0 and "remote-e2e" in out and "complete" in out
     finally:
-        for p in (serve.proc, plant):
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-        serve.stop(30, check=False)
+        if plant.poll() is None:
+            plant.send_signal(signal.SIGTERM)
+        serve.stop(30, check=False)  # one SIGTERM: a second one during shutdown would find the default handler
         try:
             plant.wait(30)
         except subprocess.TimeoutExpired:

@@ -32,12 +32,14 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from drivers.sim import create as create_sim
-from piezo_hil.commands import mode_gain, overshoot_fraction, parse_command
-from piezo_hil.config import config_from_dict
+from piezo_hil.edges.commands import mode_gain
+from piezo_hil.edges.commands import overshoot_fraction
+from piezo_hil.edges.commands import parse_command
+from piezo_hil.edges.config import config_from_dict
 from piezo_hil.errors import CommandError
 from piezo_hil.loop import ControlLoop, NullSink
-from piezo_hil.modelfile import load_model
-from piezo_hil.shaping import SHAPERS
+from piezo_hil.edges.modelfile import load_model
+from piezo_hil.numerics.shaping import SHAPERS
 from tests.conftest import ROOT
 
 MODEL = load_model(ROOT / "configs" / "model_sim.json")

@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from piezo_hil.commands import (
+from piezo_hil.edges.commands import (
     COMMAND_TYPES,
     Arm,
     CommandLimits,

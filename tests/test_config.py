@@ -4,7 +4,10 @@ from pathlib import Path
 
 import pytest
 
-from piezo_hil.config import DEFAULT_CONFIG, DaemonConfig, config_from_dict, load_config
+from piezo_hil.edges.config import DEFAULT_CONFIG
+from piezo_hil.edges.config import DaemonConfig
+from piezo_hil.edges.config import config_from_dict
+from piezo_hil.edges.config import load_config
 from piezo_hil.errors import ConfigError
 
 

@@ -26,8 +26,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from piezo_hil import telemetry as T
-from piezo_hil.runfile import RunFile
+from piezo_hil.edges import telemetry as T
+from piezo_hil.edges.runfile import RunFile
 from tests.conftest import (
     BLOCK,
     FS,
@@ -121,8 +121,8 @@ def test_kill_9_mid_run_loses_at_most_about_one_chunk(tmp_path):
     np.testing.assert_array_equal(tel["deflection_um"][i0:i0 + n], s["deflection_um"])
 
     lost = killed_at - recorded_end
-    from piezo_hil.recording import default_chunk_bytes
-    from piezo_hil.telemetry import block_size_bytes
+    from piezo_hil.edges.recording import default_chunk_bytes
+    from piezo_hil.edges.telemetry import block_size_bytes
 
     m = run.info()["message_samples"]
     chunk_s = default_chunk_bytes(FS, m) // (block_size_bytes(m) + 31) * m / FS

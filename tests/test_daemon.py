@@ -16,13 +16,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from piezo_hil import telemetry as T
-from piezo_hil.modelfile import save_model
+from piezo_hil.edges import telemetry as T
+from piezo_hil.edges.modelfile import save_model
 from piezo_hil.paths import config_path
-from piezo_hil.runfile import RunFile
+from piezo_hil.edges.runfile import RunFile
 from piezo_hil.testing import free_port, make_model
 from tests.conftest import DaemonProcess as _DaemonProcess
-from piezo_hil.zenoh_session import open_session
+from piezo_hil.service.zenoh_session import open_session
 
 FS = 20_000.0
 V_MIN, V_MAX, SLEW = -45.0, 45.0, 400_000.0  # configs/daemon_sim.toml
@@ -287,8 +287,8 @@ def test_sigterm_while_armed_ramps_down_closes_the_run_and_exits_0(tmp_path):
 
 
 def test_arm_is_refused_when_the_runs_folder_cannot_be_written(tmp_path):
-    from piezo_hil.config import load_config
-    from piezo_hil.daemon import Daemon
+    from piezo_hil.edges.config import load_config
+    from piezo_hil.service.daemon import Daemon
 
     blocker = tmp_path / "a_file"
     blocker.write_text("not a folder")

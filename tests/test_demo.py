@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from piezo_hil.cli import main
-from piezo_hil.demo import format_table, run_experiments
+from piezo_hil.apps.demo import format_table
+from piezo_hil.apps.demo import run_experiments
 
 
 @pytest.fixture(scope="module")
@@ -67,7 +68,7 @@ def test_table_names_every_step(result):
 
 
 def test_cli_json_and_plots(tmp_path, capsys, monkeypatch):
-    import piezo_hil.demo as demo
+    import piezo_hil.apps.demo as demo
 
     monkeypatch.setattr(demo, "run_experiments",
                         lambda fs, seed, out: run_experiments(fs, seed, out, harmonic_points=4))

@@ -15,7 +15,7 @@ import time
 import pytest
 
 from drivers.sim import create as create_sim
-from piezo_hil.commands import parse_command
+from piezo_hil.edges.commands import parse_command
 from tests.test_loop import FS, N, MemorySink, PreparingSink, make_loop, running, send
 
 

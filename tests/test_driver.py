@@ -2,7 +2,9 @@
 
 import pytest
 
-from piezo_hil.driver import Driver, available_drivers, load_driver
+from piezo_hil.edges.driver import Driver
+from piezo_hil.edges.driver import available_drivers
+from piezo_hil.edges.driver import load_driver
 from piezo_hil.errors import ConfigError
 
 

@@ -19,7 +19,8 @@ from drivers.dspace import (
     adc_to_um_kernel,
     create,
 )
-from piezo_hil.driver import Driver, load_driver
+from piezo_hil.edges.driver import Driver
+from piezo_hil.edges.driver import load_driver
 from piezo_hil.errors import ConfigError, DriverError
 
 FS = 20_000.0

@@ -21,11 +21,13 @@ from drivers.remote import (
     encode_plant_block,
     plant_key,
 )
-from piezo_hil.driver import Driver, load_driver
+from piezo_hil.edges.driver import Driver
+from piezo_hil.edges.driver import load_driver
 from piezo_hil.errors import ConfigError, DriverError
-from piezo_hil.plant import PlantServer, load_plant_options
+from piezo_hil.service.plant import PlantServer
+from piezo_hil.service.plant import load_plant_options
 from piezo_hil.testing import free_port as _free_port
-from piezo_hil.zenoh_session import open_session
+from piezo_hil.service.zenoh_session import open_session
 
 FS = 20_000.0
 BLOCK = 20
@@ -453,7 +455,7 @@ def test_realtime_priority_is_inherited_by_threads_started_afterwards():
 
 
 def test_the_shipped_remote_setup_runs_realtime_with_the_plant_told_so():
-    from piezo_hil.config import load_config
+    from piezo_hil.edges.config import load_config
 
     cfg = load_config(ROOT / "configs" / "daemon_remote.toml")
     assert cfg.pacing.realtime_priority > 0

@@ -7,7 +7,9 @@ import pytest
 
 from drivers._cantilever import CantileverPlant, load_cantilever_config
 from drivers.sim import SimDriver, create
-from piezo_hil.driver import Driver, DriverHealth, load_driver
+from piezo_hil.edges.driver import Driver
+from piezo_hil.edges.driver import DriverHealth
+from piezo_hil.edges.driver import load_driver
 from piezo_hil.errors import ConfigError, DriverError
 from piezo_hil.paths import config_path
 

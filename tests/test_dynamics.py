@@ -6,7 +6,10 @@ import numpy as np
 import pytest
 import scipy.signal as sg
 
-from piezo_hil.dynamics import DiscreteStateSpace, SecondOrder, SecondOrderFit, identify_second_order
+from piezo_hil.numerics.dynamics import DiscreteStateSpace
+from piezo_hil.numerics.dynamics import SecondOrder
+from piezo_hil.numerics.dynamics import SecondOrderFit
+from piezo_hil.numerics.dynamics import identify_second_order
 from piezo_hil.errors import ModelError
 
 WN, ZETA, FS = 3092.0, 0.029, 20_000.0

@@ -25,7 +25,7 @@ import time
 
 import pytest
 
-from piezo_hil.client import Client
+from piezo_hil.service.client import Client
 from tests.conftest import ROOT, DaemonProcess, daemon_config, free_port, wait_for
 
 FLOOD_HZ = 3000.0
@@ -33,7 +33,7 @@ FLOOD_HZ = 3000.0
 _FLOOD = r"""
 import json, os, sys, threading, time
 import zenoh
-from piezo_hil.zenoh_session import open_session
+from piezo_hil.service.zenoh_session import open_session
 
 args = json.loads(sys.argv[1])
 session = open_session(None, [args["endpoint"]], "peer", args.get("options") or None)
@@ -263,7 +263,7 @@ def secured(tmp_path_factory):
 
 
 def test_an_operators_flood_sheds_neither_another_operators_commands_nor_its_disarm(secured):
-    from piezo_hil.security import client_options
+    from piezo_hil.service.security import client_options
 
     port, name = secured
     with Client(name, f"tcp/127.0.0.1:{port}", user="bob", password=USERS["bob"]) as bob:
@@ -288,7 +288,7 @@ def test_an_operators_flood_sheds_neither_another_operators_commands_nor_its_dis
 
 
 def test_rate_limits_are_per_session_under_a_global_ceiling():
-    from piezo_hil.daemon import RateLimits
+    from piezo_hil.service.daemon import RateLimits
 
     limits = RateLimits(rate_hz=100.0, burst=10, global_factor=3.0)
     assert [limits.admit(b"flooder", now=0.0) for _ in range(12)].count(None) == 10
@@ -304,7 +304,7 @@ def test_rate_limits_are_per_session_under_a_global_ceiling():
 
 
 def test_rate_limits_keep_a_bounded_table_of_sessions():
-    from piezo_hil.daemon import RateLimits
+    from piezo_hil.service.daemon import RateLimits
 
     limits = RateLimits(rate_hz=1.0, burst=1, global_factor=1e9, max_sessions=100)
     for i in range(10_000):

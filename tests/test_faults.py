@@ -25,7 +25,7 @@ import time
 
 import pytest
 
-from piezo_hil import telemetry as T
+from piezo_hil.edges import telemetry as T
 from tests.conftest import (
     BLOCK,
     FS,
@@ -232,7 +232,7 @@ class RemoteRig:
         self.daemon = DaemonProcess(cfg)
         self.daemon.wait_serving(180)
         self.obs = Observer(self.port, self.rig)
-        from piezo_hil.zenoh_session import open_session
+        from piezo_hil.service.zenoh_session import open_session
 
         self.ctl_session = open_session(connect=[self.plant_ep])
 

@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from piezo_hil.errors import ModelError
-from piezo_hil.hysteresis import (
+from piezo_hil.numerics.hysteresis import (
     PIModel,
     fit_pi,
     hysteresis_percent,

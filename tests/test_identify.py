@@ -3,12 +3,14 @@
 import numpy as np
 import pytest
 
-from piezo_hil.demo import identify_simulated
-from piezo_hil.dynamics import SecondOrder
+from piezo_hil.apps.demo import identify_simulated
+from piezo_hil.numerics.dynamics import SecondOrder
 from piezo_hil.errors import ModelError
-from piezo_hil.hysteresis import PIModel
-from piezo_hil.identify import identify_model, sine_drive, step_drive
-from piezo_hil.modelfile import load_model
+from piezo_hil.numerics.hysteresis import PIModel
+from piezo_hil.apps.identify import identify_model
+from piezo_hil.apps.identify import sine_drive
+from piezo_hil.apps.identify import step_drive
+from piezo_hil.edges.modelfile import load_model
 from piezo_hil.paths import config_path
 
 FS = 20_000.0

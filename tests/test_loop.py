@@ -14,15 +14,15 @@ import numpy as np
 import pytest
 
 from drivers.sim import create as create_sim
-from piezo_hil import telemetry as T
-from piezo_hil.commands import parse_command
-from piezo_hil.config import config_from_dict
-from piezo_hil.dynamics import SecondOrder
+from piezo_hil.edges import telemetry as T
+from piezo_hil.edges.commands import parse_command
+from piezo_hil.edges.config import config_from_dict
+from piezo_hil.numerics.dynamics import SecondOrder
 from piezo_hil.errors import RecordingError
-from piezo_hil.hysteresis import PIModel
+from piezo_hil.numerics.hysteresis import PIModel
 from piezo_hil.loop import ControlLoop, _idle_kernel, _idle_kernel_py, _sensor_kernel, _sensor_kernel_py
-from piezo_hil.modelfile import CompensationModel
-from piezo_hil.shaping import shaper
+from piezo_hil.edges.modelfile import CompensationModel
+from piezo_hil.numerics.shaping import shaper
 from piezo_hil.testing import MemorySink, make_model
 
 FS = 20_000.0
@@ -496,7 +496,7 @@ def test_a_self_clocked_driver_paces_the_loop():
 def _model_file(folder, name: str = "m.json", **changes):
     import dataclasses
 
-    from piezo_hil.modelfile import save_model
+    from piezo_hil.edges.modelfile import save_model
 
     folder.mkdir(parents=True, exist_ok=True)
     return save_model(dataclasses.replace(make_model(), **changes), folder / name)
@@ -626,7 +626,7 @@ def test_switching_hysteresis_compensation_while_armed_is_bumpless(before, after
     """Holding 0 um after a 15 um sine, switching the PI inverse gave a 6.83 V step in one sample
     and 0.87 um of ringing at the resonance. Now the voltage moves no faster than the transfer's
     fade allows, the resonance stays quiet, and the compensator's state is the actuator's."""
-    from piezo_hil.modelfile import load_model
+    from piezo_hil.edges.modelfile import load_model
     from piezo_hil.paths import config_path
 
     model = load_model(config_path("model_sim.json"))
@@ -669,7 +669,7 @@ def test_switching_hysteresis_compensation_while_armed_is_bumpless(before, after
 
 def test_switching_the_shaper_while_moving_is_bumpless():
     """zvd -> zvdd mid-sine gave a 3.7 V step (the shapers' outputs differ by their delays)."""
-    from piezo_hil.modelfile import load_model
+    from piezo_hil.edges.modelfile import load_model
     from piezo_hil.paths import config_path
 
     model = load_model(config_path("model_sim.json"))

@@ -9,10 +9,10 @@ from pathlib import Path
 
 import pytest
 
-from piezo_hil import commands
+from piezo_hil.edges import commands
 from piezo_hil.loop import NullSink
 
-from .test_loop import make_loop, running, send
+from tests.test_loop import make_loop, running, send
 
 PKG = Path(__file__).resolve().parent.parent / "piezo_hil"
 

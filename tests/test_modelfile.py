@@ -5,10 +5,13 @@ import json
 import numpy as np
 import pytest
 
-from piezo_hil.dynamics import SecondOrder
+from piezo_hil.numerics.dynamics import SecondOrder
 from piezo_hil.errors import ConfigError
-from piezo_hil.hysteresis import PIModel
-from piezo_hil.modelfile import CompensationModel, load_model, model_to_dict, save_model
+from piezo_hil.numerics.hysteresis import PIModel
+from piezo_hil.edges.modelfile import CompensationModel
+from piezo_hil.edges.modelfile import load_model
+from piezo_hil.edges.modelfile import model_to_dict
+from piezo_hil.edges.modelfile import save_model
 from piezo_hil.paths import config_path
 
 

@@ -16,7 +16,7 @@ import pytest
 from mcap.reader import make_reader
 
 from piezo_hil.errors import RecordingError
-from piezo_hil.recording import (
+from piezo_hil.edges.recording import (
     JSON_SCHEMAS,
     TOPICS,
     RunWriter,
@@ -26,8 +26,10 @@ from piezo_hil.recording import (
     json_dumps,
     run_path,
 )
-from piezo_hil.runfile import RunFile
-from piezo_hil.telemetry import FLAG_ARMED, SAMPLE_BLOCK_SCHEMA_NAME, SIGNALS
+from piezo_hil.edges.runfile import RunFile
+from piezo_hil.edges.telemetry import FLAG_ARMED
+from piezo_hil.edges.telemetry import SAMPLE_BLOCK_SCHEMA_NAME
+from piezo_hil.edges.telemetry import SIGNALS
 
 mcap_ros2_decoder = pytest.importorskip("mcap_ros2.decoder")
 
@@ -231,7 +233,7 @@ def test_kill_without_close_loses_at_most_one_second(tmp_path):
         f"""
         import os, sys
         import numpy as np
-        from piezo_hil.recording import RunWriter
+        from piezo_hil.edges.recording import RunWriter
         n = {n}
         x = (np.arange(n) % 977) * 0.01
         f = np.ones(n, np.uint8)

@@ -5,9 +5,9 @@ import math
 import numpy as np
 import pytest
 
-from piezo_hil import telemetry
+from piezo_hil.edges import telemetry
 from piezo_hil.errors import CommandError, ConfigError
-from piezo_hil.reference import (
+from piezo_hil.stages.reference import (
     ReferenceGenerator,
     _reference_kernel_py,
     hold_program,

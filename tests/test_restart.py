@@ -18,8 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
-from piezo_hil.runfile import RunFile, list_runs
-from piezo_hil.zenoh_session import open_session
+from piezo_hil.edges.runfile import RunFile
+from piezo_hil.edges.runfile import list_runs
+from piezo_hil.service.zenoh_session import open_session
 from tests.conftest import FS, ROOT, DaemonProcess, Observer, closed_run, daemon_config, free_port, wait_for
 
 

@@ -23,10 +23,10 @@ from pathlib import Path
 import pytest
 
 from piezo_hil import cli
-from piezo_hil.client import Client
-from piezo_hil.config import config_from_dict
+from piezo_hil.service.client import Client
+from piezo_hil.edges.config import config_from_dict
 from piezo_hil.errors import CommandError, ConfigError
-from piezo_hil.zenoh_session import open_session
+from piezo_hil.service.zenoh_session import open_session
 from tests.conftest import DaemonProcess, Observer, daemon_config, free_port, wait_for
 from tests.test_faults import arm_step, check_fault_run
 

@@ -11,9 +11,12 @@ from mcap.stream_reader import breakup_chunk
 from mcap.writer import Writer
 
 from piezo_hil.errors import RecordingError
-from piezo_hil.recording import RunWriter
-from piezo_hil.runfile import MCAP_MAGIC, RunFile, list_runs
-from piezo_hil.telemetry import SIGNALS, decode_block
+from piezo_hil.edges.recording import RunWriter
+from piezo_hil.edges.runfile import MCAP_MAGIC
+from piezo_hil.edges.runfile import RunFile
+from piezo_hil.edges.runfile import list_runs
+from piezo_hil.edges.telemetry import SIGNALS
+from piezo_hil.edges.telemetry import decode_block
 
 FS = 20000.0
 N = 60_000  # 3 s at 20 kHz: four data chunks with the default chunk size

@@ -17,10 +17,15 @@ import subprocess
 
 import pytest
 
-from piezo_hil.config import REDACTED, config_from_dict, load_config, redact_secrets
+from piezo_hil.edges.config import REDACTED
+from piezo_hil.edges.config import config_from_dict
+from piezo_hil.edges.config import load_config
+from piezo_hil.edges.config import redact_secrets
 from piezo_hil.errors import ConfigError
-from piezo_hil.security import client_credentials, read_password, session_options
-from piezo_hil.zenoh_session import open_session
+from piezo_hil.service.security import client_credentials
+from piezo_hil.service.security import read_password
+from piezo_hil.service.security import session_options
+from piezo_hil.service.zenoh_session import open_session
 from tests.conftest import ROOT, DaemonProcess, Observer, closed_run, daemon_config, free_port, wait_for
 
 PASSWORD = "Pw-9f3c1e7a-never-written"

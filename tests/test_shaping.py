@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from piezo_hil.errors import ModelError
-from piezo_hil.shaping import (
+from piezo_hil.numerics.shaping import (
     SHAPERS,
     Shaper,
     discretize_shaper,

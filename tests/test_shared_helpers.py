@@ -52,7 +52,8 @@ def _replaces_nonfinite_by_none(node: ast.AST) -> bool:
 def test_one_nan_to_null_json_cleaner_and_one_json_dumps():
     assert _where(lambda n: _is_function(n) and _replaces_nonfinite_by_none(n)) == ["piezo_hil/formatting.py:json_ready"]
     assert _where(lambda n: _is_function(n) and n.name == "json_dumps") == ["piezo_hil/formatting.py:json_dumps"]
-    from piezo_hil import formatting, recording
+    from piezo_hil import formatting
+    from piezo_hil.edges import recording
 
     assert recording.json_dumps is formatting.json_dumps  # the old path keeps working
 
@@ -66,7 +67,9 @@ def test_the_flag_bits_are_defined_once():
                     and isinstance(node.value.op, ast.LShift) and any("FLAG" in ast.unparse(t) for t in node.targets)):
                 found.append(f"{path.relative_to(ROOT)}:{ast.unparse(node.targets[0])}")
     assert found and {f.split(":")[0] for f in found} == {"piezo_hil/flags.py"}, found
-    from piezo_hil import flags, reference, telemetry
+    from piezo_hil import flags
+    from piezo_hil.stages import reference
+    from piezo_hil.edges import telemetry
     from piezo_hil.stages import limiter
 
     assert telemetry.FLAG_NAMES is flags.FLAG_NAMES
@@ -80,12 +83,12 @@ def test_a_name_means_one_thing(name):
 
 
 def test_the_service_does_not_import_drivers_and_both_sides_share_the_block_protocol():
-    tree = ast.parse((ROOT / "piezo_hil" / "plant.py").read_text())
+    tree = ast.parse((ROOT / "piezo_hil" / "service" / "plant.py").read_text())
     imported = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
     imported |= {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
     assert not any(m == "drivers" or m.startswith("drivers.") for m in imported), imported
     import drivers.remote as remote
-    from piezo_hil import blockproto
+    from piezo_hil.service import blockproto
 
     for name in ("HEADER", "MAGIC", "VERSION", "FLAG_ERROR", "FLAG_NOT_OPEN", "FLAG_GAP_FILLED", "FLAG_REPLAYED",
                  "DEFAULT_PLANT_ENDPOINT", "plant_key", "decode_header", "encode_plant_block", "BlockHeader"):

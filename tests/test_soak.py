@@ -23,7 +23,8 @@ import time
 import numpy as np
 import pytest
 
-from piezo_hil.runfile import RunFile, list_runs
+from piezo_hil.edges.runfile import RunFile
+from piezo_hil.edges.runfile import list_runs
 from tests.conftest import FS, DaemonProcess, Observer, daemon_config, free_port
 
 SOAK_S = float(os.environ.get("PIEZO_HIL_SOAK_S", "600"))

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from piezo_hil import telemetry
+from piezo_hil.edges import telemetry
 from piezo_hil.errors import ConfigError, ModelError
 from piezo_hil.stages import LimiterStage
 from piezo_hil.stages.limiter import CLAMPED_FLAG, SLEW_FLAG, _limiter_kernel_py, limiter_kernel

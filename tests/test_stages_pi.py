@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from piezo_hil.errors import ModelError
-from piezo_hil.hysteresis import PIModel
+from piezo_hil.numerics.hysteresis import PIModel
 from piezo_hil.stages import PIStage
 from piezo_hil.stages.pi import _pi_kernel_py, pi_kernel
 

@@ -4,7 +4,9 @@ import numpy as np
 import pytest
 
 from piezo_hil.errors import ModelError
-from piezo_hil.shaping import Shaper, discretize_shaper, shaper
+from piezo_hil.numerics.shaping import Shaper
+from piezo_hil.numerics.shaping import discretize_shaper
+from piezo_hil.numerics.shaping import shaper
 from piezo_hil.stages import ShaperStage
 from piezo_hil.stages.shaper import _shaper_kernel_py, shaper_kernel
 

@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 from piezo_hil.errors import PiezoHilError
-from piezo_hil.telemetry import (
+from piezo_hil.edges.telemetry import (
     CDR_LE_HEADER,
     FLAG_ARMED,
     FLAG_FAULT,

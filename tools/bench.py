@@ -11,7 +11,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-from piezo_hil.cli_bench import configure_bench, run_bench
+from piezo_hil.cli.bench import configure_bench
+from piezo_hil.cli.bench import run_bench
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -27,12 +27,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from drivers.sim import create as create_sim  # noqa: E402
 from piezo_hil import telemetry as T  # noqa: E402
-from piezo_hil.chain import compensate_block  # noqa: E402
-from piezo_hil.commands import parse_command  # noqa: E402
-from piezo_hil.config import config_from_dict  # noqa: E402
+from piezo_hil.stages.chain import compensate_block  # noqa: E402
+from piezo_hil.edges.commands import parse_command  # noqa: E402
+from piezo_hil.edges.config import config_from_dict  # noqa: E402
 from piezo_hil.loop import ControlLoop  # noqa: E402
-from piezo_hil.modelfile import load_model  # noqa: E402
-from piezo_hil.shaping import SHAPERS  # noqa: E402
+from piezo_hil.edges.modelfile import load_model  # noqa: E402
+from piezo_hil.numerics.shaping import SHAPERS  # noqa: E402
 from piezo_hil.stages import PIStage  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent

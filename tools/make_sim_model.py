@@ -15,8 +15,8 @@ import datetime as _dt
 import subprocess
 from pathlib import Path
 
-from piezo_hil.demo import identify_simulated
-from piezo_hil.modelfile import save_model
+from piezo_hil.apps.demo import identify_simulated
+from piezo_hil.edges.modelfile import save_model
 from piezo_hil.paths import config_path
 
 

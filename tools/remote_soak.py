@@ -175,7 +175,7 @@ def remote_soak(duration_s: float = 600.0, config: str | Path = ROOT / "configs"
         ``load_average`` (start, end), ``cpu_percent`` of the plant and the daemon process
         (of one core, while armed) and the config used.
     """
-    from piezo_hil.client import Client
+    from piezo_hil.service.client import Client
 
     folder = Path(folder) if folder is not None else Path(tempfile.mkdtemp(prefix="remote-soak-"))
     folder.mkdir(parents=True, exist_ok=True)

@@ -146,7 +146,7 @@ def search(params: CantileverParams, fs: float) -> CantileverParams:
 def _project_numbers(sine: dict, step: dict) -> list[str]:
     lines = []
     try:
-        from piezo_hil.hysteresis import hysteresis_percent
+        from piezo_hil.numerics.hysteresis import hysteresis_percent
         lines.append(f"  piezo_hil.hysteresis.hysteresis_percent: {hysteresis_percent(sine['u'], sine['y']):.2f} %")
     except ImportError:
         lines.append("  (piezo_hil.hysteresis not available)")
@@ -158,7 +158,7 @@ def _project_numbers(sine: dict, step: dict) -> list[str]:
     except ImportError:
         lines.append("  (piezo_hil.analysis.step_metrics not available)")
     try:
-        from piezo_hil.dynamics import identify_second_order
+        from piezo_hil.numerics.dynamics import identify_second_order
         k0 = int(np.argmax(step["t"] >= 0.0))
         fit = identify_second_order(step["t"][k0:], step["y"][k0:])
         lines.append(f"  piezo_hil.dynamics.identify_second_order: omega_n {fit.omega_n:.1f} rad/s, "

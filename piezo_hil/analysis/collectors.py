@@ -12,11 +12,11 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import ModelError
-from .harmonic import CrossSpectrum, GainPhase, SineFit
-from .metrics import step_metrics
-from .result import AnalysisOptions
-from .segments import Segment
+from piezo_hil.errors import ModelError
+from piezo_hil.analysis.harmonic import CrossSpectrum, GainPhase, SineFit
+from piezo_hil.analysis.metrics import step_metrics
+from piezo_hil.analysis.result import AnalysisOptions
+from piezo_hil.analysis.segments import Segment
 
 __all__ = ["Collector", "StepCollector", "SineCollector", "TrajectoryCollector", "Timeline", "make_collectors"]
 
@@ -249,7 +249,7 @@ class SineCollector(Collector):
             self.avg = None
 
     def _result(self) -> dict[str, Any]:
-        from ..hysteresis import hysteresis_percent
+        from piezo_hil.numerics.hysteresis import hysteresis_percent
 
         row = self.row
         row.update(self.stats.fields())

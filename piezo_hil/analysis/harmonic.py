@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import ModelError
+from piezo_hil.errors import ModelError
 
 __all__ = [
     "SineFit",

@@ -14,9 +14,9 @@ import re
 from pathlib import Path
 from typing import Sequence
 
-from ..errors import RecordingError
-from ..formatting import format_number as _num
-from .result import RunAnalysis
+from piezo_hil.errors import RecordingError
+from piezo_hil.formatting import format_number as _num
+from piezo_hil.analysis.result import RunAnalysis
 
 __all__ = ["write_report"]
 

@@ -7,8 +7,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ..errors import ModelError, RecordingError
-from ..formatting import json_ready
+from piezo_hil.errors import ModelError, RecordingError
+from piezo_hil.formatting import json_ready
 
 __all__ = ["AnalysisOptions", "RunAnalysis", "build_json"]
 

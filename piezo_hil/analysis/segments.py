@@ -17,7 +17,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any, Iterable, Mapping
 
-from ..errors import ModelError
+from piezo_hil.errors import ModelError
 
 __all__ = [
     "Segment",

@@ -19,7 +19,7 @@ A run cut short by a crash is analysed up to its last complete chunk; its
 
 The result type is in :mod:`.result`, the collectors in :mod:`.collectors`, the terminal
 tables in :mod:`.tables`, the Markdown report in :mod:`.report`; the command line is
-:mod:`piezo_hil.cli_analyze`.
+:mod:`piezo_hil.cli.analyze`.
 """
 
 from __future__ import annotations
@@ -31,12 +31,12 @@ from typing import Any, Callable, Iterable, Mapping
 
 import numpy as np
 
-from ..errors import RecordingError
-from .collectors import Collector, SineCollector, StepCollector, Timeline, TrajectoryCollector, make_collectors
-from .harmonic import harmonic_response
-from .result import AnalysisOptions, RunAnalysis, build_json
-from .segments import Segment, find_segments, initial_settings
-from .tables import format_tables
+from piezo_hil.errors import RecordingError
+from piezo_hil.analysis.collectors import Collector, SineCollector, StepCollector, Timeline, TrajectoryCollector, make_collectors
+from piezo_hil.analysis.harmonic import harmonic_response
+from piezo_hil.analysis.result import AnalysisOptions, RunAnalysis, build_json
+from piezo_hil.analysis.segments import Segment, find_segments, initial_settings
+from piezo_hil.analysis.tables import format_tables
 
 __all__ = [
     "AnalysisOptions",
@@ -100,7 +100,7 @@ def _block_size(info: Mapping[str, Any]) -> int | None:
 
 
 def _flag_names() -> dict[int, str]:
-    from ..telemetry import FLAG_NAMES
+    from piezo_hil.edges.telemetry import FLAG_NAMES
 
     return FLAG_NAMES
 
@@ -190,7 +190,7 @@ def analyze_run(path: str | Path, options: AnalysisOptions | None = None,
     RecordingError
         If the file cannot be read, is not MCAP, or is corrupt inside a complete chunk.
     """
-    from ..runfile import RunFile
+    from piezo_hil.edges.runfile import RunFile
 
     opt = options or AnalysisOptions()
     t_start = time.perf_counter()
@@ -278,7 +278,7 @@ def run_segments(path: str | Path) -> list[Segment]:
     RecordingError
         If the file cannot be read or is not MCAP.
     """
-    from ..runfile import RunFile
+    from piezo_hil.edges.runfile import RunFile
 
     rf = RunFile(path)
     return _segments(rf, rf.summary(), _info(rf))
@@ -303,7 +303,7 @@ def _segments(rf, summary: Mapping[str, Any], info: Mapping[str, Any]) -> list[S
 
 def segment_samples(path: str | Path, segment: Segment) -> dict[str, Any]:
     """All samples of one segment (``RunFile.read_samples`` over its range), for calibration."""
-    from ..runfile import RunFile
+    from piezo_hil.edges.runfile import RunFile
 
     return RunFile(path).read_samples(segment.start_sample, segment.stop_sample)
 
@@ -350,10 +350,10 @@ class _Progress:
 
 
 def __getattr__(name: str) -> Any:
-    # The command line moved to piezo_hil.cli_analyze (the CLI layer); its two functions are
+    # The command line moved to piezo_hil.cli.analyze (the CLI layer); its two functions are
     # still importable from here, loaded on first use so that analysis never imports the CLI.
     if name in ("configure_analyze", "run_analyze"):
         import importlib
 
-        return getattr(importlib.import_module("piezo_hil.cli_analyze"), name)
+        return getattr(importlib.import_module("piezo_hil.cli.analyze"), name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

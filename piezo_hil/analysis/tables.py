@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import json
 
-from ..formatting import format_number as _fmt
-from ..formatting import text_table as _table
-from .result import RunAnalysis
+from piezo_hil.formatting import format_number as _fmt
+from piezo_hil.formatting import text_table as _table
+from piezo_hil.analysis.result import RunAnalysis
 
 __all__ = ["format_tables"]
 

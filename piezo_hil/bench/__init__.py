@@ -31,7 +31,7 @@ Modules: :mod:`.common` (targets, the experiment program, timing helpers), :mod:
 (daemons and clients, on :mod:`piezo_hil.testing`), :mod:`.kernels` (``stages``; the C
 baseline is ``chain.c``), :mod:`.realtime` (``loop``, ``latency``, ``startup``), :mod:`.runs`
 (``throughput``, ``recording``, ``analysis``), :mod:`.table`, :mod:`.suite`; the child
-programs are ordinary files in ``children/``; the command line is :mod:`piezo_hil.cli_bench`.
+programs are ordinary files in ``children/``; the command line is :mod:`piezo_hil.cli.bench`.
 
 Examples
 --------
@@ -46,12 +46,12 @@ from __future__ import annotations
 
 from typing import Any
 
-from .common import PARTS, RAW_FLOAT32_BYTES_PER_SAMPLE, TARGETS
-from .kernels import C_SOURCE, bench_stages, c_chain, python_chain
-from .realtime import bare_loop, bench_latency, bench_loop, bench_startup, binned_lateness_us
-from .runs import bench_analysis, bench_recording, bench_throughput, child_measure
-from .suite import run_parts
-from .table import format_table, table_rows
+from piezo_hil.bench.common import PARTS, RAW_FLOAT32_BYTES_PER_SAMPLE, TARGETS
+from piezo_hil.bench.kernels import C_SOURCE, bench_stages, c_chain, python_chain
+from piezo_hil.bench.realtime import bare_loop, bench_latency, bench_loop, bench_startup, binned_lateness_us
+from piezo_hil.bench.runs import bench_analysis, bench_recording, bench_throughput, child_measure
+from piezo_hil.bench.suite import run_parts
+from piezo_hil.bench.table import format_table, table_rows
 
 __all__ = [
     "PARTS",
@@ -84,10 +84,10 @@ _rows = table_rows
 
 
 def __getattr__(name: str) -> Any:
-    # The command line is piezo_hil.cli_bench (the CLI layer); its two functions are still
+    # The command line is piezo_hil.cli.bench (the CLI layer); its two functions are still
     # importable from here, loaded on first use so that the benchmark never imports the CLI.
     if name in ("configure_bench", "run_bench"):
         import importlib
 
-        return getattr(importlib.import_module("piezo_hil.cli_bench"), name)
+        return getattr(importlib.import_module("piezo_hil.cli.bench"), name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

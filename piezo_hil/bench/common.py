@@ -67,6 +67,6 @@ def _pct(values, qs=(50, 99)) -> dict[str, float | None]:
 
 
 def _config():
-    from ..config import load_config
+    from piezo_hil.edges.config import load_config
 
     return load_config()

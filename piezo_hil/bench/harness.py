@@ -10,8 +10,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from ..testing import DaemonProcess, free_port
-from .common import _log
+from piezo_hil.testing import DaemonProcess, free_port
+from piezo_hil.bench.common import _log
 
 
 def _daemon(workdir: Path, rig: str, *, no_pace: bool = False, connect: str | None = None,
@@ -72,7 +72,7 @@ class _TelemetryCounter:
         self.times: dict[int, float] | None = {} if keep_times else None
 
     def __call__(self, payload: bytes) -> None:
-        from ..telemetry import peek_block
+        from piezo_hil.edges.telemetry import peek_block
 
         t = time.monotonic()
         k, _, n = peek_block(payload)

@@ -11,7 +11,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .common import _best, _config
+from piezo_hil.bench.common import _best, _config
 
 C_SOURCE = Path(__file__).with_name("chain.c")
 """The chain in C (:func:`c_chain` compiles it)."""
@@ -124,9 +124,9 @@ def bench_stages(workdir: Path, n_block: int = 1_000_000, n_python: int = 40_000
     repeats : int
         Timings per figure; the shortest is reported.
     """
-    from ..modelfile import load_model
-    from ..shaping import shaper
-    from ..stages import LimiterStage, PIStage, ShaperStage
+    from piezo_hil.edges.modelfile import load_model
+    from piezo_hil.numerics.shaping import shaper
+    from piezo_hil.stages import LimiterStage, PIStage, ShaperStage
 
     cfg = _config()
     model = load_model(cfg.model)
@@ -264,7 +264,7 @@ def _sim_plant(fs: float, block_size: int):
     imports nothing of ``drivers``; ``step_block`` and ``step_block_python`` are its
     numba and pure-Python kernels.
     """
-    from ..driver import load_driver
+    from piezo_hil.edges.driver import load_driver
 
     drv = load_driver("sim", {"seed": 1})
     drv.open(fs, block_size)
@@ -275,10 +275,12 @@ def _loop_chain_blocks(model, design, cfg, n: int, blocks: int, repeats: int) ->
     """Seconds for ``blocks`` armed blocks of the loop's whole chain (sine reference -> shaper ->
     PI inverse -> limiter -> tracker): one fused call per block (:func:`piezo_hil.chain.compensate_block`,
     as the loop runs it) and the same stages called one by one (the baseline)."""
-    from .. import telemetry as T
-    from ..chain import chain_scratch, compensate_block
-    from ..reference import ReferenceGenerator, sine_program
-    from ..stages import LimiterStage, PIStage, ShaperStage
+    from piezo_hil.edges import telemetry as T
+    from piezo_hil.stages.chain import chain_scratch
+    from piezo_hil.stages.chain import compensate_block
+    from piezo_hil.stages.reference import ReferenceGenerator
+    from piezo_hil.stages.reference import sine_program
+    from piezo_hil.stages import LimiterStage, PIStage, ShaperStage
 
     fs, lim = float(cfg.sample_rate_hz), cfg.limits
     lo, hi = (float(v) for v in model.output_range_um)

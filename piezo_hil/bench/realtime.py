@@ -16,9 +16,9 @@ from typing import Any, Callable
 
 import numpy as np
 
-from ..testing import free_port
-from .common import _LATENESS_BIN_US, _LATENESS_BINS, _config, _log, _pct
-from .harness import _arm, _client, _command, _daemon, _TelemetryCounter
+from piezo_hil.testing import free_port
+from piezo_hil.bench.common import _LATENESS_BIN_US, _LATENESS_BINS, _config, _log, _pct
+from piezo_hil.bench.harness import _arm, _client, _command, _daemon, _TelemetryCounter
 
 CHILDREN = Path(__file__).with_name("children")
 """The child programs, run by path so that they import only what they measure."""
@@ -157,7 +157,7 @@ def bench_loop(workdir: Path, seconds: float = 60.0) -> dict[str, Any]:
 
 def bench_latency(workdir: Path, commands: int = 400) -> dict[str, Any]:
     """Command round trip and effect at 20 kHz real time, and a bare Zenoh query round trip."""
-    from ..zenoh_session import open_session
+    from piezo_hil.service.zenoh_session import open_session
 
     cfg = _config()
     fs, n = float(cfg.sample_rate_hz), int(cfg.block_size)
@@ -249,7 +249,7 @@ def _time_to_token(session, key: str, start: Callable[[], Any], stop: Callable[[
 
 def bench_startup(workdir: Path, launches: int = 3) -> dict[str, Any]:
     """``piezo-hil serve`` launch to liveliness token, warm cache (median of ``launches``)."""
-    from ..zenoh_session import open_session
+    from piezo_hil.service.zenoh_session import open_session
 
     ep = f"tcp/127.0.0.1:{free_port()}"
     session = open_session(listen=[ep])

@@ -12,9 +12,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-from .common import _PROGRAM, RAW_FLOAT32_BYTES_PER_SAMPLE, _config, _log
-from .harness import _arm, _client, _command, _daemon, _TelemetryCounter
-from .realtime import CHILDREN
+from piezo_hil.bench.common import _PROGRAM, RAW_FLOAT32_BYTES_PER_SAMPLE, _config, _log
+from piezo_hil.bench.harness import _arm, _client, _command, _daemon, _TelemetryCounter
+from piezo_hil.bench.realtime import CHILDREN
 
 
 def _scaled(cmd: dict[str, Any], hold: int, scale: float) -> tuple[dict[str, Any], int]:
@@ -30,7 +30,7 @@ def _generate_run(workdir: Path, seconds_of_samples: float, tag: str, scale: flo
     path, its samples, the loop's rate while armed and the fraction of its samples a
     telemetry subscriber received.
     """
-    from ..runfile import RunFile
+    from piezo_hil.edges.runfile import RunFile
 
     cfg = _config()
     fs = float(cfg.sample_rate_hz)
@@ -72,12 +72,12 @@ def _generate_run(workdir: Path, seconds_of_samples: float, tag: str, scale: flo
 
 def _bare_throughput(samples: int) -> float:
     """Samples/s of the loop in-process: sim driver and stages, no telemetry, no recording."""
-    from ..commands import parse_command
-    from ..driver import load_driver
-    from ..loop import ControlLoop, NullSink
-    from ..modelfile import load_model
+    from piezo_hil.edges.commands import parse_command
+    from piezo_hil.edges.driver import load_driver
+    from piezo_hil.loop import ControlLoop, NullSink
+    from piezo_hil.edges.modelfile import load_model
 
-    from ..config import load_config
+    from piezo_hil.edges.config import load_config
 
     cfg = load_config(overrides={"pacing.enabled": False, "rig": "bench-bare"})
     loop = ControlLoop(cfg, load_driver(cfg.driver.name, cfg.driver.options), load_model(cfg.model), NullSink())
@@ -117,7 +117,7 @@ def _run_of(workdir: Path, seconds: float, scale: float = 1.0) -> dict[str, Any]
 
 def _block_config(workdir: Path, block_size: int) -> Path:
     """The shipped config with another ``block_size`` (model path made absolute)."""
-    from ..config import DEFAULT_CONFIG
+    from piezo_hil.edges.config import DEFAULT_CONFIG
 
     cfg = _config()
     text = Path(DEFAULT_CONFIG).read_text()
@@ -198,8 +198,8 @@ def _experiment_rate(workdir: Path) -> dict[str, Any] | None:
 
 def bench_recording(workdir: Path, seconds_of_samples: float = 540.0) -> dict[str, Any]:
     """Bytes per sample of a generated run file (the whole file: an upper bound of ``/samples``)."""
-    from ..recording import default_message_samples
-    from ..telemetry import block_size_bytes
+    from piezo_hil.edges.recording import default_message_samples
+    from piezo_hil.edges.telemetry import block_size_bytes
 
     run = _run_of(workdir, seconds_of_samples, 3.0)
     fs = float(_config().sample_rate_hz)

@@ -7,11 +7,11 @@ import tempfile
 from pathlib import Path
 from typing import Any, Callable, Iterable
 
-from . import harness, runs
-from .common import PARTS, TARGETS, _log
-from .kernels import bench_stages
-from .realtime import bench_latency, bench_loop, bench_startup
-from .runs import bench_analysis, bench_recording, bench_throughput
+from piezo_hil.bench import harness, runs
+from piezo_hil.bench.common import PARTS, TARGETS, _log
+from piezo_hil.bench.kernels import bench_stages
+from piezo_hil.bench.realtime import bench_latency, bench_loop, bench_startup
+from piezo_hil.bench.runs import bench_analysis, bench_recording, bench_throughput
 
 __all__ = ["run_parts"]
 

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from typing import Any
 
-from ..formatting import format_number, text_table
-from .common import TARGETS
+from piezo_hil.formatting import format_number, text_table
+from piezo_hil.bench.common import TARGETS
 
 __all__ = ["format_table", "table_rows"]
 

@@ -46,13 +46,13 @@ stay contiguous: a block the driver refused (a failed write) is redone at the sa
 and its samples are counted lost.
 """
 
-from ..stages.idle import idle_kernel as _idle_kernel  # noqa: F401
-from ..stages.idle import idle_kernel_py as _idle_kernel_py  # noqa: F401
-from ..stages.pi import carry_play_state as _carry_play_state  # noqa: F401
-from ..stages.sensor import sensor_kernel as _sensor_kernel  # noqa: F401
-from ..stages.sensor import sensor_kernel_py as _sensor_kernel_py  # noqa: F401
-from .core import STATES, ControlLoop, PendingCommand
-from .pacing import LATENESS_BIN_US
-from .sink import LoopSink, NullSink
+from piezo_hil.stages.idle import idle_kernel as _idle_kernel  # noqa: F401
+from piezo_hil.stages.idle import idle_kernel_py as _idle_kernel_py  # noqa: F401
+from piezo_hil.stages.pi import carry_play_state as _carry_play_state  # noqa: F401
+from piezo_hil.stages.sensor import sensor_kernel as _sensor_kernel  # noqa: F401
+from piezo_hil.stages.sensor import sensor_kernel_py as _sensor_kernel_py  # noqa: F401
+from piezo_hil.loop.core import STATES, ControlLoop, PendingCommand
+from piezo_hil.loop.pacing import LATENESS_BIN_US
+from piezo_hil.loop.sink import LoopSink, NullSink
 
 __all__ = ["ControlLoop", "LoopSink", "NullSink", "PendingCommand", "STATES", "LATENESS_BIN_US"]

@@ -13,16 +13,20 @@ from typing import Any
 
 import numpy as np
 
-from .. import telemetry as T
-from ..chain import chain_scratch, compensate_block, output_block, start_transfer
-from ..config import DaemonConfig
-from ..errors import CommandError, ConfigError, ModelError
-from ..modelfile import CompensationModel
-from ..reference import ReferenceGenerator, hold_program
-from ..stages import LimiterStage, PIStage, ShaperStage
-from ..stages.idle import idle_kernel
-from ..stages.sensor import sensor_kernel
-from .models import limits_for, shaper_stage_for
+from piezo_hil.edges import telemetry as T
+from piezo_hil.stages.chain import chain_scratch
+from piezo_hil.stages.chain import compensate_block
+from piezo_hil.stages.chain import output_block
+from piezo_hil.stages.chain import start_transfer
+from piezo_hil.edges.config import DaemonConfig
+from piezo_hil.errors import CommandError, ConfigError, ModelError
+from piezo_hil.edges.modelfile import CompensationModel
+from piezo_hil.stages.reference import ReferenceGenerator
+from piezo_hil.stages.reference import hold_program
+from piezo_hil.stages import LimiterStage, PIStage, ShaperStage
+from piezo_hil.stages.idle import idle_kernel
+from piezo_hil.stages.sensor import sensor_kernel
+from piezo_hil.loop.models import limits_for, shaper_stage_for
 
 __all__ = ["Compensation"]
 

@@ -20,25 +20,30 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .. import telemetry as T
-from ..batch import BlockBatch, batch_blocks
-from ..chain import compensate_block, output_block, undo_block
-from ..commands import CommandLimits, Disarm, error_reply
-from ..config import DaemonConfig
-from ..driver import Driver
-from ..errors import RecordingError
-from ..modelfile import CompensationModel
-from ..stages import LimiterStage
-from ..stages.idle import idle_kernel
-from . import faults, handlers
-from .compensation import Compensation
-from .faults import SensorCheck
-from .inbox import CommandInbox, PendingCommand
-from .models import ModelFolder
-from .pacing import Pacing
-from .runs import PreparedRun, Runs
-from .sink import LoopSink, NullSink
-from .stats import LoopCounters, loop_status, shaper_info
+from piezo_hil.edges import telemetry as T
+from piezo_hil.loop.batch import BlockBatch
+from piezo_hil.loop.batch import batch_blocks
+from piezo_hil.stages.chain import compensate_block
+from piezo_hil.stages.chain import output_block
+from piezo_hil.stages.chain import undo_block
+from piezo_hil.edges.commands import CommandLimits
+from piezo_hil.edges.commands import Disarm
+from piezo_hil.edges.commands import error_reply
+from piezo_hil.edges.config import DaemonConfig
+from piezo_hil.edges.driver import Driver
+from piezo_hil.errors import RecordingError
+from piezo_hil.edges.modelfile import CompensationModel
+from piezo_hil.stages import LimiterStage
+from piezo_hil.stages.idle import idle_kernel
+from piezo_hil.loop import faults, handlers
+from piezo_hil.loop.compensation import Compensation
+from piezo_hil.loop.faults import SensorCheck
+from piezo_hil.loop.inbox import CommandInbox, PendingCommand
+from piezo_hil.loop.models import ModelFolder
+from piezo_hil.loop.pacing import Pacing
+from piezo_hil.loop.runs import PreparedRun, Runs
+from piezo_hil.loop.sink import LoopSink, NullSink
+from piezo_hil.loop.stats import LoopCounters, loop_status, shaper_info
 
 __all__ = ["ControlLoop", "PendingCommand", "STATES"]
 

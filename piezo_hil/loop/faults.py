@@ -16,14 +16,14 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .. import telemetry as T
-from ..chain import undo_block
-from ..config import DaemonConfig
-from ..stages.sensor import sensor_kernel
-from .stats import driver_health
+from piezo_hil.edges import telemetry as T
+from piezo_hil.stages.chain import undo_block
+from piezo_hil.edges.config import DaemonConfig
+from piezo_hil.stages.sensor import sensor_kernel
+from piezo_hil.loop.stats import driver_health
 
 if TYPE_CHECKING:
-    from .core import ControlLoop
+    from piezo_hil.loop.core import ControlLoop
 
 __all__ = ["SensorCheck", "non_finite", "overrun", "internal_error", "poll_health"]
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any, Callable, NamedTuple
 
-from ..commands import (
+from piezo_hil.edges.commands import (
     Arm,
     Disarm,
     HysteresisCompensation,
@@ -25,18 +25,21 @@ from ..commands import (
     Trajectory,
     error_reply,
 )
-from ..errors import CommandError, PiezoHilError, RecordingError
-from ..modelfile import CompensationModel, load_model
-from ..reference import hold_program, sine_program, trajectory_program
-from ..stages import PIStage, ShaperStage
-from ..chain import start_transfer
-from ..stages.pi import carry_play_state
-from .inbox import PendingCommand, cancelled_reply
-from .runs import PreparedRun
-from .stats import driver_health, model_info, shaper_info
+from piezo_hil.errors import CommandError, PiezoHilError, RecordingError
+from piezo_hil.edges.modelfile import CompensationModel
+from piezo_hil.edges.modelfile import load_model
+from piezo_hil.stages.reference import hold_program
+from piezo_hil.stages.reference import sine_program
+from piezo_hil.stages.reference import trajectory_program
+from piezo_hil.stages import PIStage, ShaperStage
+from piezo_hil.stages.chain import start_transfer
+from piezo_hil.stages.pi import carry_play_state
+from piezo_hil.loop.inbox import PendingCommand, cancelled_reply
+from piezo_hil.loop.runs import PreparedRun
+from piezo_hil.loop.stats import driver_health, model_info, shaper_info
 
 if TYPE_CHECKING:
-    from .core import ControlLoop
+    from piezo_hil.loop.core import ControlLoop
 
 __all__ = ["Handler", "HANDLERS", "prepare", "apply", "apply_waiting", "drain"]
 

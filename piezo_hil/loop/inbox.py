@@ -18,7 +18,7 @@ import logging
 import threading
 from typing import Any, Callable
 
-from ..commands import error_reply
+from piezo_hil.edges.commands import error_reply
 
 __all__ = ["CommandInbox", "PendingCommand", "cancelled_reply"]
 

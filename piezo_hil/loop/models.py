@@ -9,12 +9,14 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-from ..commands import CommandLimits, shaper_mode_error
-from ..config import DaemonConfig
-from ..errors import CommandError
-from ..modelfile import CompensationModel
-from ..shaping import shaper, shaper_names
-from ..stages import ShaperStage
+from piezo_hil.edges.commands import CommandLimits
+from piezo_hil.edges.commands import shaper_mode_error
+from piezo_hil.edges.config import DaemonConfig
+from piezo_hil.errors import CommandError
+from piezo_hil.edges.modelfile import CompensationModel
+from piezo_hil.numerics.shaping import shaper
+from piezo_hil.numerics.shaping import shaper_names
+from piezo_hil.stages import ShaperStage
 
 __all__ = ["ModelFolder", "limits_for", "shaper_stage_for"]
 

@@ -13,7 +13,7 @@ import math
 
 import numpy as np
 
-from ..config import DaemonConfig
+from piezo_hil.edges.config import DaemonConfig
 
 __all__ = ["Pacing", "LATENESS_BIN_US"]
 

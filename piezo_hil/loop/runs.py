@@ -12,9 +12,10 @@ from __future__ import annotations
 import logging
 from typing import Any, Callable
 
-from ..modelfile import CompensationModel, model_to_dict
-from .sink import LoopSink
-from .stats import LoopCounters
+from piezo_hil.edges.modelfile import CompensationModel
+from piezo_hil.edges.modelfile import model_to_dict
+from piezo_hil.loop.sink import LoopSink
+from piezo_hil.loop.stats import LoopCounters
 
 __all__ = ["PreparedRun", "Runs"]
 

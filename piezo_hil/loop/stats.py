@@ -9,13 +9,13 @@ from __future__ import annotations
 import time
 from typing import TYPE_CHECKING, Any
 
-from ..modelfile import CompensationModel
-from ..shaping import Shaper
-from ..stages import ShaperStage
-from .pacing import Pacing
+from piezo_hil.edges.modelfile import CompensationModel
+from piezo_hil.numerics.shaping import Shaper
+from piezo_hil.stages import ShaperStage
+from piezo_hil.loop.pacing import Pacing
 
 if TYPE_CHECKING:
-    from .core import ControlLoop
+    from piezo_hil.loop.core import ControlLoop
 
 __all__ = ["LoopCounters", "shaper_info", "model_info", "driver_health", "loop_status"]
 

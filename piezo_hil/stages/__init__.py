@@ -4,12 +4,12 @@ Each stage validates and allocates once, then ``process(x, out)`` runs one kerne
 per block; the block result equals sample-by-sample processing.
 """
 
-from .pi import PIStage
+from piezo_hil.stages.pi import PIStage
 
 __all__ = ["PIStage"]
-from .limiter import LimiterStage  # noqa: E402
+from piezo_hil.stages.limiter import LimiterStage  # noqa: E402
 
 __all__ += ["LimiterStage"]
-from .shaper import ShaperStage  # noqa: E402
+from piezo_hil.stages.shaper import ShaperStage  # noqa: E402
 
 __all__ += ["ShaperStage"]

@@ -16,8 +16,8 @@ import math
 import numpy as np
 from numba import njit
 
-from ..errors import ConfigError, ModelError
-from ..flags import FLAG_SLEW_LIMITED, FLAG_VOLTAGE_CLAMPED
+from piezo_hil.errors import ConfigError, ModelError
+from piezo_hil.flags import FLAG_SLEW_LIMITED, FLAG_VOLTAGE_CLAMPED
 
 __all__ = ["LimiterStage", "limiter_kernel", "CLAMPED_FLAG", "SLEW_FLAG"]
 

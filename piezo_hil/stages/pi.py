@@ -10,8 +10,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ..errors import ModelError
-from ..hysteresis import PIModel
+from piezo_hil.errors import ModelError
+from piezo_hil.numerics.hysteresis import PIModel
 
 __all__ = ["PIStage", "pi_kernel", "carry_play_state"]
 

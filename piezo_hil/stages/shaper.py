@@ -14,8 +14,10 @@ import math
 import numpy as np
 from numba import njit
 
-from ..errors import ModelError
-from ..shaping import DISCRETIZE_METHODS, Shaper, discretize_shaper
+from piezo_hil.errors import ModelError
+from piezo_hil.numerics.shaping import DISCRETIZE_METHODS
+from piezo_hil.numerics.shaping import Shaper
+from piezo_hil.numerics.shaping import discretize_shaper
 
 __all__ = ["ShaperStage", "shaper_kernel", "MAX_HISTORY"]
 

@@ -20,7 +20,7 @@ def main(mode: str, path: str) -> dict:
         r = analyze_run(path)
         out = {"s": r.analysis_s, "samples": r.run.get("sample_count"), "steps": len(r.steps), "sines": len(r.sines)}
     elif mode == "read":
-        from piezo_hil.runfile import RunFile
+        from piezo_hil.edges.runfile import RunFile
 
         imp = time.perf_counter() - t
         t = time.perf_counter()
@@ -30,7 +30,7 @@ def main(mode: str, path: str) -> dict:
         out = {"s": time.perf_counter() - t, "samples": n}
     else:
         import piezo_hil.analysis.session  # noqa: F401
-        import piezo_hil.runfile  # noqa: F401
+        import piezo_hil.edges.runfile  # noqa: F401
 
         imp = time.perf_counter() - t
         out = {"s": 0.0, "samples": 0}

@@ -5,7 +5,7 @@ Usage: ``child_ping.py LISTEN KEY``; prints ``ready`` once declared, serves unti
 
 import sys
 
-from piezo_hil.zenoh_session import open_session
+from piezo_hil.service.zenoh_session import open_session
 
 
 def main(listen: str, key: str) -> None:

@@ -5,7 +5,7 @@ Usage: ``child_token.py LISTEN CONNECT KEY``; holds the token until stdin closes
 
 import sys
 
-from piezo_hil.zenoh_session import open_session
+from piezo_hil.service.zenoh_session import open_session
 
 
 def main(listen: str, connect: str, key: str) -> None:

@@ -10,10 +10,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from .dynamics import SecondOrder, identify_second_order
-from .errors import ModelError
-from .hysteresis import hysteresis_percent, identify_pi
-from .modelfile import CompensationModel
+from piezo_hil.numerics.dynamics import SecondOrder
+from piezo_hil.numerics.dynamics import identify_second_order
+from piezo_hil.errors import ModelError
+from piezo_hil.numerics.hysteresis import hysteresis_percent
+from piezo_hil.numerics.hysteresis import identify_pi
+from piezo_hil.edges.modelfile import CompensationModel
 
 __all__ = ["sine_drive", "step_drive", "identify_model"]
 

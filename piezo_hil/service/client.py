@@ -33,9 +33,11 @@ import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from . import strictjson
-from .errors import CommandError, PiezoHilError
-from .zenoh_session import key, open_session, rig_problem
+from piezo_hil.edges import strictjson
+from piezo_hil.errors import CommandError, PiezoHilError
+from piezo_hil.service.zenoh_session import key
+from piezo_hil.service.zenoh_session import open_session
+from piezo_hil.edges.rig import rig_problem
 
 __all__ = [
     "Client",
@@ -67,7 +69,7 @@ class DaemonUnreachable(CommandError):
 def _refusal(connect: Sequence[str], user: str | None) -> str | None:
     """Why a session to ``connect`` that reached no peer was refused, if something listens there
     (Zenoh reports a refused login only in its own log); None if nothing listens."""
-    from .zenoh_session import tcp_listeners
+    from piezo_hil.service.zenoh_session import tcp_listeners
 
     listening = tcp_listeners(connect)
     if not listening:
@@ -143,7 +145,7 @@ class Client:
                                f"default {DEFAULT_ENDPOINT}), or listen endpoints for the daemon to connect to")
         options = dict(zenoh_options or {})
         if user is not None or password is not None:
-            from .security import client_options
+            from piezo_hil.service.security import client_options
 
             options.update(client_options(user or "", password or ""))
         try:
@@ -271,7 +273,7 @@ class Client:
             ``sample_rate_hz``, one float array per signal, ``flags``), or the raw CDR
             bytes with ``raw=True``. It runs on a Zenoh thread: keep it short.
         """
-        from .telemetry import decode_block
+        from piezo_hil.edges.telemetry import decode_block
 
         return self._subscribe("telemetry", callback, (lambda b: b) if raw else decode_block)
 
@@ -384,7 +386,7 @@ def credentials_from_args(args: argparse.Namespace) -> tuple[str | None, str | N
     CommandError
         A password file without a user, a user without a password, an unreadable file.
     """
-    from .security import client_credentials
+    from piezo_hil.service.security import client_credentials
 
     try:
         creds = client_credentials(getattr(args, "user", None), getattr(args, "password_file", None))
@@ -415,7 +417,7 @@ def _client(args: argparse.Namespace) -> Client:
     except PiezoHilError as exc:  # a bad endpoint or user name
         raise CommandError(str(exc)) from None
     except Exception as exc:  # Zenoh could not open the session (e.g. a --listen address in use)
-        from .zenoh_session import zenoh_message
+        from piezo_hil.service.zenoh_session import zenoh_message
 
         raise CommandError(f"cannot open a Zenoh session (connect={connect}, listen={args.listen or []}): "
                            f"{zenoh_message(exc)}") from None
@@ -542,7 +544,7 @@ def configure_runs(parser: argparse.ArgumentParser) -> None:
 
 def run_runs(args: argparse.Namespace) -> int:
     """Print one line per run: start time, label, samples, duration, state, file."""
-    from .runfile import list_runs
+    from piezo_hil.edges.runfile import list_runs
 
     runs = list_runs(args.runs)
     if args.json:

@@ -23,8 +23,8 @@ from typing import Any
 import numpy as np
 from numba import njit
 
-from .errors import CommandError, ConfigError
-from .flags import FLAG_REFERENCE_LIMITED
+from piezo_hil.errors import CommandError, ConfigError
+from piezo_hil.flags import FLAG_REFERENCE_LIMITED
 
 __all__ = [
     "ReferenceProgram",

@@ -52,8 +52,8 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .errors import CommandError, ConfigError, ModelError, PiezoHilError, RecordingError
-from .formatting import json_ready
+from piezo_hil.errors import CommandError, ConfigError, ModelError, PiezoHilError, RecordingError
+from piezo_hil.formatting import json_ready
 
 __all__ = [
     "CalibrationPlan",
@@ -223,7 +223,7 @@ def demag_path(amplitude: float, frequency_hz: float = 20.0, cycles: int = 40, d
 
 def default_model_path(rig: str, when: float | None = None, folder: str | Path | None = None) -> Path:
     """``model_<rig>_<UTC time>.json`` in ``folder`` (default: the shipped configs folder; never overwrites)."""
-    from .paths import CONFIG_DIR
+    from piezo_hil.paths import CONFIG_DIR
 
     stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime(time.time() if when is None else when))
     return Path(CONFIG_DIR if folder is None else folder) / f"model_{rig}_{stamp}.json"
@@ -420,8 +420,8 @@ def _segment(segments, kind: str, start: int, path: Path):
 
 def _identify(path: Path, ident: dict[str, Any], plan: CalibrationPlan, st: dict[str, Any]):
     """The model from the recorded identification run (voltage and deflection as recorded)."""
-    from .analysis.session import run_segments, segment_samples
-    from .identify import identify_model
+    from piezo_hil.analysis.session import run_segments, segment_samples
+    from piezo_hil.apps.identify import identify_model
 
     segments = run_segments(path)
     fs = float(st["sample_rate_hz"])
@@ -439,7 +439,7 @@ def _identify(path: Path, ident: dict[str, Any], plan: CalibrationPlan, st: dict
     if y_step.shape[0] != m:
         raise RecordingError(f"{path}: the identification step has {y_step.shape[0]} of its {m} samples")
     t_step = np.arange(m) / fs
-    from . import __version__
+    from piezo_hil import __version__
 
     provenance = {
         "source": "piezo-hil calibrate, through the daemon",
@@ -546,9 +546,10 @@ def calibrate(client, plan: CalibrationPlan | None = None, thresholds: Threshold
     RecordingError, ModelError
         A run file could not be read, or the recording identifies no model.
     """
-    from .analysis.session import AnalysisOptions, analyze_run
-    from .modelfile import load_model, save_model
-    from .shaping import shaper as make_shaper
+    from piezo_hil.analysis.session import AnalysisOptions, analyze_run
+    from piezo_hil.edges.modelfile import load_model
+    from piezo_hil.edges.modelfile import save_model
+    from piezo_hil.numerics.shaping import shaper as make_shaper
 
     plan = plan or CalibrationPlan()
     thresholds = thresholds or Thresholds()
@@ -813,7 +814,8 @@ def configure_calibrate(parser: argparse.ArgumentParser) -> None:
     parser.description = ("Identify the PI model and the dynamics through a running daemon, verify the "
                           "compensation on the rig, and write the model only if it passes. Exit status: 0 "
                           "written, 1 verification failed or an experiment could not run, 2 no daemon.")
-    from .client import add_auth_args, seconds
+    from piezo_hil.service.client import add_auth_args
+    from piezo_hil.service.client import seconds
 
     d, t = CalibrationPlan(), Thresholds()
     parser.add_argument("--rig", default="sim", help="daemon rig: key prefix piezo/<rig> (default: sim)")
@@ -850,7 +852,10 @@ def configure_calibrate(parser: argparse.ArgumentParser) -> None:
 
 def run_calibrate(args: argparse.Namespace) -> int:
     """``piezo-hil calibrate``: 0 written, 1 failed (reason printed), 2 no daemon or bad arguments."""
-    from .client import DEFAULT_ENDPOINT, Client, DaemonUnreachable, credentials_from_args
+    from piezo_hil.service.client import DEFAULT_ENDPOINT
+    from piezo_hil.service.client import Client
+    from piezo_hil.service.client import DaemonUnreachable
+    from piezo_hil.service.client import credentials_from_args
 
     def say(line: str) -> None:
         print(f"piezo-hil calibrate: {line}", file=sys.stderr, flush=True)
@@ -860,7 +865,7 @@ def run_calibrate(args: argparse.Namespace) -> int:
                                verify_step_um=args.step_um, verify_shaper=args.shaper, sweep_points=args.sweep,
                                verify_sine_um=args.step_um)
         thresholds = Thresholds(args.max_hysteresis, args.max_overshoot, args.max_settling_ms)
-        from .shaping import shaper_names
+        from piezo_hil.numerics.shaping import shaper_names
 
         if args.shaper not in shaper_names():
             raise ModelError(f"--shaper {args.shaper!r} is not a shaper; known shapers are {list(shaper_names())}")
@@ -875,7 +880,7 @@ def run_calibrate(args: argparse.Namespace) -> int:
         except PiezoHilError:  # bad endpoints, rig names; DaemonUnreachable
             raise
         except Exception as err:  # Zenoh could not open the session
-            from .zenoh_session import zenoh_message
+            from piezo_hil.service.zenoh_session import zenoh_message
 
             raise DaemonUnreachable(f"cannot open a Zenoh session (connect={args.connect or [DEFAULT_ENDPOINT]}): "
                                     f"{zenoh_message(err)}") from None

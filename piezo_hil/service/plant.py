@@ -42,8 +42,8 @@ from typing import Any
 
 import numpy as np
 
-from . import strictjson
-from .blockproto import (
+from piezo_hil.edges import strictjson
+from piezo_hil.service.blockproto import (
     DEFAULT_PLANT_ENDPOINT,
     FLAG_ERROR,
     FLAG_GAP_FILLED,
@@ -55,9 +55,10 @@ from .blockproto import (
     message_block,
     plant_key,
 )
-from .driver import Driver, load_driver
-from .errors import ConfigError, DriverError
-from .logs import SERVICE, Throttle, add_log_level_argument
+from piezo_hil.edges.driver import Driver
+from piezo_hil.edges.driver import load_driver
+from piezo_hil.errors import ConfigError, DriverError
+from piezo_hil.logs import SERVICE, Throttle, add_log_level_argument
 
 __all__ = ["PlantServer", "load_plant_options", "configure_plant", "run_plant"]
 
@@ -375,7 +376,7 @@ def configure_plant(parser: argparse.ArgumentParser) -> None:
 
 def run_plant(args: argparse.Namespace) -> int:
     """Serve until SIGINT or SIGTERM; exit 0, or 2 on a configuration error."""
-    from .zenoh_session import open_session
+    from piezo_hil.service.zenoh_session import open_session
 
     if args.driver == "remote":
         print("piezo-hil plant: --driver remote would serve the plant to itself; use sim, dspace, ...",
@@ -387,7 +388,7 @@ def run_plant(args: argparse.Namespace) -> int:
         print(f"piezo-hil plant: {exc}", file=sys.stderr)
         return 2
     listen = args.listen or ([] if args.connect else [DEFAULT_PLANT_ENDPOINT])
-    from .realtime import set_realtime_priority
+    from piezo_hil.service.realtime import set_realtime_priority
 
     warning = set_realtime_priority(args.rt_priority)  # before the session's threads start
     if warning:

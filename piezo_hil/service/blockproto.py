@@ -41,7 +41,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .zenoh_session import key
+from piezo_hil.service.zenoh_session import key
 
 __all__ = ["MAGIC", "VERSION", "HEADER", "FLAG_GAP_FILLED", "FLAG_REPLAYED", "FLAG_ERROR", "FLAG_NOT_OPEN",
            "DEFAULT_PLANT_ENDPOINT", "DTYPES", "BlockHeader", "plant_key", "encode_plant_block", "message_block",

@@ -25,10 +25,10 @@ import json
 import sys
 from pathlib import Path
 
-from .analysis.result import AnalysisOptions, RunAnalysis, build_json
-from .analysis.session import analyze_files
-from .analysis.tables import format_tables
-from .errors import ModelError, PiezoHilError, RecordingError
+from piezo_hil.analysis.result import AnalysisOptions, RunAnalysis, build_json
+from piezo_hil.analysis.session import analyze_files
+from piezo_hil.analysis.tables import format_tables
+from piezo_hil.errors import ModelError, PiezoHilError, RecordingError
 
 __all__ = ["configure_analyze", "run_analyze"]
 
@@ -75,7 +75,7 @@ def run_analyze(args: argparse.Namespace) -> int:
             print(format_tables(r))
     if args.report and good:
         try:
-            from .analysis.report import write_report
+            from piezo_hil.analysis.report import write_report
 
             path = write_report(good, args.report)
         except (OSError, PiezoHilError) as exc:

@@ -32,8 +32,8 @@ from pydantic import (
     model_validator,
 )
 
-from . import strictjson
-from .errors import CommandError, validation_message
+from piezo_hil.edges import strictjson
+from piezo_hil.errors import CommandError, validation_message
 
 __all__ = [
     "Arm",

@@ -15,15 +15,15 @@ import sys
 __all__ = ["main", "COMMANDS"]
 
 COMMANDS: dict[str, tuple[str, str]] = {
-    "demo": ("piezo_hil.demo", "reproduce the paper on the simulated cantilever"),
-    "serve": ("piezo_hil.daemon", "run the lab daemon (fixed-rate loop, Zenoh, MCAP)"),
-    "send": ("piezo_hil.client", "send one command to a daemon"),
-    "status": ("piezo_hil.client", "print a daemon's status"),
-    "runs": ("piezo_hil.client", "list recorded runs"),
-    "plant": ("piezo_hil.plant", "serve a simulated plant to a daemon's remote driver"),
-    "analyze": ("piezo_hil.cli_analyze", "analyse recorded runs"),
-    "calibrate": ("piezo_hil.calibrate", "identify both compensators through a running daemon"),
-    "bench": ("piezo_hil.cli_bench", "benchmarks with baselines measured in the same run"),
+    "demo": ("piezo_hil.apps.demo", "reproduce the paper on the simulated cantilever"),
+    "serve": ("piezo_hil.service.daemon", "run the lab daemon (fixed-rate loop, Zenoh, MCAP)"),
+    "send": ("piezo_hil.service.client", "send one command to a daemon"),
+    "status": ("piezo_hil.service.client", "print a daemon's status"),
+    "runs": ("piezo_hil.service.client", "list recorded runs"),
+    "plant": ("piezo_hil.service.plant", "serve a simulated plant to a daemon's remote driver"),
+    "analyze": ("piezo_hil.cli.analyze", "analyse recorded runs"),
+    "calibrate": ("piezo_hil.apps.calibrate", "identify both compensators through a running daemon"),
+    "bench": ("piezo_hil.cli.bench", "benchmarks with baselines measured in the same run"),
 }
 
 
@@ -43,7 +43,7 @@ def _parser(selected: str | None) -> argparse.ArgumentParser:
 
 
 def _version() -> str:
-    from . import __version__
+    from piezo_hil import __version__
 
     return __version__
 
@@ -60,10 +60,10 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     if getattr(args, "log_level", None) is not None:  # serve, plant: the only place logging is configured
-        from .logs import configure_logging
+        from piezo_hil.logs import configure_logging
 
         configure_logging(args.log_level)
-    from .errors import PiezoHilError
+    from piezo_hil.errors import PiezoHilError
 
     module = importlib.import_module(COMMANDS[args.command][0])
     try:

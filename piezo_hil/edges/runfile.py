@@ -28,8 +28,11 @@ from mcap.reader import SeekingReader
 from mcap.records import Channel, Chunk, Header, Message, Metadata, Schema
 from mcap.stream_reader import breakup_chunk
 
-from .errors import RecordingError
-from .telemetry import SIGNALS, TelemetryError, decode_block, peek_block
+from piezo_hil.errors import RecordingError
+from piezo_hil.edges.telemetry import SIGNALS
+from piezo_hil.edges.telemetry import TelemetryError
+from piezo_hil.edges.telemetry import decode_block
+from piezo_hil.edges.telemetry import peek_block
 
 __all__ = ["RunFile", "list_runs", "MCAP_MAGIC"]
 

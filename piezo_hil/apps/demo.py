@@ -22,13 +22,16 @@ from pathlib import Path
 
 import numpy as np
 
-from .analysis import step_metrics
-from .formatting import text_table
-from .hysteresis import hysteresis_percent
-from .identify import identify_model, sine_drive, step_drive
-from .modelfile import CompensationModel, save_model
-from .shaping import shaper as make_shaper
-from .stages import PIStage, ShaperStage
+from piezo_hil.analysis import step_metrics
+from piezo_hil.formatting import text_table
+from piezo_hil.numerics.hysteresis import hysteresis_percent
+from piezo_hil.apps.identify import identify_model
+from piezo_hil.apps.identify import sine_drive
+from piezo_hil.apps.identify import step_drive
+from piezo_hil.edges.modelfile import CompensationModel
+from piezo_hil.edges.modelfile import save_model
+from piezo_hil.numerics.shaping import shaper as make_shaper
+from piezo_hil.stages import PIStage, ShaperStage
 
 __all__ = ["run_experiments", "identify_simulated", "format_table", "configure_demo", "run_demo", "PAPER"]
 
@@ -61,7 +64,7 @@ class _SimCantilevers:
     block: int = 2000
 
     def _driver(self):
-        from .driver import load_driver  # the sim driver through the seam, as the daemon loads it
+        from piezo_hil.edges.driver import load_driver  # the sim driver through the seam, as the daemon loads it
 
         self.seed += 1
         drv = load_driver("sim", {"seed": self.seed})
@@ -235,7 +238,7 @@ def run_experiments(sample_rate_hz: float = 20_000.0, seed: int = 1, out_dir: Pa
         out_dir = Path(out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
         save_model(model, out_dir / "model.json")
-        from .demo_plots import write_plots
+        from piezo_hil.apps.demo_plots import write_plots
 
         result["plots"] = [str(p) for p in write_plots(out_dir, ident, tracking, steps, harmonic)]
     return result

@@ -41,7 +41,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from .errors import ConfigError
+from piezo_hil.errors import ConfigError
 
 __all__ = [
     "USER_ENV",

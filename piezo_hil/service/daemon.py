@@ -55,18 +55,27 @@ import time
 from pathlib import Path
 from typing import Any
 
-from .commands import Disarm, error_reply, parse_command
-from .config import DEFAULT_CONFIG, DaemonConfig, load_config
-from .driver import Driver, load_driver
-from .errors import CommandError, ConfigError, PiezoHilError, RecordingError
-from .logs import SERVICE, Throttle, add_log_level_argument
-from .loop import ControlLoop, PendingCommand
-from .modelfile import CompensationModel, load_model
-from .formatting import json_dumps
-from .recording import RunWriter, check_writable, run_path
-from .security import session_options
-from .telemetry import encode_block
-from .zenoh_session import key, open_session
+from piezo_hil.edges.commands import Disarm
+from piezo_hil.edges.commands import error_reply
+from piezo_hil.edges.commands import parse_command
+from piezo_hil.edges.config import DEFAULT_CONFIG
+from piezo_hil.edges.config import DaemonConfig
+from piezo_hil.edges.config import load_config
+from piezo_hil.edges.driver import Driver
+from piezo_hil.edges.driver import load_driver
+from piezo_hil.errors import CommandError, ConfigError, PiezoHilError, RecordingError
+from piezo_hil.logs import SERVICE, Throttle, add_log_level_argument
+from piezo_hil.loop import ControlLoop, PendingCommand
+from piezo_hil.edges.modelfile import CompensationModel
+from piezo_hil.edges.modelfile import load_model
+from piezo_hil.formatting import json_dumps
+from piezo_hil.edges.recording import RunWriter
+from piezo_hil.edges.recording import check_writable
+from piezo_hil.edges.recording import run_path
+from piezo_hil.service.security import session_options
+from piezo_hil.edges.telemetry import encode_block
+from piezo_hil.service.zenoh_session import key
+from piezo_hil.service.zenoh_session import open_session
 
 __all__ = ["configure_serve", "run_serve", "Daemon", "DaemonSink", "RateLimits", "MAX_SESSIONS",
            "GLOBAL_RATE_FACTOR"]
@@ -641,7 +650,7 @@ def run_serve(args: argparse.Namespace) -> int:
         overrides["pacing.enabled"] = False
     try:
         config = load_config(args.config, overrides)
-        from .realtime import set_realtime_priority
+        from piezo_hil.service.realtime import set_realtime_priority
 
         # before any thread or session exists, so all of them inherit it; not for a flat-out
         # (unpaced) loop, which would take a CPU from everything else at real-time priority

@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import lsq_linear
 
-from .errors import ModelError
+from piezo_hil.errors import ModelError
 
 __all__ = [
     "PIModel",

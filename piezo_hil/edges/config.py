@@ -20,9 +20,9 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from .errors import ConfigError, validation_message
-from .paths import config_path
-from .zenoh_session import RIG_PATTERN
+from piezo_hil.errors import ConfigError, validation_message
+from piezo_hil.paths import config_path
+from piezo_hil.edges.rig import RIG_PATTERN
 
 __all__ = [
     "DaemonConfig",

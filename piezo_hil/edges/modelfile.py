@@ -23,8 +23,8 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
-from . import strictjson
-from .errors import ConfigError, ModelError, validation_message
+from piezo_hil.edges import strictjson
+from piezo_hil.errors import ConfigError, ModelError, validation_message
 
 __all__ = ["CompensationModel", "load_model", "save_model", "model_to_dict", "model_from_dict"]
 
@@ -152,8 +152,8 @@ def model_from_dict(data: Any, source: str = "model", quiet: bool = False) -> Co
         Naming the field, the value and the bound, for a malformed file or a PI
         model with no inverse.
     """
-    from .dynamics import SecondOrder
-    from .hysteresis import PIModel
+    from piezo_hil.numerics.dynamics import SecondOrder
+    from piezo_hil.numerics.hysteresis import PIModel
 
     try:
         f = _ModelFile.model_validate(data)

@@ -17,7 +17,7 @@ import numpy as np
 from scipy.linalg import expm
 from scipy.optimize import least_squares
 
-from .errors import ModelError
+from piezo_hil.errors import ModelError
 
 __all__ = ["SecondOrder", "DiscreteStateSpace", "SecondOrderFit", "identify_second_order"]
 

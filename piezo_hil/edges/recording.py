@@ -49,11 +49,15 @@ from typing import Any, Mapping
 import numpy as np
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, IndexType, Writer
 
-from . import __version__
-from .config import redact_secrets
-from .errors import RecordingError
-from .formatting import json_dumps
-from .telemetry import SAMPLE_BLOCK_MSGDEF, SAMPLE_BLOCK_SCHEMA_NAME, TelemetryError, block_size_bytes, encode_block
+from piezo_hil import __version__
+from piezo_hil.edges.config import redact_secrets
+from piezo_hil.errors import RecordingError
+from piezo_hil.formatting import json_dumps
+from piezo_hil.edges.telemetry import SAMPLE_BLOCK_MSGDEF
+from piezo_hil.edges.telemetry import SAMPLE_BLOCK_SCHEMA_NAME
+from piezo_hil.edges.telemetry import TelemetryError
+from piezo_hil.edges.telemetry import block_size_bytes
+from piezo_hil.edges.telemetry import encode_block
 
 __all__ = [
     "RunWriter",

@@ -26,7 +26,7 @@ from typing import Any, Callable, Protocol, runtime_checkable
 
 import numpy as np
 
-from .errors import ConfigError
+from piezo_hil.errors import ConfigError
 
 __all__ = ["Driver", "DriverHealth", "load_driver", "available_drivers", "ENTRY_POINT_GROUP"]
 

@@ -35,11 +35,12 @@ import math
 import numpy as np
 from numba import njit
 
-from .reference import ReferenceGenerator, reference_kernel
-from .stages import LimiterStage, PIStage, ShaperStage
-from .stages.limiter import limiter_kernel
-from .stages.pi import pi_kernel
-from .stages.shaper import shaper_kernel
+from piezo_hil.stages.reference import ReferenceGenerator
+from piezo_hil.stages.reference import reference_kernel
+from piezo_hil.stages import LimiterStage, PIStage, ShaperStage
+from piezo_hil.stages.limiter import limiter_kernel
+from piezo_hil.stages.pi import pi_kernel
+from piezo_hil.stages.shaper import shaper_kernel
 
 __all__ = ["chain_kernel", "output_kernel", "chain_scratch", "compensate_block", "output_block", "undo_block",
            "start_transfer", "transfer_left"]

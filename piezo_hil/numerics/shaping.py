@@ -31,7 +31,7 @@ from types import MappingProxyType
 import numpy as np
 from scipy.optimize import brentq, root
 
-from .errors import ModelError
+from piezo_hil.errors import ModelError
 
 __all__ = [
     "Shaper",

@@ -6,7 +6,7 @@ import argparse
 import json
 import sys
 
-from .bench import PARTS, format_table, run_parts, table_rows
+from piezo_hil.bench import PARTS, format_table, run_parts, table_rows
 
 __all__ = ["configure_bench", "run_bench"]
 

@@ -34,8 +34,8 @@ from typing import Any
 
 import numpy as np
 
-from .errors import PiezoHilError
-from .flags import (  # noqa: F401  (defined once there; re-exported: telemetry is where readers look)
+from piezo_hil.errors import PiezoHilError
+from piezo_hil.flags import (  # noqa: F401  (defined once there; re-exported: telemetry is where readers look)
     FLAG_ARMED,
     FLAG_FAULT,
     FLAG_LATE,

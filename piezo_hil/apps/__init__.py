@@ -1,0 +1,1 @@
+"""Applications built on the service and the analysis: the paper demo, calibration and the identification it runs."""
