@@ -36,8 +36,7 @@ import threading
 import time
 from typing import IO
 
-__all__ = ["SERVICE", "LOOP", "DRIVERS", "LEVELS", "FORMAT", "Throttle", "add_log_level_argument",
-           "configure_logging"]
+__all__ = ["SERVICE", "LOOP", "DRIVERS", "LEVELS", "FORMAT", "Throttle", "configure_logging"]
 
 SERVICE = "piezo_hil.service"
 """Logger of the service layer: daemon, sink, plant server, security, Zenoh sessions."""
@@ -92,12 +91,6 @@ class Throttle:
             args = (*args, suppressed)
         logger.log(level, msg, *args)
         return True
-
-
-def add_log_level_argument(parser) -> None:
-    """Add ``--log-level {debug,info,warning,error,critical}`` (default ``info``) to ``parser``."""
-    parser.add_argument("--log-level", type=str.lower, choices=LEVELS, default="info", metavar="LEVEL",
-                        help=f"diagnostics on stderr at this level and above: {', '.join(LEVELS)} (default: info)")
 
 
 def configure_logging(level: str, stream: IO[str] | None = None) -> None:

@@ -25,7 +25,7 @@ from piezo_hil import cli
 from piezo_hil.edges import telemetry
 from piezo_hil.service.client import Client
 from piezo_hil.service.client import DaemonUnreachable
-from piezo_hil.service.client import parse_fields
+from piezo_hil.cli.client import parse_fields
 from piezo_hil.edges.config import config_from_dict
 from piezo_hil.edges.driver import load_driver
 from piezo_hil.errors import CommandError

@@ -135,3 +135,18 @@ def test_the_old_module_paths_are_the_moved_modules():
     from piezo_hil.edges.config import load_config as new_load
 
     assert load_config is new_load
+
+
+@pytest.mark.parametrize("path", [p for p in modules("piezo_hil") if not module_name(p).startswith("piezo_hil.cli")],
+                         ids=lambda p: module_name(p))
+def test_only_the_cli_uses_argparse(path):
+    """Every ``configure_<cmd>`` / ``run_<cmd>`` and its option helpers live in piezo_hil/cli."""
+    assert "argparse" not in {n.split(".")[0] for n in imports(path)}, f"{module_name(path)} imports argparse"
+    tree = ast.parse(path.read_text())
+    cli = [n.name for n in ast.walk(tree) if isinstance(n, ast.FunctionDef)
+           and (n.name.startswith(("configure_", "run_")) and n.name.split("_", 1)[1] in COMMAND_NAMES
+                or any(a.arg == "parser" for a in n.args.args))]
+    assert not cli, f"{module_name(path)} defines command-line functions {cli}"
+
+
+COMMAND_NAMES = ("demo", "serve", "send", "status", "runs", "plant", "analyze", "calibrate", "bench")

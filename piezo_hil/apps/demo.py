@@ -14,9 +14,6 @@ plots into ``--out`` and, with ``--json``, prints the same figures as JSON.
 
 from __future__ import annotations
 
-import argparse
-import json
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -33,7 +30,7 @@ from piezo_hil.edges.modelfile import save_model
 from piezo_hil.numerics.shaping import shaper as make_shaper
 from piezo_hil.stages import PIStage, ShaperStage
 
-__all__ = ["run_experiments", "identify_simulated", "format_table", "configure_demo", "run_demo", "PAPER"]
+__all__ = ["run_experiments", "identify_simulated", "format_table", "PAPER"]
 
 #: Table I and section 4 of the paper (NOTES.md).
 PAPER = {
@@ -274,28 +271,3 @@ def format_table(result: dict) -> str:
         rows.append((f"step 15 um, {s['shaper']} ({s['impulses']} imp): 2 % settling (ms)", p_ts,
                      f"{s['settling_time_ms']:.2f}", ""))
     return text_table(rows[0], rows[1:], right_align=False)
-
-
-def configure_demo(parser: argparse.ArgumentParser) -> None:
-    """Arguments of ``piezo-hil demo``."""
-    parser.add_argument("--out", type=Path, default=Path("demo_out"),
-                        help="folder for the PNG plots and the identified model (default: demo_out)")
-    parser.add_argument("--json", action="store_true", help="print the figures as one JSON object")
-    parser.add_argument("--sample-rate", type=float, default=20_000.0, help="loop sample rate, Hz")
-    parser.add_argument("--seed", type=int, default=1, help="sensor-noise seed")
-    parser.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
-
-
-def run_demo(args: argparse.Namespace) -> int:
-    """Run the demo from parsed arguments."""
-    if not 1_000 <= args.sample_rate <= 100_000:
-        print(f"piezo-hil demo: --sample-rate {args.sample_rate} out of range [1000, 100000] Hz", file=sys.stderr)
-        return 2
-    result = run_experiments(args.sample_rate, args.seed, None if args.no_plots else args.out)
-    if args.json:
-        print(json.dumps(result))
-    else:
-        print(format_table(result))
-        if "plots" in result:
-            print("\nplots: " + ", ".join(result["plots"]))
-    return 0

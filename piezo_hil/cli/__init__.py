@@ -15,14 +15,14 @@ import sys
 __all__ = ["main", "COMMANDS"]
 
 COMMANDS: dict[str, tuple[str, str]] = {
-    "demo": ("piezo_hil.apps.demo", "reproduce the paper on the simulated cantilever"),
-    "serve": ("piezo_hil.service.daemon", "run the lab daemon (fixed-rate loop, Zenoh, MCAP)"),
-    "send": ("piezo_hil.service.client", "send one command to a daemon"),
-    "status": ("piezo_hil.service.client", "print a daemon's status"),
-    "runs": ("piezo_hil.service.client", "list recorded runs"),
-    "plant": ("piezo_hil.service.plant", "serve a simulated plant to a daemon's remote driver"),
+    "demo": ("piezo_hil.cli.demo", "reproduce the paper on the simulated cantilever"),
+    "serve": ("piezo_hil.cli.serve", "run the lab daemon (fixed-rate loop, Zenoh, MCAP)"),
+    "send": ("piezo_hil.cli.client", "send one command to a daemon"),
+    "status": ("piezo_hil.cli.client", "print a daemon's status"),
+    "runs": ("piezo_hil.cli.client", "list recorded runs"),
+    "plant": ("piezo_hil.cli.plant", "serve a simulated plant to a daemon's remote driver"),
     "analyze": ("piezo_hil.cli.analyze", "analyse recorded runs"),
-    "calibrate": ("piezo_hil.apps.calibrate", "identify both compensators through a running daemon"),
+    "calibrate": ("piezo_hil.cli.calibrate", "identify both compensators through a running daemon"),
     "bench": ("piezo_hil.cli.bench", "benchmarks with baselines measured in the same run"),
 }
 
