@@ -45,7 +45,7 @@ def test_no_module_of_piezo_hil_imports_a_private_module_of_drivers():
         assert not bad, f"{path.relative_to(PKG.parent)} imports {bad}"
 
 
-@pytest.mark.parametrize("folder", ["analysis", "bench"])
+@pytest.mark.parametrize("folder", ["analysis", "bench", "service", "apps", "cli"])
 def test_split_packages_have_no_module_over_600_lines(folder):
     for path in _modules(PKG / folder):
         n = len(path.read_text().splitlines())

@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from piezo_hil.apps.calibrate import CalibrationPlan, Thresholds, calibrate, write_calibration_report
-from piezo_hil.apps.calibrate import _fmt
+from piezo_hil.apps.calibrate.plan import _fmt
 from piezo_hil.cli.options import add_auth_args, seconds
 from piezo_hil.errors import ModelError, PiezoHilError
 from piezo_hil.formatting import json_ready
