@@ -4,8 +4,9 @@ Its collaborators, one a file in this package: :mod:`~piezo_hil.loop.pacing` (th
 lateness), :mod:`~piezo_hil.loop.inbox` (commands on their way in, the disarm flag),
 :mod:`~piezo_hil.loop.handlers` (the table from command type to prepare/apply, and applying
 what waits), :mod:`~piezo_hil.loop.compensation` (the chain's stages and state),
-:mod:`~piezo_hil.loop.faults` (sensor supervision), :mod:`~piezo_hil.loop.runs` (run
-cutting), :mod:`~piezo_hil.loop.stats` (counters, stats and status),
+:mod:`~piezo_hil.loop.faults` (sensor supervision), :mod:`~piezo_hil.loop.ramp` (the fault
+state and the ramp to 0 V), :mod:`~piezo_hil.loop.runs` (run cutting),
+:mod:`~piezo_hil.loop.stats` (counters, stats and status),
 :mod:`~piezo_hil.loop.models` (command bounds, shaper designs, the model folder).
 """
 
@@ -27,23 +28,21 @@ from piezo_hil.stages.chain import compensate_block
 from piezo_hil.stages.chain import output_block
 from piezo_hil.stages.chain import undo_block
 from piezo_hil.edges.commands import CommandLimits
-from piezo_hil.edges.commands import Disarm
-from piezo_hil.edges.commands import error_reply
 from piezo_hil.edges.config import DaemonConfig
 from piezo_hil.edges.driver import Driver
 from piezo_hil.errors import RecordingError
 from piezo_hil.edges.modelfile import CompensationModel
 from piezo_hil.stages import LimiterStage
 from piezo_hil.stages.idle import idle_kernel
-from piezo_hil.loop import faults, handlers
+from piezo_hil.loop import faults, handlers, ramp
 from piezo_hil.loop.compensation import Compensation
 from piezo_hil.loop.faults import SensorCheck
 from piezo_hil.loop.inbox import CommandInbox, PendingCommand
 from piezo_hil.loop.models import ModelFolder
 from piezo_hil.loop.pacing import Pacing
-from piezo_hil.loop.runs import PreparedRun, Runs
+from piezo_hil.loop.runs import Runs
 from piezo_hil.loop.sink import LoopSink, NullSink
-from piezo_hil.loop.stats import LoopCounters, loop_status, shaper_info
+from piezo_hil.loop.stats import LoopCounters, loop_status
 
 __all__ = ["ControlLoop", "PendingCommand", "STATES"]
 
@@ -193,31 +192,7 @@ class ControlLoop:
         """
         if ticket is None:
             ticket = self.ticket()
-        if isinstance(command, Disarm):
-            return self._submit_disarm(command, on_done, ticket)
-        try:
-            prepared = self._prepare(command)
-        except Exception as err:  # a bad command never reaches the loop
-            reply = error_reply(f"{command.type}: {err}")
-            self.record_refused(command.to_dict(), reply)
-            pending = PendingCommand(command, reply=reply, on_done=on_done)
-            pending._notify()
-            return pending
-        pending = PendingCommand(command, prepared, on_done=on_done, ticket=ticket)
-        if not self._inbox.put(pending):  # shed, or cancelled by a disarm that arrived meanwhile
-            self._discard_unused(pending)
-            pending._notify()
-        return pending
-
-    def _submit_disarm(self, command: Disarm, on_done, ticket: int) -> PendingCommand:
-        pending = PendingCommand(command, on_done=on_done, ticket=ticket)
-        if not self._inbox.put_disarm(pending):  # run() ramped the output to 0 V before it returned
-            self._inbox.counters["applied"] += 1
-            pending.reply = {"ok": True, "sample": self._sample, "state": "disarmed", "previous_state": self.state,
-                             "note": "the loop has stopped; the output ramped to 0 V"}
-            pending._event.set()
-            pending._notify()
-        return pending
+        return handlers.submit_nowait(self, command, on_done, ticket)
 
     def record_refused(self, command: dict[str, Any], reply: dict[str, Any]) -> None:
         """Count a command refused before reaching the loop (``invalid``), and record it at the next boundary."""
@@ -289,7 +264,7 @@ class ControlLoop:
                 if self._stop_requested or (stop_at is not None and k >= stop_at):
                     if not shutting_down:
                         shutting_down = True
-                        self._begin_shutdown()
+                        ramp.begin_shutdown(self)
                         # a driver that cannot output must not hold the shutdown forever
                         give_up = mono() + max(1.0, 4.0 * self._ramp_n * self._dt)
                     if not self._ramping or mono() > give_up:
@@ -301,7 +276,7 @@ class ControlLoop:
                 expected = pacing.due(k)
                 now = mono()
                 if pacing.mode == "software" and now < expected:
-                    self._wait_until(expected - pacing.spin_s, k)
+                    handlers.wait_until(self, expected - pacing.spin_s, k)
                     while mono() < expected:
                         pass
                     now = mono()
@@ -335,7 +310,7 @@ class ControlLoop:
             self._running = False
             sys.setswitchinterval(switch_interval)
             self._flush()
-            self._close_run("shutdown")
+            ramp.close_run(self, "shutdown")
             handlers.drain(self, "the daemon is shutting down")
             gc.unfreeze()
             self.driver.close()
@@ -345,34 +320,13 @@ class ControlLoop:
         # a paced loop hands every block on at once; an unpaced one gathers them
         self._batch.set_limit(batch_blocks(self._n, mode != "none"))
 
-    def _wait_until(self, t: float, k: int) -> None:
-        """Sleep until monotonic time ``t``; a command arriving meanwhile is applied at once.
-
-        The next block (sample ``k``) is not computed yet, so applying a command now has
-        the same effect as at the block boundary, and the reply leaves up to a block earlier.
-        """
-        wake = self._inbox.wake
-        while True:
-            wait = t - time.monotonic()
-            if wait <= 0.0 or not wake.wait(wait):
-                return
-            wake.clear()
-            if (self._inbox.disarm_pending or self._inbox.queue) and not self._stop_requested:
-                self.waiting = True
-                try:
-                    handlers.apply_waiting(self, k)
-                except Exception as err:
-                    faults.internal_error(self, err)
-                finally:
-                    self.waiting = False
-
     def _block(self, k: int, late_flag: int) -> None:
         inbox = self._inbox
         if inbox.disarm_pending or inbox.queue:
             handlers.apply_waiting(self, k)
         external = self._external
         if external is not None and self.state != "fault":
-            self._fault_now(k, external[0], external[1], k)
+            ramp.fault_now(self, k, external[0], external[1], k)
         batch = self._batch
         slot = batch.blocks
         self._cur = rows = batch.rows[slot]
@@ -402,7 +356,7 @@ class ControlLoop:
             self._count.driver_errors += 1
             self._pacing.skip_block()
             self._io_error = f"write_block failed at sample {k}: {err}"
-            self._fault_now(k, "driver", self._io_error, k)
+            ramp.fault_now(self, k, "driver", self._io_error, k)
             if self._pacing.mode == "none":
                 time.sleep(self._block_s)  # no hot loop on a driver that keeps failing
             return
@@ -413,7 +367,7 @@ class ControlLoop:
             defl.fill(np.nan)
             self._count.driver_errors += 1
             self._io_error = f"read_block failed at sample {k}: {err}"
-            self._fault_now(k, "driver", self._io_error, k + self._n)
+            ramp.fault_now(self, k, "driver", self._io_error, k + self._n)
         else:
             self._io_error = None
         io = time.monotonic() - t_io
@@ -423,9 +377,9 @@ class ControlLoop:
         if self._armed:
             if code:
                 kind, cause = self._sensor.fault(code, defl, k + self._n - 1)
-                self._fault_now(k, kind, cause, k + self._n)
+                ramp.fault_now(self, k, kind, cause, k + self._n)
             if io > self._io_timeout_s:
-                self._fault_now(k, "watchdog", f"driver I/O took {io * 1e3:.1f} ms at sample {k}, more than "
+                ramp.fault_now(self, k, "watchdog", f"driver I/O took {io * 1e3:.1f} ms at sample {k}, more than "
                                 f"watchdog.io_timeout_ms = {self.config.watchdog.io_timeout_ms}", k + self._n)
         if batch.blocks != slot:  # a fault above handed the batch on: this block's rows moved
             self._move_block(rows, batch.rows[batch.blocks])
@@ -437,7 +391,7 @@ class ControlLoop:
         if slot + 1 >= batch.limit:
             self._flush()
         if self._ramping and self._sample >= self._ramp_start + self._ramp_n:
-            self._end_ramp(self._sample)
+            ramp.end_ramp(self, self._sample)
 
     def _move_block(self, src: tuple, dst: tuple) -> None:
         for a, b in zip(src, dst):
@@ -454,76 +408,13 @@ class ControlLoop:
             self.sink.on_block(k, ref, shaped, volt, defl, flags)
         except RecordingError as err:
             self._count.sink_errors += 1
-            self._run_failed(k, err, max(self._written, self._sample))
+            ramp.run_failed(self, k, err, max(self._written, self._sample))
         except Exception as err:
             self._count.sink_errors += 1
             if self._count.sink_errors <= 3:
                 log.error("sink error at sample %d: %r", k, err)
 
-    # ------------------------------------------------------------------ state machine
-
-    def _fault_now(self, k: int, kind: str, cause: str, ramp_from: int) -> None:
-        """Enter the fault state (detected at sample ``k``); the ramp covers ``ramp_from`` on."""
-        self._count.faults += 1
-        if self.state == "fault":
-            return  # already ramping down or waiting: the first cause stands
-        if self._batch.blocks:  # before the state changes, so the fault reaches the sink right after it
-            self._flush()
-            if self.state == "fault":  # handing the batch on failed: that fault came first
-                return
-        fault = {"kind": kind, "cause": cause, "sample": k, "state": self.state, "time": time.time(),
-                 "voltage_v": self._comp.limiter.last_v}
-        self._publish_now = True
-        was_armed = self._armed
-        self.state = "fault"
-        self._fault = self._last_fault = fault
-        if was_armed:
-            self._start_ramp(ramp_from)
-        self._safe_sink(self.sink.on_fault, fault)
-
-    def _start_ramp(self, start: int) -> None:
-        self._armed = False
-        self._comp.pi = None
-        self._comp.hold_ref = self._comp.refgen.last_um
-        shaped = float(self._cur[1][-1])
-        self._comp.hold_shaped = shaped if math.isfinite(shaped) else self._comp.hold_ref
-        self._ramp_v0 = self._comp.limiter.last_v
-        self._ramp_start = start
-        self._ramping = True
-
-    def _end_ramp(self, sample: int) -> None:
-        self._ramping = False
-        self._publish_now = True
-        self._comp.hold_ref = self._comp.hold_shaped = self._comp.rest_reference()
-        self._event(sample, "ramp_end", voltage_v=self._comp.limiter.last_v)
-        self._close_run("fault" if self.state == "fault" else ("shutdown" if self._stop_requested else "disarm"))
-
-    def _begin_shutdown(self) -> None:
-        if self._armed:
-            self.state = "disarmed"
-            self._start_ramp(self._sample)
-            self._event(self._sample, "shutdown", reason=self._stop_reason)
-
-    def _run_failed(self, k: int, err: Exception, ramp_from: int) -> None:
-        """Recording broke: no run goes unrecorded, so the output ramps down."""
-        self._fault_now(k, "recording", str(err), ramp_from)
-        self._close_run("recording error")
-
-    def _close_run(self, reason: str) -> None:
-        self._flush()
-        self._runs.close(self._sample - 1, reason, self.stats)
-
-    def _open_run(self, label: str, k: int, prepared: PreparedRun | None = None) -> str:
-        self._flush()  # the samples before the run go to no run
-        path = self._runs.open(label, k, self._comp.model, prepared)
-        # The settings in force when the run opens, so a run cut by run_start is analysable alone.
-        stage = self._comp.shaper_stage
-        self._event(k, "run_open", label=label, shaper=shaper_info(stage.shaper, stage),
-                    hysteresis_compensation=self._comp.hyst)
-        return path
-
-    def _discard_unused(self, item: PendingCommand) -> None:
-        self._runs.discard(item.prepared)
+    # ------------------------------------------------------------------ the sink
 
     def _event(self, k: int, kind: str, **fields: Any) -> None:
         self._safe_sink(self.sink.on_event, {"event": kind, "sample": k, **fields})
@@ -537,7 +428,7 @@ class ControlLoop:
         except RecordingError as err:
             self._count.sink_errors += 1
             if self._runs.current is not None:
-                self._run_failed(self._sample, err, self._sample)
+                ramp.run_failed(self, self._sample, err, self._sample)
         except Exception as err:
             self._count.sink_errors += 1
             if self._count.sink_errors <= 3:

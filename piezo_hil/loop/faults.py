@@ -3,7 +3,7 @@
 The sensor check is a numba kernel (:mod:`piezo_hil.stages.sensor`); :class:`SensorCheck`
 owns its state and its bounds (``sensor.*`` and the deflection envelope of the model in
 use) and words a fault the way it is published and recorded. The functions below turn the
-other sources into a fault (:meth:`piezo_hil.loop.ControlLoop._fault_now`, the state
+other sources into a fault (:func:`piezo_hil.loop.ramp.fault_now`, the state
 machine's one entry to the fault state) or an event; all run on the loop thread.
 """
 
@@ -20,6 +20,7 @@ from piezo_hil.edges import telemetry as T
 from piezo_hil.stages.chain import undo_block
 from piezo_hil.edges.config import DaemonConfig
 from piezo_hil.stages.sensor import sensor_kernel
+from piezo_hil.loop import ramp
 from piezo_hil.loop.stats import driver_health
 
 if TYPE_CHECKING:
@@ -108,7 +109,7 @@ def non_finite(loop: ControlLoop, k: int, i: int, rows: tuple) -> None:
                           ("commanded voltage", vcmd), ("voltage", volt[i])) if not math.isfinite(x))
     undo_block(loop._comp.limiter, loop._comp.tracker, loop._comp.scratch)
     shaped[:] = ref  # what the ramp holds (the shaper's output is not to be trusted)
-    loop._fault_now(k, "non_finite", f"{signal} = {value} at sample {k + i} (reference {float(ref[i])} um, "
+    ramp.fault_now(loop, k, "non_finite", f"{signal} = {value} at sample {k + i} (reference {float(ref[i])} um, "
                     f"shaper {loop._comp.shaper_stage.shaper.name!r}); the output ramps to 0 V from sample {k}", k)
 
 
@@ -118,7 +119,7 @@ def overrun(loop: ControlLoop, k: int, lateness: float, now: float) -> None:
     lost, text = loop._pacing.resync(k, lateness, now)
     loop._count.lost += lost
     if loop._pacing.overrun_faults and (loop._armed or loop._ramping):
-        loop._fault_now(k, "overrun", text, k)
+        ramp.fault_now(loop, k, "overrun", text, k)
     else:
         loop._event(k, "overrun", detail=text, lost_samples=lost)
 
@@ -132,7 +133,7 @@ def internal_error(loop: ControlLoop, err: Exception) -> None:
         loop._count.lost += loop._written - loop._sample
         loop._sample = loop._written
     try:
-        loop._fault_now(loop._sample, "internal", f"{type(err).__name__}: {err}", loop._sample)
+        ramp.fault_now(loop, loop._sample, "internal", f"{type(err).__name__}: {err}", loop._sample)
     except Exception:
         pass
     if loop._count.internal_errors > 100:
@@ -146,5 +147,5 @@ def poll_health(loop: ControlLoop) -> None:
     except Exception as err:
         loop._driver_health = {"ok": False, "message": f"health() raised {type(err).__name__}: {err}", "details": {}}
     if not loop._driver_health["ok"] and loop.state != "fault":
-        loop._fault_now(loop._sample, "driver", f"driver health: {loop._driver_health['message']}",
+        ramp.fault_now(loop, loop._sample, "driver", f"driver health: {loop._driver_health['message']}",
                         loop._sample)

@@ -9,6 +9,7 @@ allocation, no file system). ``apply`` returns the reply's fields beyond ``ok`` 
 
 from __future__ import annotations
 
+import time
 from typing import TYPE_CHECKING, Any, Callable, NamedTuple
 
 from piezo_hil.edges.commands import (
@@ -34,6 +35,7 @@ from piezo_hil.stages.reference import trajectory_program
 from piezo_hil.stages import PIStage, ShaperStage
 from piezo_hil.stages.chain import start_transfer
 from piezo_hil.stages.pi import carry_play_state
+from piezo_hil.loop import faults, ramp
 from piezo_hil.loop.inbox import PendingCommand, cancelled_reply
 from piezo_hil.loop.runs import PreparedRun
 from piezo_hil.loop.stats import driver_health, model_info, shaper_info
@@ -41,7 +43,7 @@ from piezo_hil.loop.stats import driver_health, model_info, shaper_info
 if TYPE_CHECKING:
     from piezo_hil.loop.core import ControlLoop
 
-__all__ = ["Handler", "HANDLERS", "prepare", "apply", "apply_waiting", "drain"]
+__all__ = ["Handler", "HANDLERS", "prepare", "apply", "submit_nowait", "wait_until", "apply_waiting", "drain"]
 
 
 class Handler(NamedTuple):
@@ -136,7 +138,7 @@ def _apply_arm(loop: ControlLoop, cmd: Arm, prepared: PreparedRun | None, k: int
     lo, hi = loop._comp.refgen.range_um
     start = min(max(loop._comp.tracker.output(), lo), hi) if loop._comp.hyst else min(max(0.0, lo), hi)
     pi = PIStage.inverse_of(loop._comp.model.pi, z) if loop._comp.hyst else None
-    path = loop._open_run(label, k, prepared)  # RecordingError: refused, nothing changed
+    path = ramp.open_run(loop, label, k, prepared)  # RecordingError: refused, nothing changed
     loop._runs.session_label = label
     loop._comp.pi = pi
     start_transfer(loop._comp.scratch, 0.0, 0)  # the chain starts bumpless: no transfer left from before
@@ -157,7 +159,7 @@ def _apply_disarm(loop: ControlLoop, cmd: Disarm, prepared: None, k: int) -> dic
     loop._publish_now = loop._publish_now or was != "disarmed"  # a disarm flood publishes no status flood
     if loop._armed:
         loop.state = "disarmed"
-        loop._start_ramp(k)
+        ramp.start_ramp(loop, k)
     elif loop.state == "fault":
         loop.state = "disarmed"
         loop._fault = None
@@ -176,11 +178,11 @@ def _apply_run_cut(loop: ControlLoop, cmd: RunStart | RunStop, prepared, k: int)
         raise CommandError("refused while the output ramps to 0 V")
     label = cmd.label if isinstance(cmd, RunStart) else loop._runs.session_label
     closed = loop._runs.path
-    loop._close_run(cmd.type)
+    ramp.close_run(loop, cmd.type)
     try:
-        path = loop._open_run(label, k, prepared)
+        path = ramp.open_run(loop, label, k, prepared)
     except RecordingError as err:
-        loop._fault_now(k, "recording", f"cannot open the next run: {err}", k)
+        ramp.fault_now(loop, k, "recording", f"cannot open the next run: {err}", k)
         raise CommandError(f"cannot open the next run ({err}); the output ramps to 0 V") from None
     return {"run": path, "closed": closed, "label": label}
 
@@ -293,6 +295,62 @@ def apply(loop: ControlLoop, command: Any, prepared: Any, k: int) -> dict[str, A
     return {"ok": True, "sample": k, **handler.apply(loop, command, prepared, k)}
 
 
+# ---------------------------------------------------------------------------- taking commands in (any thread)
+
+
+def submit_nowait(loop: ControlLoop, command: Any, on_done, ticket: int) -> PendingCommand:
+    """Prepare ``command`` on the caller's thread and queue it (see :meth:`ControlLoop.submit_nowait`)."""
+    if isinstance(command, Disarm):
+        return _submit_disarm(loop, command, on_done, ticket)
+    try:
+        prepared = loop._prepare(command)
+    except Exception as err:  # a bad command never reaches the loop
+        reply = error_reply(f"{command.type}: {err}")
+        loop.record_refused(command.to_dict(), reply)
+        pending = PendingCommand(command, reply=reply, on_done=on_done)
+        pending._notify()
+        return pending
+    pending = PendingCommand(command, prepared, on_done=on_done, ticket=ticket)
+    if not loop._inbox.put(pending):  # shed, or cancelled by a disarm that arrived meanwhile
+        loop._runs.discard(pending.prepared)
+        pending._notify()
+    return pending
+
+
+def _submit_disarm(loop: ControlLoop, command: Disarm, on_done, ticket: int) -> PendingCommand:
+    pending = PendingCommand(command, on_done=on_done, ticket=ticket)
+    if not loop._inbox.put_disarm(pending):  # run() ramped the output to 0 V before it returned
+        loop._inbox.counters["applied"] += 1
+        pending.reply = {"ok": True, "sample": loop._sample, "state": "disarmed", "previous_state": loop.state,
+                         "note": "the loop has stopped; the output ramped to 0 V"}
+        pending._event.set()
+        pending._notify()
+    return pending
+
+
+def wait_until(loop: ControlLoop, t: float, k: int) -> None:
+    """Sleep until monotonic time ``t``; a command arriving meanwhile is applied at once.
+
+    The next block (sample ``k``) is not computed yet, so applying a command now has
+    the same effect as at the block boundary, and the reply leaves up to a block earlier.
+    """
+    inbox = loop._inbox
+    wake = inbox.wake
+    while True:
+        wait = t - time.monotonic()
+        if wait <= 0.0 or not wake.wait(wait):
+            return
+        wake.clear()
+        if (inbox.disarm_pending or inbox.queue) and not loop._stop_requested:
+            loop.waiting = True
+            try:
+                apply_waiting(loop, k)
+            except Exception as err:
+                faults.internal_error(loop, err)
+            finally:
+                loop.waiting = False
+
+
 # ---------------------------------------------------------------------------- dispatch (loop thread)
 
 _STATUS_RECORD_KEYS = ("ok", "sample", "state")
@@ -306,7 +364,7 @@ def drain(loop: ControlLoop, why: str) -> None:
     for item in items:
         if item.reply is None and item._claim():
             item._finish(error_reply(f"shed: {why}", shed="stopping"))
-        loop._discard_unused(item)
+        loop._runs.discard(item.prepared)
 
 
 def _apply_disarms(loop: ControlLoop, k: int) -> None:
@@ -321,7 +379,7 @@ def _apply_disarms(loop: ControlLoop, k: int) -> None:
             loop._safe_sink(loop.sink.on_command, {"command": item.command.to_dict(), "reply": item.reply, "sample": k})
         else:
             loop._inbox.counters["timeouts"] += 1
-        loop._discard_unused(item)
+        loop._runs.discard(item.prepared)
 
 
 def apply_waiting(loop: ControlLoop, k: int) -> None:
@@ -334,7 +392,7 @@ def apply_waiting(loop: ControlLoop, k: int) -> None:
     while (item := inbox.take()) is not None:
         if item._cancelled:  # the caller gave up waiting
             inbox.counters["timeouts"] += 1
-            loop._discard_unused(item)
+            loop._runs.discard(item.prepared)
             continue
         if item.reply is not None:  # refused before reaching us: only recorded
             loop._safe_sink(loop.sink.on_command, {"command": item.command, "reply": item.reply, "sample": k})
@@ -346,7 +404,7 @@ def _apply_one(loop: ControlLoop, item: PendingCommand, k: int) -> None:
     try:
         _apply_claimed(loop, item, k)
     finally:
-        loop._discard_unused(item)
+        loop._runs.discard(item.prepared)
 
 
 def _apply_claimed(loop: ControlLoop, item: PendingCommand, k: int) -> None:
