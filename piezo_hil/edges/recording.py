@@ -33,31 +33,26 @@ reads every complete chunk back.
 
 from __future__ import annotations
 
-import datetime as _dt
-import errno as _errno
 import json
 import math
 import os
-import queue
-import re
-import shutil
 import threading
 import time
 from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
-from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, IndexType, Writer
 
 from piezo_hil import __version__
 from piezo_hil.edges.config import redact_secrets
+from piezo_hil.edges.mcapfile import COMPRESSION, FLUSH, MSG, McapFile
+from piezo_hil.edges.runfolder import DEFAULT_MIN_FREE_BYTES, check_writable, run_path  # noqa: F401 (re-exported)
+from piezo_hil.edges.runformat import DEFAULT_CHUNK_BYTES, FORMAT_VERSION, JSON_SCHEMAS, MAX_MESSAGE_SAMPLES, TOPICS  # noqa: F401
+from piezo_hil.edges.runformat import default_chunk_bytes, default_message_samples
+from piezo_hil.edges.telemetry import TelemetryError
+from piezo_hil.edges.telemetry import encode_block
 from piezo_hil.errors import RecordingError
 from piezo_hil.formatting import json_dumps
-from piezo_hil.edges.telemetry import SAMPLE_BLOCK_MSGDEF
-from piezo_hil.edges.telemetry import SAMPLE_BLOCK_SCHEMA_NAME
-from piezo_hil.edges.telemetry import TelemetryError
-from piezo_hil.edges.telemetry import block_size_bytes
-from piezo_hil.edges.telemetry import encode_block
 
 __all__ = [
     "RunWriter",
@@ -72,133 +67,6 @@ __all__ = [
     "default_chunk_bytes",
     "json_dumps",
 ]
-
-FORMAT_VERSION = 1
-"""Version of the run-file layout (the ``format_version`` of ``/config``)."""
-
-TOPICS = ("/samples", "/commands", "/faults", "/stats", "/events", "/config")
-"""Every channel of a run file."""
-
-DEFAULT_CHUNK_BYTES = 256 * 1024
-"""Upper bound of the default uncompressed chunk size (about 0.8 s at 20 kHz)."""
-
-DEFAULT_MIN_FREE_BYTES = 100 * 1024 * 1024
-"""Free space :func:`check_writable` requires by default (about 1.6 h at 20 kHz)."""
-
-_OBJECT = {"type": "object"}
-JSON_SCHEMAS: dict[str, tuple[str, dict[str, Any]]] = {
-    "/config": (
-        "piezo_hil.RunConfig",
-        {
-            "title": "piezo-hil run description (first message of a run)",
-            "type": "object",
-            "properties": {
-                "format": {"type": "string", "const": "piezo-hil-run"},
-                "format_version": {"type": "integer"},
-                "piezo_hil_version": {"type": "string"},
-                "rig": {"type": "string"},
-                "label": {"type": "string"},
-                "sample_rate_hz": {"type": "number"},
-                "message_samples": {"type": "integer"},
-                "start_time_ns": {"type": "integer", "description": "wall clock, ns since the Unix epoch"},
-                "config": _OBJECT,
-                "models": _OBJECT,
-            },
-            "required": ["format", "format_version", "rig", "label", "sample_rate_hz", "config", "models"],
-        },
-    ),
-    "/commands": (
-        "piezo_hil.Command",
-        {
-            "title": "A command received by the daemon and its reply",
-            "type": "object",
-            "properties": {
-                "sample": {"type": ["integer", "null"], "description": "loop sample when it was handled"},
-                "command": _OBJECT,
-                "reply": _OBJECT,
-            },
-            "required": ["sample", "command", "reply"],
-        },
-    ),
-    "/faults": (
-        "piezo_hil.Fault",
-        {"title": "A loop fault", "type": "object", "properties": {"sample": {"type": ["integer", "null"]}}},
-    ),
-    "/stats": (
-        "piezo_hil.Stats",
-        {"title": "Loop statistics (a few per second)", "type": "object", "properties": {"sample": {"type": ["integer", "null"]}}},
-    ),
-    "/events": (
-        "piezo_hil.Event",
-        {"title": "A run event (arm, disarm, model or shaper change, ...)", "type": "object", "properties": {"sample": {"type": ["integer", "null"]}}},
-    ),
-}
-"""Topic -> (schema name, JSON Schema) of the json channels."""
-
-_COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
-_MSG, _FLUSH, _CLOSE = 0, 1, 2
-_DRAIN_PAUSE_S = 0.005  # well under the time to fill the queue (2 s of samples; 13 ms at 3 M samples/s)
-_MAX_MESSAGE_SAMPLES = 1 << 20
-
-
-def default_message_samples(sample_rate_hz: float) -> int:
-    """Samples per ``/samples`` message: 50 ms of samples, between 1 and 1000."""
-    return int(min(1000, max(1, round(sample_rate_hz / 20.0))))
-
-
-def default_chunk_bytes(sample_rate_hz: float, message_samples: int) -> int:
-    """Chunk size bound so a chunk holds at most about one second of samples.
-
-    ``min(DEFAULT_CHUNK_BYTES, bytes of 1 s of messages)``, and at least one message.
-    """
-    per_message = block_size_bytes(message_samples) + 31  # + MCAP message record framing
-    one_second = per_message * max(1.0, sample_rate_hz / message_samples)
-    return int(max(per_message, min(DEFAULT_CHUNK_BYTES, one_second)))
-
-
-def _os_error(path: Path, action: str, exc: BaseException) -> RecordingError:
-    if isinstance(exc, RecordingError):
-        return exc
-    if isinstance(exc, OSError):
-        err = RecordingError(f"{action} run file {path} failed: {exc.strerror or exc}")
-        err.errno = exc.errno
-        return err
-    return RecordingError(f"{action} run file {path} failed: {type(exc).__name__}: {exc}")
-
-
-class _FileStream:
-    """Unbuffered file for mcap's Writer: every record reaches the OS as written.
-
-    mcap buffers a chunk in memory and writes it in one call, so no user-space
-    buffer is needed, and none can hold complete chunks back at a crash.
-    """
-
-    def __init__(self, path: Path, overwrite: bool) -> None:
-        flags = os.O_WRONLY | os.O_CREAT | (os.O_TRUNC if overwrite else os.O_EXCL)
-        self.fd = os.open(path, flags | getattr(os, "O_CLOEXEC", 0), 0o644)
-        self.position = 0
-
-    def write(self, data: bytes) -> int:
-        view = memoryview(data)
-        while view:
-            written = os.write(self.fd, view)
-            view = view[written:]
-        self.position += len(data)
-        return len(data)
-
-    def tell(self) -> int:
-        return self.position
-
-    def flush(self) -> None:
-        """Nothing is buffered here; see :meth:`fsync` for durability."""
-
-    def fsync(self) -> None:
-        os.fsync(self.fd)
-
-    def close(self) -> None:
-        if self.fd >= 0:
-            fd, self.fd = self.fd, -1
-            os.close(fd)
 
 
 class RunWriter:
@@ -278,15 +146,15 @@ class RunWriter:
             raise RecordingError(f"sample_rate_hz={sample_rate_hz!r} must be a finite number > 0")
         if message_samples is None:
             message_samples = default_message_samples(rate)
-        if not (isinstance(message_samples, (int, np.integer)) and 1 <= message_samples <= _MAX_MESSAGE_SAMPLES):
-            raise RecordingError(f"message_samples={message_samples!r} must be an integer in [1, {_MAX_MESSAGE_SAMPLES}]")
+        if not (isinstance(message_samples, (int, np.integer)) and 1 <= message_samples <= MAX_MESSAGE_SAMPLES):
+            raise RecordingError(f"message_samples={message_samples!r} must be an integer in [1, {MAX_MESSAGE_SAMPLES}]")
         message_samples = int(message_samples)
         if chunk_bytes is None:
             chunk_bytes = default_chunk_bytes(rate, message_samples)
         if not (isinstance(chunk_bytes, (int, np.integer)) and chunk_bytes >= 1024):
             raise RecordingError(f"chunk_bytes={chunk_bytes!r} must be an integer >= 1024")
-        if compression not in _COMPRESSION:
-            raise RecordingError(f"compression={compression!r} must be one of {sorted(_COMPRESSION)}")
+        if compression not in COMPRESSION:
+            raise RecordingError(f"compression={compression!r} must be one of {sorted(COMPRESSION)}")
         if queue_messages is None:
             queue_messages = max(16, math.ceil(2.0 * rate / message_samples))
         if not (isinstance(queue_messages, int) and queue_messages >= 1):
@@ -322,53 +190,15 @@ class RunWriter:
         self._next_sample: int | None = None
         self._samples_written = 0
 
-        # Writer-thread state.
-        self._error: RecordingError | None = None
-        self._error_reported = False
-        self._closed = False
-        self._sequence: dict[int, int] = {}
-        self._lock = threading.Lock()
-        try:
-            self._path.parent.mkdir(parents=True, exist_ok=True)
-            self._stream = _FileStream(self._path, overwrite)
-        except FileExistsError:
-            raise RecordingError(f"run file {self._path} already exists (choose another label or remove it)") from None
-        except OSError as exc:
-            raise _os_error(self._path, "creating", exc) from None
-        try:
-            self._writer = Writer(
-                self._stream,  # type: ignore[arg-type]
-                chunk_size=int(chunk_bytes),
-                compression=_COMPRESSION[compression],
-                index_types=IndexType.ALL,
-            )
-            self._writer.start(profile="", library=f"piezo-hil/{__version__} {LIBRARY_IDENTIFIER}")
-            self._writer.add_metadata("piezo_hil.run", {k: json.dumps(v) for k, v in run.items()})
-            self._writer.add_metadata("piezo_hil.config", {str(k): json_dumps(v, f"config[{k!r}]") for k, v in json.loads(config_json).items()})
-            self._writer.add_metadata("piezo_hil.models", models_json)
-            schema = self._writer.register_schema(SAMPLE_BLOCK_SCHEMA_NAME, "ros2msg", SAMPLE_BLOCK_MSGDEF.encode())
-            self._channels = {
-                "/samples": self._writer.register_channel(
-                    "/samples", "cdr", schema, {"sample_rate_hz": repr(rate), "message_samples": str(message_samples)}
-                )
-            }
-            for topic, (name, js) in JSON_SCHEMAS.items():
-                sid = self._writer.register_schema(name, "jsonschema", json.dumps(js).encode())
-                self._channels[topic] = self._writer.register_channel(topic, "json", sid)
-            self._handle((_MSG, self._channels["/config"], self._start_time_ns, config_message))
-            self._writer.flush()  # the first chunk, with /config, is on disk now
-        except BaseException as exc:
-            self._stream.close()
-            raise _os_error(self._path, "writing", exc) from None
-        if self._error is not None:
-            raise self._error
+        # The file side: the writer thread (or this one, synchronously).
+        self._file = McapFile(
+            self._path, overwrite=overwrite, chunk_bytes=int(chunk_bytes), compression=compression, run=run,
+            config_json=config_json, models_json=models_json, config_message=config_message,
+            samples_metadata={"sample_rate_hz": repr(rate), "message_samples": str(message_samples)},
+            queue_messages=queue_messages if background else None, put_timeout_s=self._put_timeout_s,
+        )
+        self._channels = self._file.channels
         self._ch_samples = self._channels["/samples"]
-        self._queue: queue.Queue | None = None
-        self._thread: threading.Thread | None = None
-        if background:
-            self._queue = queue.Queue(maxsize=queue_messages)
-            self._thread = threading.Thread(target=self._run, name=f"RunWriter {self._path.name}", daemon=True)
-            self._thread.start()
 
     # ------------------------------------------------------------------ properties
     @property
@@ -394,21 +224,21 @@ class RunWriter:
     @property
     def bytes_written(self) -> int:
         """Bytes handed to the OS so far (the file size)."""
-        return self._stream.position
+        return self._file.stream.position
 
     @property
     def closed(self) -> bool:
         """True after :meth:`close`."""
-        return self._closed
+        return self._file.closed
 
     def status(self) -> dict[str, Any]:
         """A small dict for the daemon's status: path, samples, bytes, queue depth, error."""
         return {
             "path": str(self._path),
             "samples_written": self._samples_written,
-            "bytes_written": self._stream.position,
-            "queued_messages": self._queue.qsize() if self._queue is not None else 0,
-            "error": str(self._error) if self._error else None,
+            "bytes_written": self._file.stream.position,
+            "queued_messages": self._file.queue.qsize() if self._file.queue is not None else 0,
+            "error": str(self._file.error) if self._file.error else None,
         }
 
     # ------------------------------------------------------------------ writing
@@ -444,8 +274,9 @@ class RunWriter:
             On a gap or overlap, unequal lengths, an earlier write error, or
             a closed writer.
         """
-        if self._error is not None or self._closed:
-            self._raise_state()
+        f = self._file
+        if f.error is not None or f.closed:
+            f.raise_state()
         n = len(reference_um)
         if not (len(shaped_um) == n and len(voltage_v) == n and len(deflection_um) == n and len(flags) == n):
             raise RecordingError(
@@ -507,13 +338,14 @@ class RunWriter:
         ``fsync`` also asks the OS to put it on the disk. Not for the loop
         thread: a chunk flush takes about a millisecond.
         """
-        if self._error is not None or self._closed:
-            self._raise_state()
+        f = self._file
+        if f.error is not None or f.closed:
+            f.raise_state()
         if self._fill:
             self._emit()
         done = threading.Event()
-        self._put((_FLUSH, done, fsync))
-        self._wait(done, timeout_s, "flush")
+        self._file.put((FLUSH, done, fsync))
+        self._file.wait(done, timeout_s, "flush")
 
     def close(self, timeout_s: float = 30.0) -> None:
         """Write the pending samples, the ``piezo_hil.run_end`` metadata, summary and footer.
@@ -521,30 +353,25 @@ class RunWriter:
         Idempotent. Raises the :class:`RecordingError` of a failed write that
         was not yet raised by a ``write_*`` call.
         """
-        if self._closed:
+        f = self._file
+        if f.closed:
             return
         try:
-            if self._error is None and self._fill:
+            if f.error is None and self._fill:
                 self._emit()
         except RecordingError:
-            pass  # stored in self._error, raised below
-        self._closed = True
+            pass  # stored in the file's error, raised below
+        f.closed = True
         end = {
             "first_sample": self._first_sample,
             "last_sample": None if self._next_sample is None else self._next_sample - 1,
             "sample_count": self._samples_written,
             "end_time_ns": time.time_ns(),
         }
-        done = threading.Event()
-        if self._thread is not None:
-            self._queue.put((_CLOSE, done, end))
-            self._wait(done, timeout_s, "close")
-            self._thread.join(timeout_s)
-        else:
-            self._handle((_CLOSE, done, end))
-        if self._error is not None and not self._error_reported:
-            self._error_reported = True
-            raise self._error
+        f.close(end, timeout_s)
+        if f.error is not None and not f.error_reported:
+            f.error_reported = True
+            raise f.error
 
     def __enter__(self) -> "RunWriter":
         return self
@@ -558,10 +385,11 @@ class RunWriter:
         return record if sample is None else {**record, "sample": sample}
 
     def _write_json(self, topic: str, record: Any, log_time_ns: int | None) -> None:
-        if self._error is not None or self._closed:
-            self._raise_state()
+        f = self._file
+        if f.error is not None or f.closed:
+            f.raise_state()
         data = json_dumps(record, topic).encode()
-        self._put((_MSG, self._channels[topic], time.time_ns() if log_time_ns is None else int(log_time_ns), data))
+        self._file.put((MSG, self._channels[topic], time.time_ns() if log_time_ns is None else int(log_time_ns), data))
 
     def _emit(self) -> None:
         n, b = self._fill, self._buf
@@ -571,196 +399,4 @@ class RunWriter:
             raise RecordingError(f"/samples: {exc}") from None
         self._msg_first += n
         self._fill = 0
-        self._put((_MSG, self._ch_samples, self._msg_log_time, payload))
-
-    def _put(self, item: tuple) -> None:
-        if self._queue is None:
-            with self._lock:
-                self._handle(item)
-            if self._error is not None:
-                self._raise_state()
-            return
-        try:
-            if self._put_timeout_s > 0:
-                self._queue.put(item, timeout=self._put_timeout_s)
-            else:
-                self._queue.put_nowait(item)
-        except queue.Full:
-            self._fail(
-                RecordingError(
-                    f"recording to {self._path} cannot keep up: {self._queue.maxsize} messages queued "
-                    f"for {self._put_timeout_s} s (disk too slow?)"
-                ),
-                close=False,  # the writer thread owns the file; it closes it at close()
-            )
-            self._raise_state()
-
-    def _wait(self, done: threading.Event, timeout_s: float, what: str) -> None:
-        if not done.wait(timeout_s):
-            self._fail(RecordingError(f"{what} of run file {self._path} did not finish within {timeout_s} s"), close=self._thread is None)
-        if self._error is not None and not self._closed:
-            self._raise_state()
-
-    def _raise_state(self) -> None:
-        if self._error is not None:
-            self._error_reported = True
-            raise self._error
-        raise RecordingError(f"run file {self._path} is closed")
-
-    def _fail(self, exc: BaseException, close: bool = True) -> None:
-        """Record the first error; the writer side (``close=True``) also closes the file."""
-        if self._error is None:
-            self._error = _os_error(self._path, "writing", exc)
-        if close:
-            try:
-                self._stream.close()
-            except OSError:
-                pass
-
-    def _run(self) -> None:
-        assert self._queue is not None
-        q = self._queue
-        while True:
-            item = q.get()
-            while True:
-                self._handle(item)
-                if item[0] == _CLOSE:
-                    return
-                try:
-                    item = q.get_nowait()
-                except queue.Empty:
-                    break
-            # Waking this thread costs the producer (the loop) a futex wake and a GIL hand-off
-            # per message, more than the message's own work: after a drain, the messages of
-            # the next few ms are left to queue up without a waiter, then taken together.
-            time.sleep(_DRAIN_PAUSE_S)
-
-    def _handle(self, item: tuple) -> None:
-        """Perform one queued operation (writer thread, or caller when synchronous)."""
-        kind = item[0]
-        try:
-            if self._error is None:
-                if kind == _MSG:
-                    _, channel, log_time, data = item
-                    seq = self._sequence.get(channel, 0)
-                    self._sequence[channel] = seq + 1
-                    self._writer.add_message(channel, log_time, data, log_time, seq)
-                elif kind == _FLUSH:
-                    self._writer.flush()
-                    if item[2]:
-                        self._stream.fsync()
-                elif kind == _CLOSE:
-                    self._writer.add_metadata("piezo_hil.run_end", {k: json.dumps(v) for k, v in item[2].items()})
-                    self._writer.finish()
-                    self._stream.fsync()
-                    self._stream.close()
-        except BaseException as exc:  # every failure of the writer becomes a RecordingError
-            self._fail(exc)
-        finally:
-            if kind != _MSG:
-                if kind == _CLOSE:
-                    self._stream.close()
-                item[1].set()
-
-
-def check_writable(directory: str | os.PathLike, min_free_bytes: int = DEFAULT_MIN_FREE_BYTES) -> int:
-    """Check that runs can be recorded in ``directory`` (called before arming).
-
-    Creates the folder, writes, syncs and removes a probe file, and checks
-    the free space.
-
-    Parameters
-    ----------
-    directory : str or Path
-        The runs folder.
-    min_free_bytes : int
-        Minimum free space (bytes); default 100 MiB.
-
-    Returns
-    -------
-    int
-        Free bytes in the folder's file system.
-
-    Raises
-    ------
-    RecordingError
-        Naming the folder and the cause (cannot create, not writable, too
-        little free space).
-    """
-    folder = Path(directory)
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise RecordingError(f"runs folder {folder} cannot be created: {exc.strerror or exc}") from None
-    probe = folder / f".piezo-hil-probe-{os.getpid()}-{threading.get_ident()}"
-    try:
-        fd = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
-        try:
-            os.write(fd, b"\0" * 4096)
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-        os.unlink(probe)
-    except OSError as exc:
-        try:
-            probe.unlink(missing_ok=True)
-        except OSError:
-            pass
-        raise RecordingError(f"runs folder {folder} is not writable: {exc.strerror or exc}") from None
-    free = shutil.disk_usage(folder).free
-    if free < min_free_bytes:
-        err = RecordingError(
-            f"runs folder {folder} has {free / 2**20:.1f} MiB free, below the minimum of "
-            f"{min_free_bytes / 2**20:.1f} MiB (free space or record elsewhere)"
-        )
-        err.errno = _errno.ENOSPC
-        raise err
-    return free
-
-
-_UNSAFE = re.compile(r"[^A-Za-z0-9._-]+")
-
-
-def _sanitise(text: str, default: str) -> str:
-    cleaned = _UNSAFE.sub("-", str(text)).strip(".-_")[:64].strip(".-_")
-    return cleaned or default
-
-
-def run_path(
-    runs_dir: str | os.PathLike,
-    rig: str,
-    label: str,
-    start_time: _dt.datetime | float | None = None,
-) -> Path:
-    """File name of a run: ``<runs_dir>/<UTC timestamp>_<rig>_<label>.mcap``.
-
-    The timestamp ``YYYYmmddTHHMMSS.fffZ`` (UTC, fixed width) makes names
-    sort by start time. ``rig`` and ``label`` keep only ``A-Z a-z 0-9 . _ -``
-    (other runs of characters become ``-``, at most 64 characters; empty ->
-    ``rig`` / ``run``).
-
-    Parameters
-    ----------
-    runs_dir : str or Path
-        The runs folder.
-    rig, label : str
-        Rig name and free-text run label.
-    start_time : datetime or float, optional
-        Start time (aware datetime, naive = UTC, or seconds since the Unix
-        epoch); default now.
-
-    Examples
-    --------
-    >>> import datetime as dt
-    >>> run_path("runs", "rig1", "step 10um / zv", dt.datetime(2024, 5, 6, 7, 8, 9, 123000)).name
-    '20240506T070809.123Z_rig1_step-10um-zv.mcap'
-    """
-    if start_time is None:
-        when = _dt.datetime.now(_dt.timezone.utc)
-    elif isinstance(start_time, _dt.datetime):
-        when = start_time if start_time.tzinfo else start_time.replace(tzinfo=_dt.timezone.utc)
-        when = when.astimezone(_dt.timezone.utc)
-    else:
-        when = _dt.datetime.fromtimestamp(float(start_time), _dt.timezone.utc)
-    stamp = when.strftime("%Y%m%dT%H%M%S") + f".{when.microsecond // 1000:03d}Z"
-    return Path(runs_dir) / f"{stamp}_{_sanitise(rig, 'rig')}_{_sanitise(label, 'run')}.mcap"
+        self._file.put((MSG, self._ch_samples, self._msg_log_time, payload))
