@@ -41,8 +41,17 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 from numba import njit
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import ValidationError
 
+from drivers._dspace_config import (
+    AdcConfig,
+    AmplifierConfig,
+    DacConfig,
+    DSpaceConfig,
+    LoopbackOptions,
+    SensorConfig,
+)
+from drivers._dspace_loopback import LoopbackBoard
 from piezo_hil.edges.driver import DriverHealth
 from piezo_hil.errors import ConfigError, DriverError, validation_message
 
@@ -87,134 +96,6 @@ class Board(Protocol):
 
     def set_digital(self, line: int, value: bool) -> None:
         """Drive digital output ``line`` high (True) or low."""
-
-
-# --------------------------------------------------------------------------- config
-
-_STRICT = ConfigDict(extra="forbid", frozen=True)
-
-
-class AmplifierConfig(BaseModel):
-    """Voltage amplifier between the DAC and the piezo (its rating, not the loop's limits)."""
-
-    model_config = _STRICT
-    gain_v_per_v: float = Field(10.0, gt=0.0, le=1000.0, description="actuator volts per DAC volt")
-    v_min_v: float = Field(-50.0, ge=-1000.0, le=0.0, description="lowest actuator voltage (V)")
-    v_max_v: float = Field(50.0, ge=0.0, le=1000.0, description="highest actuator voltage (V)")
-    slew_v_per_s: float = Field(5.0e5, gt=0.0, le=1.0e9, description="actuator slew-rate limit (V/s)")
-    enable_line: int | None = Field(0, ge=0, le=63, description="digital line enabling the amplifier; None = none")
-    enable_active_high: bool = Field(True, description="the line level that enables the amplifier")
-
-    @model_validator(mode="after")
-    def _range(self) -> "AmplifierConfig":
-        if not self.v_min_v < self.v_max_v:
-            raise ValueError(f"v_min_v={self.v_min_v} must be below v_max_v={self.v_max_v}")
-        return self
-
-
-class DacConfig(BaseModel):
-    """The DAC channel that drives the amplifier's input."""
-
-    model_config = _STRICT
-    channel: int = Field(0, ge=0, le=63)
-    min_v: float = Field(-10.0, ge=-100.0, lt=0.0, description="lowest DAC output (V)")
-    max_v: float = Field(10.0, gt=0.0, le=100.0, description="highest DAC output (V)")
-
-
-class AdcConfig(BaseModel):
-    """The ADC channel that reads the sensor's analog output."""
-
-    model_config = _STRICT
-    channel: int = Field(0, ge=0, le=63)
-    min_v: float = Field(-10.5, ge=-100.0, lt=0.0, description="lowest ADC input (V); at or below = saturated")
-    max_v: float = Field(10.5, gt=0.0, le=100.0, description="highest ADC input (V); at or above = saturated")
-
-
-class SensorConfig(BaseModel):
-    """Laser displacement sensor: ``deflection_um = offset_um + um_per_v * volts``."""
-
-    model_config = _STRICT
-    um_per_v: float = Field(10.0, description="scale (um/V), nonzero; negative if the sensor faces the other way")
-    offset_um: float = Field(0.0, ge=-1.0e4, le=1.0e4, description="deflection at 0 V (um)")
-    range_min_um: float = Field(-95.0, ge=-1.0e4, le=1.0e4, description="lowest valid deflection (um)")
-    range_max_um: float = Field(95.0, ge=-1.0e4, le=1.0e4, description="highest valid deflection (um)")
-    error_level_v: float | None = Field(10.0, description="output voltage on target loss (V); None = none")
-    error_tolerance_v: float = Field(0.1, gt=0.0, le=1.0, description="half-width of the error band (V)")
-
-    @model_validator(mode="after")
-    def _consistent(self) -> "SensorConfig":
-        if not math.isfinite(self.um_per_v) or abs(self.um_per_v) < 1e-6 or abs(self.um_per_v) > 1e6:
-            raise ValueError(f"um_per_v={self.um_per_v} must be finite with 1e-6 <= |um_per_v| <= 1e6")
-        if not self.range_min_um < self.range_max_um:
-            raise ValueError(f"range_min_um={self.range_min_um} must be below range_max_um={self.range_max_um}")
-        if self.error_level_v is not None:
-            lo, hi = sorted(self.volts_range())
-            e, tol = self.error_level_v, self.error_tolerance_v
-            if lo - tol < e < hi + tol:
-                raise ValueError(
-                    f"error_level_v={e} (+-{tol} V) overlaps the sensor's valid output [{lo:.4g}, {hi:.4g}] V; "
-                    "the error level must lie outside the measuring range"
-                )
-        return self
-
-    def volts_range(self) -> tuple[float, float]:
-        """Sensor output voltages at ``range_min_um`` and ``range_max_um``."""
-        return ((self.range_min_um - self.offset_um) / self.um_per_v,
-                (self.range_max_um - self.offset_um) / self.um_per_v)
-
-
-class DSpaceConfig(BaseModel):
-    """Options of the ``dspace`` driver."""
-
-    model_config = _STRICT
-    board: str = Field("sim", description='"sim" (LoopbackBoard) or "package.module:factory"')
-    board_options: dict[str, Any] = Field(default_factory=dict, description="passed to the board factory")
-    amplifier: AmplifierConfig = AmplifierConfig()
-    dac: DacConfig = DacConfig()
-    adc: AdcConfig = AdcConfig()
-    sensor: SensorConfig = SensorConfig()
-
-    @model_validator(mode="after")
-    def _fits(self) -> "DSpaceConfig":
-        amp, dac = self.amplifier, self.dac
-        for name, v, lim in (("v_min_v", amp.v_min_v, dac.min_v), ("v_max_v", amp.v_max_v, dac.max_v)):
-            need = v / amp.gain_v_per_v
-            if abs(need) > abs(lim) * (1 + 1e-12):
-                raise ValueError(
-                    f"amplifier.{name}={v} V needs {need:.4g} V at the DAC with gain_v_per_v={amp.gain_v_per_v}, "
-                    f"beyond dac range [{dac.min_v}, {dac.max_v}] V; raise the gain or narrow the range"
-                )
-        lo, hi = sorted(self.sensor.volts_range())
-        if lo <= self.adc.min_v or hi >= self.adc.max_v:
-            raise ValueError(
-                f"sensor range [{self.sensor.range_min_um}, {self.sensor.range_max_um}] um maps to "
-                f"[{lo:.4g}, {hi:.4g}] V, not inside the adc range ({self.adc.min_v}, {self.adc.max_v}) V"
-            )
-        e = self.sensor.error_level_v
-        if e is not None and not self.adc.min_v < e < self.adc.max_v:
-            raise ValueError(
-                f"sensor.error_level_v={e} V is outside the adc range ({self.adc.min_v}, {self.adc.max_v}) V, "
-                "so target loss would read as saturation"
-            )
-        if self.board != "sim" and ":" not in self.board:
-            raise ValueError(f'board={self.board!r} must be "sim" or an import path "package.module:factory"')
-        return self
-
-
-class LoopbackOptions(BaseModel):
-    """``board_options`` of ``board = "sim"``: the simulated rig behind the board.
-
-    The truth values default to the driver's nominal config; set them to model a
-    miscalibrated amplifier or sensor.
-    """
-
-    model_config = _STRICT
-    plant: dict[str, Any] = Field(default_factory=dict, description="options of the sim driver")
-    dac_bits: int = Field(16, ge=0, le=24, description="DAC resolution; 0 = ideal")
-    adc_bits: int = Field(16, ge=0, le=24, description="ADC resolution; 0 = ideal")
-    amplifier_gain_v_per_v: float | None = Field(None, gt=0.0, description="true amplifier gain")
-    sensor_um_per_v: float | None = Field(None, description="true sensor scale (um/V)")
-    sensor_offset_um: float | None = Field(None, description="true sensor offset (um)")
 
 
 # --------------------------------------------------------------------------- kernels
@@ -459,141 +340,6 @@ class DSpaceDriver:
         if not self._open:
             return DriverHealth(ok=False, message="dspace driver is closed", details=details)
         return DriverHealth(ok=True, message="amplifier enabled" if self._enabled else "open", details=details)
-
-
-# --------------------------------------------------------------------------- loopback board
-
-
-def _quantize(x: np.ndarray, lo: float, hi: float, bits: int) -> None:
-    """Round ``x`` in place to a ``bits``-bit converter's codes over ``[lo, hi)`` (0 bits: clip only).
-
-    Codes are ``lo + c * lsb`` with ``lsb = (hi - lo) / 2**bits`` and ``c`` in
-    ``0 .. 2**bits - 1``, so a symmetric range represents 0 V exactly and tops out
-    one LSB below ``hi``, as a two's-complement converter does.
-    """
-    if bits == 0:
-        np.clip(x, lo, hi, out=x)
-        return
-    lsb = (hi - lo) / 2**bits
-    np.subtract(x, lo, out=x)
-    np.multiply(x, 1.0 / lsb, out=x)
-    np.rint(x, out=x)
-    np.clip(x, 0.0, 2**bits - 1, out=x)
-    np.multiply(x, lsb, out=x)
-    np.add(x, lo, out=x)
-
-
-class LoopbackBoard:
-    """A board wired to the simulated cantilever (the ``sim`` driver).
-
-    DAC volts (quantised) -> amplifier gain, 0 V while the enable line is inactive
-    -> simulated cantilever -> deflection (um) -> sensor volts (the error level
-    when the simulated sensor loses the target) -> ADC (quantised, clipped to its
-    rails).
-
-    Parameters
-    ----------
-    config : DSpaceConfig
-        The driver's config: channel map, ranges, nominal gain and sensor scale.
-    options : LoopbackOptions
-        The simulated rig: sim driver options, converter resolutions, true gains.
-    """
-
-    self_clocked = False
-
-    def __init__(self, config: DSpaceConfig, options: LoopbackOptions) -> None:
-        from piezo_hil.edges.driver import load_driver
-
-        self._config = config
-        self._options = options
-        self._plant = load_driver("sim", dict(options.plant))
-        amp, se = config.amplifier, config.sensor
-        self._gain = options.amplifier_gain_v_per_v or amp.gain_v_per_v
-        self._um_per_v = options.sensor_um_per_v or se.um_per_v
-        self._offset_um = se.offset_um if options.sensor_offset_um is None else options.sensor_offset_um
-        self._enable_line = amp.enable_line
-        self._enable_level = amp.enable_active_high
-        self._lines: dict[int, bool] = {}
-        self._sample = 0
-        self._pending: np.ndarray | None = None
-        self._u = np.empty(0)
-        self._y = np.empty(0)
-        self._is_open = False
-
-    @property
-    def plant(self):
-        """The simulated cantilever driver behind the board."""
-        return self._plant
-
-    @property
-    def amplifier_enabled(self) -> bool:
-        """Whether the enable line is at its active level."""
-        if self._enable_line is None:
-            return True
-        return self._lines.get(self._enable_line, False) == self._enable_level
-
-    def open(self, sample_rate_hz: float, block_size: int) -> None:
-        """Open the simulated plant at this rate; digital lines low, DAC at 0 V."""
-        self._plant.open(sample_rate_hz, block_size)
-        self._lines.clear()
-        self._sample = 0
-        self._pending = None
-        self._u = np.zeros(block_size)
-        self._y = np.zeros(block_size)
-        self._is_open = True
-
-    def close(self) -> None:
-        """Close the simulated plant."""
-        if self._is_open:
-            self._is_open = False
-            self._plant.close()
-
-    def set_digital(self, line: int, value: bool) -> None:
-        """Set a digital line; only the amplifier's enable line is wired."""
-        self._lines[int(line)] = bool(value)
-
-    def write_dac(self, channel: int, volts: np.ndarray) -> None:
-        """Drive the plant with one block: quantised DAC volts times the amplifier gain."""
-        if not self._is_open:
-            raise DriverError("loopback board: write_dac before open()")
-        if channel != self._config.dac.channel:
-            raise DriverError(f"loopback board: DAC channel {channel} is not wired "
-                              f"(the amplifier is on channel {self._config.dac.channel})")
-        n = volts.shape[0]
-        if n > self._u.shape[0]:
-            self._u = np.zeros(n)
-            self._y = np.zeros(n)
-        u = self._u[:n]
-        u[:] = volts
-        _quantize(u, self._config.dac.min_v, self._config.dac.max_v, self._options.dac_bits)
-        if self.amplifier_enabled:
-            u *= self._gain
-        else:
-            u[:] = 0.0
-        y = self._y[:n]
-        self._plant.write_block(self._sample, u)
-        self._plant.read_block(self._sample, y)
-        self._sample += n
-        self._pending = y
-
-    def read_adc(self, channel: int, out: np.ndarray) -> None:
-        """The sensor's volts for the block last written, quantised by the ADC."""
-        if channel != self._config.adc.channel:
-            raise DriverError(f"loopback board: ADC channel {channel} is not wired "
-                              f"(the sensor is on channel {self._config.adc.channel})")
-        y = self._pending
-        if y is None:
-            raise DriverError("loopback board: read_adc without a preceding write_dac for the block")
-        if y.shape[0] != out.shape[0]:
-            raise DriverError(f"loopback board: read_adc of {out.shape[0]} samples, the block written has {y.shape[0]}")
-        np.subtract(y, self._offset_um, out=out)
-        np.multiply(out, 1.0 / self._um_per_v, out=out)
-        err = self._config.sensor.error_level_v
-        lost = np.isnan(out)
-        if lost.any():
-            out[lost] = err if err is not None else self._config.adc.max_v
-        _quantize(out, self._config.adc.min_v, self._config.adc.max_v, self._options.adc_bits)
-        self._pending = None
 
 
 # --------------------------------------------------------------------------- factory
