@@ -64,3 +64,35 @@ def test_bench_sources_are_files_and_packaged():
     for path in _modules(PKG / "bench"):
         text = path.read_text()
         assert 'r"""\nimport' not in text and "void chain(" not in text, f"{path.name} embeds a program as a string"
+
+
+ROOT = PKG.parent
+MAX_MODULE_LINES = 600
+MAX_CLASS_LINES = 400
+#: modules still being split elsewhere (issue 10: argparse moves to piezo_hil/cli/); each must
+#: still be over the bound, so the entry is deleted the moment its split lands
+_SPLIT_PENDING = {"piezo_hil/apps/calibrate.py", "piezo_hil/service/daemon.py"}
+
+
+def _tree_modules() -> list[Path]:
+    return sorted([*PKG.rglob("*.py"), *(ROOT / "drivers").rglob("*.py")])
+
+
+def test_no_module_of_piezo_hil_or_drivers_is_over_600_lines():
+    long = {}
+    for path in _tree_modules():
+        n = len(path.read_text().splitlines())
+        if n > MAX_MODULE_LINES:
+            long[path.relative_to(ROOT).as_posix()] = n
+    assert set(long) - _SPLIT_PENDING == set(), f"modules over {MAX_MODULE_LINES} lines: {long}"
+    assert _SPLIT_PENDING <= set(long), f"split already: drop {sorted(_SPLIT_PENDING - set(long))} from _SPLIT_PENDING"
+
+
+def test_no_class_of_piezo_hil_or_drivers_is_over_400_lines():
+    long = []
+    for path in _tree_modules():
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ClassDef) and node.end_lineno - node.lineno > MAX_CLASS_LINES:
+                long.append(f"{path.relative_to(ROOT).as_posix()}:{node.lineno} {node.name} "
+                            f"({node.end_lineno - node.lineno} lines)")
+    assert not long, f"classes over {MAX_CLASS_LINES} lines: {long}"
