@@ -71,7 +71,6 @@ MAX_MODULE_LINES = 600
 MAX_CLASS_LINES = 400
 #: modules still being split elsewhere (issue 10: argparse moves to piezo_hil/cli/); each must
 #: still be over the bound, so the entry is deleted the moment its split lands
-_SPLIT_PENDING = {"piezo_hil/apps/calibrate.py", "piezo_hil/service/daemon.py"}
 
 
 def _tree_modules() -> list[Path]:
@@ -84,8 +83,7 @@ def test_no_module_of_piezo_hil_or_drivers_is_over_600_lines():
         n = len(path.read_text().splitlines())
         if n > MAX_MODULE_LINES:
             long[path.relative_to(ROOT).as_posix()] = n
-    assert set(long) - _SPLIT_PENDING == set(), f"modules over {MAX_MODULE_LINES} lines: {long}"
-    assert _SPLIT_PENDING <= set(long), f"split already: drop {sorted(_SPLIT_PENDING - set(long))} from _SPLIT_PENDING"
+    assert not long, f"modules over {MAX_MODULE_LINES} lines: {long}"
 
 
 def test_no_class_of_piezo_hil_or_drivers_is_over_400_lines():
