@@ -5,7 +5,6 @@ The physics they parametrise is described in :mod:`drivers._cantilever`.
 
 from __future__ import annotations
 
-import tomllib
 from pathlib import Path
 from typing import Any, Literal, Mapping
 
@@ -13,6 +12,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from piezo_hil.errors import ConfigError, validation_message
+from piezo_hil.paths import read_toml
 
 __all__ = [
     "AmplifierParams",
@@ -238,12 +238,7 @@ def load_cantilever_config(path: str | Path) -> tuple[CantileverParams, int]:
         If the file is missing, is not TOML, or a value is out of bounds.
     """
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot read the cantilever config ({exc.strerror})") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+    data = read_toml(path, str(path), " the cantilever config")
     seed = data.pop("seed", 0)
     if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
         raise ConfigError(f"{path.name}.seed: must be an integer >= 0 (got {seed!r})")

@@ -17,9 +17,6 @@ from drivers.sim import create as create_sim
 from piezo_hil.edges import telemetry as T
 from piezo_hil.edges.commands import parse_command
 from piezo_hil.edges.config import config_from_dict
-from piezo_hil.numerics.dynamics import SecondOrder
-from piezo_hil.errors import RecordingError
-from piezo_hil.numerics.hysteresis import PIModel
 from piezo_hil.loop import ControlLoop, _idle_kernel, _idle_kernel_py, _sensor_kernel, _sensor_kernel_py
 from piezo_hil.edges.modelfile import CompensationModel
 from piezo_hil.numerics.shaping import shaper

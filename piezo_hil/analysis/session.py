@@ -46,8 +46,6 @@ __all__ = [
     "run_segments",
     "segment_samples",
     "format_tables",
-    "configure_analyze",
-    "run_analyze",
     "build_json",
 ]
 
@@ -348,12 +346,3 @@ class _Progress:
             self.stream.write("\r" + " " * 100 + "\r")
             self.stream.flush()
 
-
-def __getattr__(name: str) -> Any:
-    # The command line moved to piezo_hil.cli.analyze (the CLI layer); its two functions are
-    # still importable from here, loaded on first use so that analysis never imports the CLI.
-    if name in ("configure_analyze", "run_analyze"):
-        import importlib
-
-        return getattr(importlib.import_module("piezo_hil.cli.analyze"), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -44,7 +44,6 @@ Examples
 
 from __future__ import annotations
 
-from typing import Any
 
 from piezo_hil.bench.common import PARTS, RAW_FLOAT32_BYTES_PER_SAMPLE, TARGETS
 from piezo_hil.bench.kernels import C_SOURCE, bench_stages, c_chain, python_chain
@@ -57,8 +56,6 @@ __all__ = [
     "PARTS",
     "TARGETS",
     "RAW_FLOAT32_BYTES_PER_SAMPLE",
-    "configure_bench",
-    "run_bench",
     "run_parts",
     "python_chain",
     "c_chain",
@@ -82,12 +79,3 @@ _c_chain = c_chain
 _child_measure = child_measure
 _rows = table_rows
 
-
-def __getattr__(name: str) -> Any:
-    # The command line is piezo_hil.cli.bench (the CLI layer); its two functions are still
-    # importable from here, loaded on first use so that the benchmark never imports the CLI.
-    if name in ("configure_bench", "run_bench"):
-        import importlib
-
-        return getattr(importlib.import_module("piezo_hil.cli.bench"), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -13,7 +13,6 @@ folder; ``runs_dir`` is relative to the working directory (like ``--runs``).
 
 from __future__ import annotations
 
-import tomllib
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Literal
@@ -21,7 +20,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from piezo_hil.errors import ConfigError, validation_message
-from piezo_hil.paths import config_path
+from piezo_hil.paths import config_path, read_toml
 from piezo_hil.edges.rig import RIG_PATTERN
 
 __all__ = [
@@ -528,10 +527,5 @@ def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None
     ('bench', False)
     """
     path = Path(DEFAULT_CONFIG if path is None else path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except OSError as err:
-        raise ConfigError(f"config file {path}: cannot read ({err.strerror or err})") from None
-    except tomllib.TOMLDecodeError as err:
-        raise ConfigError(f"config file {path}: not valid TOML ({err})") from None
+    data = read_toml(path, f"config file {path}")
     return config_from_dict(data, base_dir=path.resolve().parent, overrides=overrides, source=f"config file {path}")

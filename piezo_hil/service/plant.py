@@ -32,7 +32,6 @@ import logging
 import math
 import secrets
 import threading
-import tomllib
 from collections import OrderedDict
 from pathlib import Path
 from typing import Any
@@ -53,6 +52,7 @@ from piezo_hil.service.blockproto import (
 )
 from piezo_hil.edges.driver import Driver
 from piezo_hil.errors import ConfigError, DriverError
+from piezo_hil.paths import read_toml
 from piezo_hil.logs import SERVICE, Throttle
 
 __all__ = ["PlantServer", "load_plant_options"]
@@ -339,12 +339,7 @@ def load_plant_options(path: str | Path | None) -> dict[str, Any]:
     if path is None:
         return {}
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except OSError as exc:
-        raise ConfigError(f"plant --config {path}: cannot read ({exc.strerror or exc})") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"plant --config {path}: not valid TOML ({exc})") from None
+    data = read_toml(path, f"plant --config {path}")
     cfg = data.get("config")
     if isinstance(cfg, str) and not Path(cfg).is_absolute():
         data["config"] = str((path.resolve().parent / cfg).resolve())
