@@ -37,6 +37,7 @@ def test_recovers_a_known_pi_model_and_second_order():
     lo, hi = model.output_range_um
     assert lo == pytest.approx(truth.run(u).min()) and hi == pytest.approx(truth.run(u).max())
     assert model.provenance["rig"] == "analytic" and model.provenance["pi_fit_rms_um"] < 1e-9
+    assert model.amplifier_lag_s is not None and model.amplifier_lag_s < 1e-6  # this step has no lag
 
 
 def test_refuses_a_sine_record_with_too_many_missing_samples():
@@ -55,3 +56,13 @@ def test_the_shipped_model_is_what_the_identification_gives_today():
     np.testing.assert_allclose(fresh.pi.weights, shipped.pi.weights, rtol=1e-6, atol=1e-9)
     assert fresh.dynamics.omega_n == pytest.approx(shipped.dynamics.omega_n, rel=1e-6)
     assert fresh.dynamics.zeta == pytest.approx(shipped.dynamics.zeta, rel=1e-6)
+    assert fresh.amplifier_lag_s == pytest.approx(shipped.amplifier_lag_s, rel=1e-6)
+
+
+def test_the_simulated_rig_is_identified_with_its_amplifier_lag():
+    """The sim's truth: 3092 rad/s, zeta 0.029, a 0.395 ms lag before a convex virgin curve."""
+    model, _ = identify_simulated(FS, 1)
+    assert model.dynamics.omega_n == pytest.approx(3092.0, rel=0.001)
+    assert model.dynamics.zeta == pytest.approx(0.029, rel=0.01)
+    assert model.provenance["step"]["method"] == "free oscillation"  # hysteresis bends the rise
+    assert 0.395e-3 < model.amplifier_lag_s < 0.55e-3  # the effective lag of the bent rise

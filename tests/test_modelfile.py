@@ -91,3 +91,16 @@ def test_duplicate_keys_are_refused_naming_the_key(tmp_path):
     with pytest.raises(ConfigError, match=r"a key appears twice in one JSON object") as err:
         load_model(path, quiet=True)
     assert "db_password" not in str(err.value)
+
+
+def test_the_amplifier_lag_round_trips_and_older_files_without_it_load(tmp_path):
+    import dataclasses
+    m = dataclasses.replace(_model(), amplifier_lag_s=4.1e-4)
+    data = model_to_dict(m)
+    assert data["dynamics"]["amplifier_lag_s"] == 4.1e-4
+    assert load_model(save_model(m, tmp_path / "lag.json")).amplifier_lag_s == 4.1e-4
+    old = model_to_dict(_model())
+    assert "amplifier_lag_s" not in old["dynamics"]  # a model without it is written as before
+    assert load_model(save_model(_model(), tmp_path / "old.json")).amplifier_lag_s is None
+    with pytest.raises(ConfigError, match=r"dynamics.amplifier_lag_s: .*greater than or equal to 0"):
+        load_model(_write(tmp_path, lambda d: d["dynamics"].update(amplifier_lag_s=-1e-4)))

@@ -60,7 +60,8 @@ def identify_model(u_sine: np.ndarray, y_sine: np.ndarray, t_step: np.ndarray, y
     Returns
     -------
     CompensationModel
-        Dynamics with unit DC gain (the static gain lives in the PI model).
+        Dynamics with unit DC gain (the static gain lives in the PI model) and the identified
+        amplifier lag.
     """
     u_sine = np.asarray(u_sine, dtype=float)
     y_sine = np.asarray(y_sine, dtype=float)
@@ -78,7 +79,11 @@ def identify_model(u_sine: np.ndarray, y_sine: np.ndarray, t_step: np.ndarray, y
         "pi_fit_rms_um": float(np.sqrt(np.mean(residual**2))),
         "pi_fit_max_um": float(np.max(np.abs(residual))),
         "hysteresis_percent_measured": float(hysteresis_percent(u_sine[ok], y_sine[ok])),
-        "step": {"omega_n_rad_s": float(fit.omega_n), "zeta": float(fit.zeta), "gain_um": float(fit.gain)},
+        "step": {"omega_n_rad_s": float(fit.omega_n), "zeta": float(fit.zeta), "gain_um": float(fit.gain),
+                 "amplifier_lag_s": float(fit.tau_s), "method": fit.method,
+                 "std": {"omega_n_rad_s": float(fit.omega_n_std), "zeta": float(fit.zeta_std),
+                         "amplifier_lag_s": float(fit.tau_std_s)},
+                 "residual_rms_um": float(fit.residual_rms)},
     }
     record.update(provenance or {})
     return CompensationModel(
@@ -88,4 +93,5 @@ def identify_model(u_sine: np.ndarray, y_sine: np.ndarray, t_step: np.ndarray, y
         output_range_um=(float(y_model.min()), float(y_model.max())),
         gain_um_per_v=float(np.ptp(y_sine[ok]) / np.ptp(u_sine[ok])),
         provenance=record,
+        amplifier_lag_s=float(fit.tau_s),
     )

@@ -50,6 +50,9 @@ class CompensationModel:
         Secant gain of the major loop, used when hysteresis compensation is off.
     provenance : dict
         Free-form record of how the model was made.
+    amplifier_lag_s : float or None
+        Identified time constant (s) of the amplifier's first-order lag in front of D(s); None in
+        files written before it was identified (key ``dynamics.amplifier_lag_s``, optional).
     """
 
     pi: Any
@@ -58,6 +61,7 @@ class CompensationModel:
     output_range_um: tuple[float, float]
     gain_um_per_v: float
     provenance: dict = field(default_factory=dict)
+    amplifier_lag_s: float | None = None
 
 
 class _PIFile(BaseModel):
@@ -71,6 +75,7 @@ class _DynamicsFile(BaseModel):
     omega_n_rad_s: float = Field(gt=0)
     zeta: float = Field(ge=0, lt=1)
     gain: float = 1.0
+    amplifier_lag_s: float | None = Field(None, ge=0, allow_inf_nan=False)
 
 
 class _ModelFile(BaseModel):
@@ -133,6 +138,7 @@ def model_to_dict(model: CompensationModel) -> dict:
             "omega_n_rad_s": float(model.dynamics.omega_n),
             "zeta": float(model.dynamics.zeta),
             "gain": float(model.dynamics.gain),
+            **({} if model.amplifier_lag_s is None else {"amplifier_lag_s": float(model.amplifier_lag_s)}),
         },
         "input_range_v": [float(x) for x in model.input_range_v],
         "output_range_um": [float(x) for x in model.output_range_um],
@@ -172,6 +178,7 @@ def model_from_dict(data: Any, source: str = "model", quiet: bool = False) -> Co
         output_range_um=tuple(f.output_range_um),
         gain_um_per_v=f.gain_um_per_v,
         provenance=f.provenance,
+        amplifier_lag_s=f.dynamics.amplifier_lag_s,
     )
 
 
