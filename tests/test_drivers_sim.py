@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 
@@ -10,8 +12,12 @@ from drivers.sim import SimDriver, create
 from piezo_hil.edges.driver import Driver
 from piezo_hil.edges.driver import DriverHealth
 from piezo_hil.edges.driver import load_driver
+from piezo_hil.edges.modelfile import save_model
+from piezo_hil.edges.runfile import RunFile
 from piezo_hil.errors import ConfigError, DriverError
 from piezo_hil.paths import config_path
+from piezo_hil.service.plant import load_plant_options
+from piezo_hil.testing import DaemonProcess, free_port, make_model
 
 FS = 20_000.0
 BLOCK = 20
@@ -128,6 +134,14 @@ def test_config_option_reads_another_file(tmp_path):
     ({"hysteresis.operators.n_operators": 0},
      r"hysteresis\.operators\.n_operators: Input should be greater than or equal to 1 \(got 0\)"),
     ({"hysteresis": 3}, r"sim\.hysteresis: expected a table of parameters \(got 3\)"),
+    ({"dynamics": {"omega_n_rad_s": 1e6}},
+     r"dynamics\.omega_n_rad_s: Input should be less than or equal to 100000 \(got 1000000\.0\)"),
+    ({"dynamics": {"omega_nn": 5000.0}}, r"dynamics\.omega_nn: unknown field; valid fields are omega_n_rad_s, zeta"),
+    ({"creep": {"fractions": [0.1, 0.001]}}, r"creep: fractions\[0\]=0\.1 is outside \[0, 0\.05\]"),
+    ({"creep.time_constants_s": [1.0]}, r"creep: fractions has 2 elements but time_constants_s has 1"),
+    ({"amplifier.time_constant_s": 0.0}, r"amplifier\.time_constant_s: Input should be greater than 0 \(got 0\.0\)"),
+    ({"hysteresis.quadratic_per_um": 0.04},
+     r"hysteresis\.quadratic_per_um=0\.04 and cubic_per_um2=0\.0 make the static curve decrease .*bound > 0"),
     ({"sample_rate": 1}, r"sim\.sample_rate: unknown field; valid fields are amplifier, config, creep"),
     ({"seed": -2}, r"sim\.seed: Input should be greater than or equal to 0 \(got -2\)"),
     ({"faults": [{"kind": "laser_fire"}]}, r"sim\.faults\.0\.kind: Input should be 'sensor_dropout'"),
@@ -148,6 +162,99 @@ def test_bad_options_raise_config_error(options, match):
 def test_open_rejects_bad_rate_and_block(rate, block, match):
     with pytest.raises(DriverError, match=match):
         create({}).open(rate, block)
+
+
+# ----------------------------------------------------------------------------- rehearsing another actuator
+# The truth is configured through the driver's options (sections or dotted keys, merged over the
+# TOML and validated by CantileverParams), so a lab can rehearse its own actuator.
+
+
+def _true_response(options: dict, u: np.ndarray, block: int = 1000) -> np.ndarray:
+    """Noiseless deflection (um) of the truth the options make, driven by ``u`` (V)."""
+    drv = _open(options, block)
+    out = np.empty_like(u)
+    y = np.empty(block)
+    for i in range(0, len(u), block):
+        drv.write_block(i, u[i:i + block])
+        drv.read_block(i, y[:len(u[i:i + block])])
+        out[i:i + block] = drv.last_true_deflection_um
+    return out
+
+
+def test_truth_asymmetry_option_scales_the_static_asymmetry():
+    # 1 Hz +-40 V sine, two cycles, the second is the steady loop: s = q + a q^2 with the
+    # symmetric loop's tips +-q, so the tips' centre is a q^2 and their half-difference q
+    u = 40.0 * np.sin(2 * np.pi * np.arange(2 * 20_000) / FS)
+    centre, a_measured = {}, {}
+    for a in (0.0015, 7 * 0.0015):
+        y = _true_response({"hysteresis": {"quadratic_per_um": a}}, u)[20_000:]
+        top, bottom = y.max(), y.min()
+        q = (top - bottom) / 2
+        centre[a] = (top + bottom) / 2
+        a_measured[a] = centre[a] / q ** 2
+        assert q == pytest.approx(15.0, rel=0.01)
+    assert a_measured[0.0015] == pytest.approx(0.0015, rel=0.03)
+    assert a_measured[0.0105] == pytest.approx(0.0105, rel=0.03)
+    assert centre[0.0105] > 2.0 and centre[0.0015] < 0.4  # +2.4 um against the shipped +0.34 um
+
+
+def test_truth_creep_option_scales_the_drift_over_a_hold():
+    # a 30 V step held 5 s: the drift from 0.2 s to 5 s is s sum_j f_j (exp(-0.2/tau_j) - exp(-5/tau_j))
+    n = int(5.0 * FS)
+    u = np.full(n, 30.0)
+    i0 = int(0.2 * FS)
+    drift = {}
+    for scale in (1, 10):
+        y = _true_response({"creep": {"fractions": [scale * 0.001, scale * 0.001],
+                                      "time_constants_s": [1.0, 20.0]}}, u, block=5000)
+        drift[scale] = y[-1] - y[i0]
+        s = y[i0] / (1 + scale * 0.001 * sum(-np.expm1(-0.2 / tau) for tau in (1.0, 20.0)))
+        expected = s * scale * 0.001 * sum(np.exp(-0.2 / tau) - np.exp(-5.0 / tau) for tau in (1.0, 20.0))
+        assert drift[scale] == pytest.approx(expected, rel=0.02)
+    assert drift[10] / drift[1] == pytest.approx(10.0, rel=0.01)
+    no_creep = _true_response({"creep.enabled": False}, u, block=5000)
+    assert abs(no_creep[-1] - no_creep[i0]) < 1e-3 * abs(drift[1])
+
+
+@pytest.mark.parametrize(("omega_n", "zeta"), [(3092.0, 0.029), (8000.0, 0.02), (1500.0, 0.05)])
+def test_truth_dynamics_option_sets_the_step_ringing_frequency(omega_n, zeta):
+    # a 20 V step: after the amplifier lag has died out (3 ms = 7.6 tau) the ringing crosses its
+    # final value at the damped frequency omega_n sqrt(1 - zeta^2)
+    u = np.full(int(0.4 * FS), 20.0)
+    y = _true_response({"dynamics": {"omega_n_rad_s": omega_n, "zeta": zeta}, "creep.enabled": False}, u)
+    e = y - y[-2000:].mean()
+    t = np.arange(len(e)) / FS
+    lo, hi = int(3e-3 * FS), int(4.0 / (zeta * omega_n) * FS)  # 4 decay times: e^-4 of the amplitude left
+    k = np.nonzero(np.sign(e[lo:hi - 1]) != np.sign(e[lo + 1:hi]))[0] + lo
+    crossings = t[k] - e[k] / (e[k + 1] - e[k]) / FS  # linear interpolation between samples
+    half_periods = len(crossings) - 1
+    assert half_periods >= 8
+    measured = np.pi * half_periods / (crossings[-1] - crossings[0])
+    # each crossing time is off by less than one sample period
+    tol = 2.0 / FS / (crossings[-1] - crossings[0])
+    assert measured == pytest.approx(omega_n * np.sqrt(1 - zeta ** 2), rel=tol)
+
+
+def test_truth_amplifier_lag_option_slows_the_rise():
+    # a linear static curve (no hysteresis, no asymmetry) and the resonance far away (omega_n
+    # 1e5 rad/s, critically damped): the step's rise is the amplifier's first-order lag, 63 % of
+    # the final value at t = tau
+    u = np.full(4000, 5.0)
+    for tau in (2e-4, 1e-3):
+        y = _true_response({"amplifier": {"time_constant_s": tau}, "creep.enabled": False,
+                            "hysteresis": {"quadratic_per_um": 0.0, "operators": {"alpha": 0.0}},
+                            "dynamics": {"omega_n_rad_s": 1e5, "zeta": 1.0}}, u)
+        k63 = np.argmax(y >= (1 - np.exp(-1)) * y[-1])
+        assert k63 / FS == pytest.approx(tau, abs=2.0 / FS + 2.0 / 1e5)
+
+
+def test_plant_config_file_carries_the_truth_sections(tmp_path):
+    # `piezo-hil plant --config FILE`: the file's sections are sim options, over the shipped truth
+    f = tmp_path / "my_actuator.toml"
+    f.write_text("seed = 3\n[dynamics]\nomega_n_rad_s = 5000.0\n[creep]\nfractions = [0.01, 0.01]\n")
+    drv = create(load_plant_options(f))
+    assert drv.params.dynamics.omega_n_rad_s == 5000.0 and drv.params.creep.fractions == (0.01, 0.01)
+    assert drv.params.dynamics.zeta == 0.029 and drv.params.hysteresis.quadratic_per_um == 0.0015
 
 
 # ----------------------------------------------------------------------------- sample continuity
@@ -272,3 +379,44 @@ def test_inject_validates_and_clear_faults():
     assert drv.health().details["faults"] == []
     y = _run(drv, np.full(40, 5.0))
     assert not np.isnan(y).any()
+
+
+def test_daemon_runs_the_truth_of_its_driver_options_tables(tmp_path):
+    # `piezo-hil serve` with [driver.options.*] tables: a stiffer, less damped, creep-free,
+    # noiseless cantilever. The ZVD step shaped for the model's 3092 rad/s leaves ringing, which
+    # the run file shows at the configured truth's damped frequency.
+    omega_n, zeta = 8000.0, 0.02
+    save_model(make_model(provenance={"tool": "tests/test_drivers_sim.py"}), tmp_path / "model.json")
+    text = config_path("daemon_sim.toml").read_text().replace('model = "model_sim.json"', 'model = "model.json"')
+    text = text.replace("buffer_ms = 20.0", "buffer_ms = 500.0").replace("io_timeout_ms = 100.0", "io_timeout_ms = 2000.0")
+    cfg = tmp_path / "daemon.toml"
+    cfg.write_text(text + f"\n[driver.options.dynamics]\nomega_n_rad_s = {omega_n}\nzeta = {zeta}\n"
+                   "[driver.options.creep]\nenabled = false\n"
+                   "[driver.options.sensor]\nnoise_sigma_um = 0.0\nresolution_um = 0.0\n")
+    port = free_port()
+    daemon = DaemonProcess(cfg, "--no-pace", rig=f"tr{port}", runs=tmp_path / "runs",
+                           listen=f"tcp/127.0.0.1:{port}")
+    try:
+        client = daemon.client()
+        arm = client.command({"type": "arm", "label": "truth"})
+        assert arm["ok"], arm
+        step = client.command({"type": "step", "target_um": 10.0})
+        assert step["ok"], step
+        deadline = step["sample"] + int(0.3 * FS)
+        while client.command({"type": "status"})["sample"] < deadline:
+            time.sleep(0.05)
+        client.close()
+    finally:
+        rc = daemon.stop()
+    assert rc == 0, daemon.log_tail()
+    s = RunFile(arm["run"]).read_samples()
+    ref, volt, y = (s[k].astype(np.float64) for k in ("reference_um", "voltage_v", "deflection_um"))
+    i_step = int(np.argmax(ref > 5.0))
+    lo, hi = i_step + int(5e-3 * FS), i_step + int(4.0 / (zeta * omega_n) * FS)
+    assert np.ptp(volt[lo:i_step + int(0.25 * FS)]) == 0.0  # the shaped step is over: free ringing
+    e = y - y[i_step + int(0.2 * FS):i_step + int(0.25 * FS)].mean()
+    k = np.nonzero(np.sign(e[lo:hi - 1]) != np.sign(e[lo + 1:hi]))[0] + lo
+    crossings = (k - e[k] / (e[k + 1] - e[k])) / FS
+    assert len(crossings) >= 9
+    measured = np.pi * (len(crossings) - 1) / (crossings[-1] - crossings[0])
+    assert measured == pytest.approx(omega_n * np.sqrt(1 - zeta ** 2), rel=2.0 / FS / (crossings[-1] - crossings[0]))
