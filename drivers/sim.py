@@ -5,6 +5,21 @@ A real implementation of the driver seam: ``write_block`` advances the physics
 simulated laser sensor measured at those same samples. It has no sample clock of
 its own (``self_clocked = False``): the loop paces it, or runs it flat out.
 
+The truth (:class:`~drivers._cantilever.CantileverParams`, read from
+``configs/sim_cantilever.toml`` or the ``config`` option) can be overridden field by field from
+the options, so a lab can rehearse its own actuator: sections merged over the file
+(``{"hysteresis": {"quadratic_per_um": 0.0105}}``, in a daemon config
+``[driver.options.hysteresis]``) or dotted keys (``{"creep.fractions": [0.01, 0.01]}``). The
+knobs a lab usually turns:
+
+``hysteresis.quadratic_per_um``, ``cubic_per_um2``  asymmetry of the static curve, ``s = q + a q^2 + b q^3``
+``creep.fractions``, ``creep.time_constants_s``      creep elements (final fraction of ``s``, time constant)
+``dynamics.omega_n_rad_s``, ``dynamics.zeta``        the second-order resonance
+``amplifier.time_constant_s``, ``gain_v_per_v``      the amplifier's first-order lag and gain
+
+The merged parameters are validated as a whole: an unknown field or a value out of bounds raises
+:class:`ConfigError` naming the field, the value and the bound. No model class reads them.
+
 Faults for reliability tests can be injected from the options
 (``faults = [{kind = "sensor_dropout", probability = 0.01}]``) or at run time with
 :meth:`SimDriver.inject`:
