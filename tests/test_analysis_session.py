@@ -379,9 +379,11 @@ def test_cli_json_keys_for_one_file(step_run, capsys):
     assert len(out["runs"]) == 1 and out["runs"][0]["steps"] == out["steps"]
     step = out["steps"][0]
     for key in ("start_sample", "target_um", "shaper", "overshoot_percent", "settling_time_ms", "rise_time_ms",
-                "steady_state_error_um", "residual_vibration_um"):
+                "steady_state_error_um", "residual_vibration_um", "final_error_um", "final_error_percent",
+                "hold_final_um", "hold_s"):
         assert key in step, key
     assert (step["start_sample"], step["target_um"], step["shaper"]) == (s1, 15.0, "none")
+    assert abs(step["final_error_um"]) < 1e-4  # the analytic response has settled at its target
     assert abs(step["overshoot_percent"] - 100 * K) < 0.3
     for key in ("late_blocks", "lost_samples", "worst_lateness_us", "fault_count"):
         assert key in out["health"], key
@@ -519,3 +521,44 @@ def test_a_run_recorded_by_the_daemon_on_the_simulated_cantilever(tmp_path):
     assert sn["hysteresis_shaped_percent"] == pytest.approx(sn["hysteresis_reference_percent"], abs=0.05)
     assert res.health["stats_messages"] >= 1 and res.health["lost_samples"] == 0
     assert res.run["truncated"] is False
+
+
+def test_a_step_settling_at_a_known_offset_reports_that_final_error_at_the_end_of_its_hold(tmp_path):
+    # 0 -> 15 um, then 15 -> 5 um; the first hold (1 s, longer than the 100 ms metrics record) ends
+    # +0.3 um above its target after a slow drift, the second -0.2 um below
+    pre, n_hold = 1000, 20_000
+    n = pre + 2 * n_hold
+    k = np.arange(n)
+    s1, s2 = pre, pre + n_hold
+    ref = np.where(k < s1, 0.0, np.where(k < s2, 15.0, 5.0))
+    drift1 = 0.3 * np.clip((k - s1) / (n_hold - 2000), 0.0, 1.0)  # reaches +0.3 um before the hold's last 100 ms
+    drift2 = -0.2 * np.clip((k - s2) / (n_hold - 2000), 0.0, 1.0)
+    defl = np.where(k < s2, 15.0 * unit_step((k - s1) * DT) + drift1, 5.0 + drift2)
+    defl = np.where(k < s1, 0.0, defl)
+    write_run(tmp_path / "hold.mcap", ref, defl, [(s1, {"type": "step", "target_um": 15.0}),
+                                                  (s2, {"type": "step", "target_um": 5.0})])
+    a, b = analyze_run(tmp_path / "hold.mcap").steps
+    assert a["hold_s"] == pytest.approx(1.0) and a["window_ms"] == pytest.approx(100.0)
+    assert a["final_error_um"] == pytest.approx(0.3, abs=1e-5)
+    assert a["final_error_percent"] == pytest.approx(100 * 0.3 / 15.0, abs=1e-4)
+    assert b["final_error_um"] == pytest.approx(-0.2, abs=1e-5)
+    assert b["final_error_percent"] == pytest.approx(100 * -0.2 / abs(5.0 - 15.3), abs=1e-3)
+    # the 100 ms metrics record ended mid-drift: its final value is not the hold's end
+    assert abs(a["steady_state_error_um"] - 0.3) > 0.2
+
+
+def test_a_sine_with_a_pure_delay_gives_the_analytic_max_and_rms_error(tmp_path):
+    f_hz, amp, delay_s, cycles = 5.0, 6.0, 1e-3, 4
+    n = int(round(cycles * FS / f_hz))
+    t = np.arange(n) / FS
+    ref = amp * np.sin(2 * np.pi * f_hz * t)
+    y = amp * np.sin(2 * np.pi * f_hz * (t - delay_s))
+    cmd = {"type": "sine", "amplitude_um": amp, "frequency_hz": f_hz, "offset_um": 0.0, "cycles": cycles}
+    write_run(tmp_path / "delay.mcap", ref, y, [(0, cmd)])
+    row = analyze_run(tmp_path / "delay.mcap").sines[0]
+    # y - r = -2 A sin(w d / 2) cos(w t - w d / 2): peak 2 A sin(w d / 2), rms sqrt(2) A sin(w d / 2)
+    s = math.sin(math.pi * f_hz * delay_s)
+    assert row["tracking_peak_um"] == pytest.approx(2 * amp * s, rel=1e-4)
+    assert row["tracking_rms_um"] == pytest.approx(math.sqrt(2) * amp * s, rel=1e-4)
+    assert row["tracking_peak_percent"] == pytest.approx(100 * s, rel=1e-4)  # of the 2 A range
+    assert row["tracking_rms_percent"] == pytest.approx(100 * s / math.sqrt(2), rel=1e-4)

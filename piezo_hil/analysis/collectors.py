@@ -58,18 +58,29 @@ class StepCollector(Collector):
         self.row = _base_row(seg, first_sample, fs)
         pre = int(round(opt.step_pre_s * fs))
         self.lo = max(first_sample, seg.start_sample - max(pre, 1))
-        self.hi = min(seg.stop_sample, seg.start_sample + max(2, int(round(opt.step_window_s * fs))))
+        # the metrics' record [lo, win_hi); the hold's end [tail_lo, hi) gives the final error
+        self.win_hi = min(seg.stop_sample, seg.start_sample + max(2, int(round(opt.step_window_s * fs))))
+        self.hi = seg.stop_sample
+        self.tail_lo = max(seg.start_sample, seg.stop_sample - max(1, int(round(opt.step_final_s * fs))))
+        self.tail_sum, self.tail_n = 0.0, 0
         self.trace = None
 
     def begin(self) -> None:
-        n = self.hi - self.lo
+        n = self.win_hi - self.lo
         self.ref = np.full(n, np.nan)
         self.defl = np.full(n, np.nan)
 
     def feed(self, k0, ref, shaped, volt, defl) -> None:
         i = k0 - self.lo
-        self.ref[i : i + len(ref)] = ref
-        self.defl[i : i + len(defl)] = defl
+        m = max(0, min(len(ref), self.win_hi - k0))
+        self.ref[i : i + m] = ref[:m]
+        self.defl[i : i + m] = defl[:m]
+        a = max(0, self.tail_lo - k0)
+        if a < len(defl):
+            y = np.asarray(defl[a:], dtype=np.float64)
+            y = y[np.isfinite(y)]
+            self.tail_sum += float(np.sum(y))
+            self.tail_n += int(y.size)
 
     def result(self) -> dict[str, Any]:
         if not hasattr(self, "ref"):
@@ -84,7 +95,7 @@ class StepCollector(Collector):
         target = float(seg.command["target_um"])
         k = seg.start_sample - self.lo  # index of the effect sample
         row = self.row
-        row.update(target_um=target, window_ms=1e3 * (self.hi - seg.start_sample) / fs, band_percent=100 * opt.band)
+        row.update(target_um=target, window_ms=1e3 * (self.win_hi - seg.start_sample) / fs, band_percent=100 * opt.band)
         pre_y, pre_r = self.defl[:k], self.ref[:k]
         y_all = self.defl[k:]
         t_all = np.arange(y_all.shape[0]) / fs
@@ -98,6 +109,7 @@ class StepCollector(Collector):
             initial = math.nan
         row["start_um"] = initial
         row["step_um"] = target - initial
+        self._final_error(row, target, initial)
         t, y = t_all[ok], y_all[ok]
         n_final = max(1, int(round(opt.step_final_s * fs)))
         fields = ("overshoot_percent", "settling_time_ms", "rise_time_ms", "peak_um", "peak_time_ms", "final_um",
@@ -138,6 +150,22 @@ class StepCollector(Collector):
             row["note"] = (f"not settled within the {row['window_ms']:.1f} ms record (before its last "
                            f"{1e3 * opt.step_final_s:g} ms, which give the final value)")
         return row
+
+
+    def _final_error(self, row: dict[str, Any], target: float, initial: float) -> None:
+        """``hold_final_um``: mean deflection over the hold's last ``step_final_s``; ``final_error_um``
+        = that - target; ``final_error_percent`` = 100 final_error_um / |target - start_um|."""
+        fs = self.fs
+        row.update(hold_s=(self.seg.stop_sample - self.seg.start_sample) / fs,
+                   hold_final_s=(self.hi - self.tail_lo) / fs, hold_final_um=None, final_error_um=None,
+                   final_error_percent=None)
+        if self.tail_n == 0:
+            return
+        y_end = self.tail_sum / self.tail_n
+        err = y_end - target
+        size = abs(target - initial)
+        row.update(hold_final_um=y_end, final_error_um=err,
+                   final_error_percent=100.0 * err / size if math.isfinite(size) and size > 0 else None)
 
 
 class _Stats:

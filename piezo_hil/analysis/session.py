@@ -167,7 +167,10 @@ def analyze_run(path: str | Path, options: AnalysisOptions | None = None,
         ``rise_time_ms`` (10-90 %), ``peak_um``, ``peak_time_ms``, ``final_um`` (mean of
         the record's last ``step_final_s``), ``steady_state_error_um`` (final - target),
         ``residual_vibration_um`` (peak-to-peak over the record's last 10 %),
-        ``residual_vibration_percent`` (of the step), ``window_ms``.
+        ``residual_vibration_percent`` (of the step), ``window_ms``; the accuracy where the
+        user looks, at the end of the whole hold (the segment): ``hold_s``, ``hold_final_um``
+        (mean deflection over its last ``step_final_s``, ``hold_final_s``), ``final_error_um``
+        (hold_final_um - target) and ``final_error_percent`` (of the step ``|target - start_um|``).
         ``sines`` rows: ``frequency_hz``, ``amplitude_um``, ``offset_um``, ``cycles``,
         ``cycles_whole``, ``cycles_analysed`` (the last half of the whole cycles),
         ``hysteresis_percent`` (U = voltage_v vs deflection), ``hysteresis_reference_percent``

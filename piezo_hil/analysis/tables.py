@@ -23,31 +23,34 @@ def format_tables(result: RunAnalysis) -> str:
         out += ["", "Steps"]
         out.append(_table(
             ["#", "t (s)", "shaper", "PI", "from um", "target um", "overshoot %", "settle ms", "rise ms",
-             "ss err um", "resid vib um"],
+             "ss err um", "resid vib um", "end err um", "end err %"],
             [[str(s["index"]), _fmt(s["start_time_s"], ".3f"), s["shaper"], _fmt(s["hysteresis_compensation"]),
               _fmt(s["start_um"]), _fmt(s["target_um"]), _fmt(s["overshoot_percent"]), _fmt(s["settling_time_ms"]),
               _fmt(s["rise_time_ms"], ".3f"), _fmt(s["steady_state_error_um"], ".3f"),
-              _fmt(s["residual_vibration_um"], ".3f")] for s in result.steps]))
+              _fmt(s["residual_vibration_um"], ".3f"), _fmt(s.get("final_error_um"), ".3f"),
+              _fmt(s.get("final_error_percent"))] for s in result.steps]))
     if result.sines:
         out += ["", "Sines"]
         out.append(_table(
             ["#", "t (s)", "f Hz", "ampl um", "shaper", "PI", "cycles", "hyst U %", "hyst ref %", "hyst shaped %",
              "rms um",
-             "peak um", "rms %", "gain dB", "phase deg"],
+             "peak um", "rms %", "peak %", "gain dB", "phase deg"],
             [[str(s["index"]), _fmt(s["start_time_s"], ".3f"), _fmt(s["frequency_hz"], "g"),
               _fmt(s["amplitude_um"], "g"),
               s["shaper"], _fmt(s["hysteresis_compensation"]), f"{s['cycles_analysed']}/{s['cycles_whole']}",
               _fmt(s["hysteresis_percent"]), _fmt(s["hysteresis_reference_percent"]),
               _fmt(s["hysteresis_shaped_percent"]), _fmt(s["tracking_rms_um"], ".3f"),
-              _fmt(s["tracking_peak_um"], ".3f"), _fmt(s["tracking_rms_percent"]), _fmt(s["gain_db"]),
+              _fmt(s["tracking_peak_um"], ".3f"), _fmt(s["tracking_rms_percent"]),
+              _fmt(s["tracking_peak_percent"]), _fmt(s["gain_db"]),
               _fmt(s["phase_deg"], ".1f")] for s in result.sines]))
     if result.trajectories:
         out += ["", "Trajectories"]
         out.append(_table(
-            ["#", "t (s)", "samples", "shaper", "PI", "rms um", "peak um", "rms %", "broadband"],
+            ["#", "t (s)", "samples", "shaper", "PI", "rms um", "peak um", "rms %", "peak %", "broadband"],
             [[str(s["index"]), _fmt(s["start_time_s"], ".3f"), str(s["analysed_samples"]), s["shaper"],
               _fmt(s["hysteresis_compensation"]), _fmt(s["tracking_rms_um"], ".3f"), _fmt(s["tracking_peak_um"], ".3f"),
-              _fmt(s["tracking_rms_percent"]), _fmt(s.get("broadband"))] for s in result.trajectories]))
+              _fmt(s["tracking_rms_percent"]), _fmt(s["tracking_peak_percent"]), _fmt(s.get("broadband"))]
+             for s in result.trajectories]))
     for h in result.harmonic:
         p, d = h["peak"], h["dip"]
         line = (f"Harmonic response ({h['source']}, shaper {h['shaper']}, PI {_fmt(h['hysteresis_compensation'])}, "
