@@ -81,6 +81,14 @@ def test_calibrate_on_a_fresh_daemon_writes_a_model_meeting_the_bounds(daemon, t
     assert fig["hysteresis"]["after_percent"] < 2.0, fig["hysteresis"]
     assert after_step["overshoot_percent"] < 1.0, after_step
     assert after_step["settling_time_ms"] < 5.0, after_step
+    # accuracy where users look: the end of the hold against the target, the sine against its reference
+    assert abs(after_step["final_error_percent"]) < 3.0, after_step
+    assert after_step["final_error_um"] == pytest.approx(after_step["hold_final_um"] - 15.0, abs=1e-9)
+    assert after_step["final_error_percent"] == pytest.approx(
+        100 * after_step["final_error_um"] / abs(15.0 - after_step["start_um"]), rel=1e-9)
+    after_sine = fig["sines"][1]
+    assert 0 < after_sine["tracking_rms_percent"] < after_sine["tracking_peak_percent"] < 10.0, after_sine
+    assert fig["thresholds"]["static_error_percent"] == 3.0
     # and the uncompensated figures are the actuator's own (18.6 % loop, ~51 % overshoot, tens of ms)
     before_step, before_sine = fig["steps"][0], fig["sines"][0]
     assert before_step["shaper"] == "none" and before_step["hysteresis_compensation"] is False
@@ -119,7 +127,8 @@ def test_calibrate_on_a_fresh_daemon_writes_a_model_meeting_the_bounds(daemon, t
             match = [r for r in analysed[kind] if r["start_sample"] == row["start_sample"]]
             assert len(match) == 1, (role, row)
             for key in ("overshoot_percent", "settling_time_ms", "hysteresis_percent",
-                        "hysteresis_reference_percent"):
+                        "hysteresis_reference_percent", "final_error_percent", "tracking_peak_percent",
+                        "tracking_rms_percent"):
                 if key in row:
                     assert match[0][key] == row[key], (role, key)
 
@@ -135,6 +144,8 @@ def test_calibrate_on_a_fresh_daemon_writes_a_model_meeting_the_bounds(daemon, t
 
     report = (tmp_path / "report" / "calibration.md").read_text()
     assert "PASSED" in report and "calibration_steps.png" in report and "calibration_hysteresis.png" in report
+    assert "step error at the end of the hold vs target (% of the step)" in report
+    assert "sine max error vs reference (% of its range)" in report
     assert (tmp_path / "report" / "calibration_steps.png").stat().st_size > 1000
 
 
@@ -159,6 +170,23 @@ def test_a_model_failing_verification_is_not_written_and_the_previous_model_retu
     assert now["model"]["omega_n_rad_s"] == before["model"]["omega_n_rad_s"]
     assert now["shaper"] == before["shaper"] and now["hysteresis_compensation"] == before["hysteresis_compensation"]
     assert now["state"] == "disarmed"
+
+
+def test_a_static_error_above_its_bound_fails_the_calibration_and_keeps_the_old_model(daemon, tmp_path, capsys):
+    before = status(daemon)
+    out = tmp_path / "never.json"
+    # the classical PI leaves the shipped truth's 15 um ZVD step about 2 % off its target
+    rc, fig, err = calibrate_cli(daemon, capsys, "--out", str(out), "--max-static-error", "0.5")
+    assert rc == 1, err
+    step = fig["steps"][1]
+    assert abs(step["final_error_percent"]) >= 0.5, step
+    assert fig["passed"] is False and fig["model"] is None and not out.exists()
+    assert len(fig["reasons"]) == 1, fig["reasons"]  # the other bounds (defaults) pass
+    assert "static error" in fig["reasons"][0] and "not below 0.5 % (--max-static-error)" in fig["reasons"][0]
+    assert f"{step['final_error_percent']:+.3f} %" in fig["reasons"][0]
+    assert "--max-static-error" in err
+    now = status(daemon)
+    assert now["model"]["path"] == before["model"]["path"] == fig["daemon_model"]
 
 
 def test_a_model_that_cannot_be_written_is_not_left_loaded(daemon, tmp_path, capsys):
@@ -251,6 +279,8 @@ def test_plan_and_thresholds_validate():
         CalibrationPlan(sweep_points=2)
     with pytest.raises(ModelError, match=r"thresholds.settling_ms = 0.0 must be finite and > 0"):
         Thresholds(settling_ms=0.0)
+    with pytest.raises(ModelError, match=r"thresholds.static_error_percent = -1 must be finite and > 0"):
+        Thresholds(static_error_percent=-1)
     with pytest.raises(ModelError, match=r"cycles 1 >= 2"):
         demag_path(1.0, 20.0, 1)
 

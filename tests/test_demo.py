@@ -49,6 +49,26 @@ def test_step_table_trends(result):
     assert {s["shaper"] for s in result["steps"]} >= {"none", "zv", "zvd", "zvdd", "ei", "mzv"}
 
 
+def test_steps_report_their_final_error_against_the_target(result):
+    for s in result["steps"]:
+        assert s["target_um"] == 15.0
+        assert s["final_error_um"] == pytest.approx(s["final_um"] - 15.0, abs=1e-12)
+        assert s["final_error_percent"] == pytest.approx(100 * s["final_error_um"] / 15.0, rel=1e-12)
+    # the classical PI on the shipped (asymmetric) truth: the compensated step ends about 2 % high
+    assert 0.5 < _step(result, "zvd")["final_error_percent"] < 3.0, _step(result, "zvd")
+    text = format_table(result)
+    assert "zvd (3 imp): final error vs target (%)" in text and "max / rms err (% of range)" in text
+
+
+def test_sines_report_max_and_rms_error_against_the_reference(result):
+    for row in result["tracking"]:
+        for label in ("uncompensated", "compensated"):
+            c = row[label]
+            rng = 2 * row["amplitude_um"]
+            assert c["tracking_peak_percent"] == pytest.approx(100 * c["tracking_peak_um"] / rng, rel=1e-3)
+            assert c["tracking_rms_percent"] <= c["tracking_peak_percent"]
+
+
 def test_harmonic_response_peak_is_removed_by_shaping(result):
     h = result["harmonic"]
     none = np.asarray(h["none"]["magnitude_db"])
@@ -77,7 +97,12 @@ def test_cli_json_and_plots(tmp_path, capsys, monkeypatch):
     assert set(data) >= {"steps", "hysteresis"}
     assert set(data["hysteresis"]) >= {"before_percent", "after_percent"}
     for s in data["steps"]:
-        assert set(s) >= {"shaper", "impulses", "overshoot_percent", "settling_time_ms"}
+        assert set(s) >= {"shaper", "impulses", "overshoot_percent", "settling_time_ms", "final_um",
+                          "target_um", "final_error_um", "final_error_percent"}
+    for row in data["tracking"]:
+        for label in ("uncompensated", "compensated"):
+            assert set(row[label]) >= {"hysteresis_percent", "tracking_rms_um", "tracking_peak_um",
+                                       "tracking_rms_percent", "tracking_peak_percent"}
     for name in ("fig09_hysteresis.png", "fig11_steps.png", "fig12_harmonic.png", "model.json"):
         assert (tmp_path / name).stat().st_size > 1000
 

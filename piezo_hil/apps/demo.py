@@ -144,6 +144,7 @@ def _tracking(rig: _SimCantilevers, model: CompensationModel, fs: float) -> list
                 "tracking_rms_um": float(np.sqrt(np.nanmean(err**2))),
                 "tracking_peak_um": float(np.nanmax(np.abs(err))),
                 "tracking_rms_percent": float(100 * np.sqrt(np.nanmean(err**2)) / np.ptp(ref)),
+                "tracking_peak_percent": float(100 * np.nanmax(np.abs(err)) / np.ptp(ref)),
             }
             row.setdefault("traces", {})[label] = (ref, u, y)
         rows.append(row)
@@ -161,6 +162,7 @@ def _steps(rig: _SimCantilevers, model: CompensationModel, fs: float, target_um:
         sh = make_shaper(name, model.dynamics.omega_n, model.dynamics.zeta)
         _, y = rig.compensated(ref, model, name)
         m = step_metrics(t[k0:], y[k0:], final=_tail_mean(y, int(0.02 * fs)))
+        err = m.final - target_um  # the end of the hold (its last 20 ms) against the target
         rows.append({
             "shaper": name,
             "impulses": int(len(sh.amplitudes)),
@@ -168,6 +170,9 @@ def _steps(rig: _SimCantilevers, model: CompensationModel, fs: float, target_um:
             "settling_time_ms": float(m.settling_time_s * 1e3),
             "rise_time_ms": float(m.rise_time_s * 1e3),
             "final_um": float(m.final),
+            "target_um": float(target_um),
+            "final_error_um": float(err),
+            "final_error_percent": float(100 * err / abs(target_um)),
             "trace": (t, y),
         })
     return rows
@@ -204,7 +209,10 @@ def run_experiments(sample_rate_hz: float = 20_000.0, seed: int = 1, out_dir: Pa
     dict
         JSON-ready: ``identification``, ``hysteresis`` (``before_percent``,
         ``after_percent``), ``tracking``, ``steps`` (list of ``shaper``,
-        ``impulses``, ``overshoot_percent``, ``settling_time_ms``), ``harmonic``.
+        ``impulses``, ``overshoot_percent``, ``settling_time_ms``, ``final_um``, ``target_um``,
+        ``final_error_um`` and ``final_error_percent``: the end of the hold against the target, %
+        of the step), ``harmonic``. ``tracking`` rows carry ``tracking_rms_percent`` and
+        ``tracking_peak_percent``: the error against the reference, % of its range.
     """
     fs = float(sample_rate_hz)
     rig = _SimCantilevers(fs, seed)
@@ -258,6 +266,10 @@ def format_table(result: dict) -> str:
         rows.append((f"tracking {r['amplitude_um']:g} um {r['frequency_hz']:g} Hz: rms err (um)", "",
                      f"{u['tracking_rms_um']:.3f} -> {c['tracking_rms_um']:.3f}",
                      f"hysteresis {u['hysteresis_percent']:.1f} % -> {c['hysteresis_percent']:.2f} %"))
+        rows.append((f"tracking {r['amplitude_um']:g} um {r['frequency_hz']:g} Hz: max / rms err (% of range)", "",
+                     f"{u['tracking_peak_percent']:.2f} / {u['tracking_rms_percent']:.2f} -> "
+                     f"{c['tracking_peak_percent']:.2f} / {c['tracking_rms_percent']:.2f}",
+                     "against the reference, beside the loop width above"))
     for s in result["steps"]:
         paper = PAPER["steps"].get(s["shaper"])
         p_os, p_ts = (f"{paper[0]:g}", paper[1]) if paper else ("", "")
@@ -270,4 +282,6 @@ def format_table(result: dict) -> str:
                      f"{s['overshoot_percent']:.2f}", note))
         rows.append((f"step 15 um, {s['shaper']} ({s['impulses']} imp): 2 % settling (ms)", p_ts,
                      f"{s['settling_time_ms']:.2f}", ""))
+        rows.append((f"step 15 um, {s['shaper']} ({s['impulses']} imp): final error vs target (%)", "",
+                     f"{s['final_error_percent']:+.2f}", f"{s['final_error_um']:+.3f} um at the end of the hold"))
     return text_table(rows[0], rows[1:], right_align=False)

@@ -59,6 +59,9 @@ def configure_calibrate(parser: argparse.ArgumentParser) -> None:
                         help=f"bound on the shaped step's overshoot (default {t.overshoot_percent:g} %%)")
     parser.add_argument("--max-settling-ms", type=float, default=t.settling_ms, metavar="MS",
                         help=f"bound on the shaped step's 2 %% settling time (default {t.settling_ms:g} ms)")
+    parser.add_argument("--max-static-error", type=float, default=t.static_error_percent, metavar="PERCENT",
+                        help="bound on the verification step's static error: the end of its hold against the "
+                             f"target, %% of the step (default {t.static_error_percent:g} %%)")
 
 
 def run_calibrate(args: argparse.Namespace) -> int:
@@ -75,7 +78,8 @@ def run_calibrate(args: argparse.Namespace) -> int:
         plan = CalibrationPlan(n_operators=args.operators, amplitude_v=args.amplitude_v, step_v=args.step_v,
                                verify_step_um=args.step_um, verify_shaper=args.shaper, sweep_points=args.sweep,
                                verify_sine_um=args.step_um)
-        thresholds = Thresholds(args.max_hysteresis, args.max_overshoot, args.max_settling_ms)
+        thresholds = Thresholds(args.max_hysteresis, args.max_overshoot, args.max_settling_ms,
+                                args.max_static_error)
         from piezo_hil.numerics.shaping import shaper_names
 
         if args.shaper not in shaper_names():
@@ -141,6 +145,13 @@ def _summary(fig: dict[str, Any]) -> str:
                      f"{_fmt(hyst['after_percent'], '.2f')} % after")
         for s in fig["steps"]:
             lines.append(f"step {s['role']}: {s['shaper']}, overshoot {_fmt(s['overshoot_percent'], '.2f')} %, "
-                         f"2 % settling {_fmt(s['settling_time_ms'], '.2f')} ms, final {_fmt(s['final_um'], '.3f')} um")
+                         f"2 % settling {_fmt(s['settling_time_ms'], '.2f')} ms, final {_fmt(s['final_um'], '.3f')} um, "
+                         f"end of hold {_fmt(s.get('hold_final_um'), '.3f')} um: error "
+                         f"{_fmt(s.get('final_error_um'), '+.4f')} um ({_fmt(s.get('final_error_percent'), '+.3f')} % "
+                         "of the step)")
+        for s in fig.get("sines") or []:
+            lines.append(f"sine {s['role']}: {s['amplitude_um']:g} um {s['frequency_hz']:g} Hz, error against the "
+                         f"reference max {_fmt(s.get('tracking_peak_percent'), '.3f')} %, rms "
+                         f"{_fmt(s.get('tracking_rms_percent'), '.3f')} % of its range")
     lines.append("PASSED" if fig.get("passed") else "FAILED: " + "; ".join(fig.get("reasons") or []))
     return "\n".join(lines)

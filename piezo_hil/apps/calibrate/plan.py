@@ -82,14 +82,21 @@ class CalibrationPlan:
 
 @dataclass(frozen=True)
 class Thresholds:
-    """Verification bounds (strict: a figure must be below its bound)."""
+    """Verification bounds (strict: a figure must be below its bound).
+
+    ``static_error_percent`` bounds ``|final_error_percent|`` of the verification step: the
+    mean deflection over the end of its hold against the commanded target, in % of the step.
+    The default (3 %) passes the classical PI on the shipped simulated truth (its 15 um ZVD
+    step ends about +2.1 % off); issue 11's target for the asymmetric model is < 0.2 %.
+    """
 
     hysteresis_percent: float = 2.0
     overshoot_percent: float = 1.0
     settling_ms: float = 5.0
+    static_error_percent: float = 3.0
 
     def __post_init__(self) -> None:
-        for name in ("hysteresis_percent", "overshoot_percent", "settling_ms"):
+        for name in ("hysteresis_percent", "overshoot_percent", "settling_ms", "static_error_percent"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ModelError(f"thresholds.{name} = {v!r} must be finite and > 0")
@@ -184,10 +191,10 @@ def _row(rows: list[dict], start: int) -> dict[str, Any]:
 
 _STEP_KEYS = ("start_sample", "shaper", "hysteresis_compensation", "target_um", "start_um", "final_um",
               "overshoot_percent", "settling_time_ms", "rise_time_ms", "steady_state_error_um",
-              "residual_vibration_um")
+              "residual_vibration_um", "hold_final_um", "final_error_um", "final_error_percent")
 _SINE_KEYS = ("start_sample", "shaper", "hysteresis_compensation", "frequency_hz", "amplitude_um",
               "hysteresis_percent", "hysteresis_reference_percent", "tracking_rms_um", "tracking_peak_um",
-              "tracking_rms_percent")
+              "tracking_rms_percent", "tracking_peak_percent")
 
 
 def _pick(row: dict[str, Any], keys) -> dict[str, Any]:
@@ -208,6 +215,12 @@ def _judge(after: dict[str, Any], thresholds: Thresholds) -> list[str]:
     if ts is None or not ts < thresholds.settling_ms:
         what = "did not settle within the record" if ts is None else f"settles (2 %) in {ts:.3f} ms"
         reasons.append(f"{after['shaper']} step {what}, not below {thresholds.settling_ms:g} ms (--max-settling-ms)")
+    err = after.get("final_error_percent")
+    if err is None or not abs(err) < thresholds.static_error_percent:
+        what = "n/a" if err is None else f"{err:+.3f} % ({after['final_error_um']:+.4f} um)"
+        reasons.append(f"{after['shaper']} step static error {what} of the step at the end of its hold "
+                       f"(target {after['target_um']:g} um) is not below {thresholds.static_error_percent:g} % "
+                       "(--max-static-error)")
     return reasons
 
 

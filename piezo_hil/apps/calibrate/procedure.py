@@ -28,7 +28,7 @@ def calibrate(client, plan: CalibrationPlan | None = None, thresholds: Threshold
     plan : CalibrationPlan, optional
         The experiments (default: the paper's).
     thresholds : Thresholds, optional
-        Verification bounds (default: 2 %, 1 %, 5 ms).
+        Verification bounds (default: 2 %, 1 %, 5 ms, 3 % static error).
     out : path, optional
         Model file to write on success, inside the daemon's model folder (``commands.model_dir``,
         published in its status; default :func:`default_model_path` there).
@@ -151,7 +151,7 @@ def calibrate(client, plan: CalibrationPlan | None = None, thresholds: Threshold
             verification = {"run": ver_path.name, "thresholds": dataclasses.asdict(thresholds),
                             "hysteresis_percent": after_sine["hysteresis_reference_percent"],
                             "step": {k: after_step[k] for k in ("shaper", "target_um", "overshoot_percent",
-                                                                "settling_time_ms")}}
+                                                                "settling_time_ms", "final_error_percent")}}
             final = dataclasses.replace(model, provenance={**model.provenance, "verification": verification})
             target = Path(out) if out is not None else default_model_path(str(st["rig"]), folder=model_dir)
             try:

@@ -68,7 +68,14 @@ def _report_lines(result: Calibration, out: Path) -> list[str]:
                   f"| < {th['overshoot_percent']:g} | 50.8 / 0 |",
                   f"| step 2 % settling (ms) | {_fmt(b['settling_time_ms'], '.2f')} "
                   f"| {_fmt(a['settling_time_ms'], '.2f')} | < {th['settling_ms']:g} | > 28.5 / 3.95 |",
-                  f"| step final value (um) | {_fmt(b['final_um'], '.3f')} | {_fmt(a['final_um'], '.3f')} | | |"]
+                  f"| step final value (um) | {_fmt(b['final_um'], '.3f')} | {_fmt(a['final_um'], '.3f')} | | |",
+                  f"| step error at the end of the hold vs target (% of the step) "
+                  f"| {_fmt(b.get('final_error_percent'), '+.3f')} | {_fmt(a.get('final_error_percent'), '+.3f')} "
+                  f"| < {th['static_error_percent']:g} (abs) | |"]
+        for key, what in (("tracking_peak_percent", "max"), ("tracking_rms_percent", "rms")):
+            sb, sa = fig["sines"]
+            lines.append(f"| sine {what} error vs reference (% of its range) | {_fmt(sb.get(key), '.3f')} "
+                         f"| {_fmt(sa.get(key), '.3f')} | | |")
         lines += _plots(result, out)
     return lines
 
