@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from piezo_hil.errors import ModelError
+from piezo_hil.numerics.records import as_record
 
 __all__ = ["StepMetrics", "step_metrics"]
 
@@ -102,14 +103,7 @@ def step_metrics(t, y, final=None, band: float = 0.02, initial=None, *, tail: fl
     >>> m.overshoot_percent, round(m.rise_time_s * 1e3, 2), round(m.settling_time_s * 1e3, 2)
     (0.0, 4.39, 7.82)
     """
-    t = np.asarray(t, dtype=float)
-    y = np.asarray(y, dtype=float)
-    if t.ndim != 1 or t.shape != y.shape or t.size < 2:
-        raise ModelError(f"t {t.shape} and y {y.shape} must be equal 1-D arrays of >= 2 samples")
-    if not (np.all(np.isfinite(t)) and np.all(np.isfinite(y))):
-        raise ModelError("t and y must be finite")
-    if np.any(np.diff(t) <= 0):
-        raise ModelError("t must be strictly increasing")
+    t, y = as_record(t, y, 2)
     if not 0.0 < band < 1.0:
         raise ModelError(f"band = {band!r} is outside (0, 1)")
     if not 0.0 < tail <= 1.0:

@@ -18,6 +18,7 @@ from scipy.linalg import expm
 from scipy.optimize import least_squares
 
 from piezo_hil.errors import ModelError
+from piezo_hil.numerics.records import as_record
 
 __all__ = ["SecondOrder", "DiscreteStateSpace", "SecondOrderFit", "identify_second_order", "lagged_step"]
 
@@ -384,14 +385,7 @@ def identify_second_order(
         ``MAX_OMEGA_N_REL_STD`` / ``MAX_ZETA_REL_STD`` (not identifiable from this record:
         too noisy, too short, or the lag hides the resonance).
     """
-    t = np.asarray(t, dtype=float)
-    y = np.asarray(y, dtype=float)
-    if t.ndim != 1 or t.shape != y.shape or t.size < 20:
-        raise ModelError(f"t {t.shape} and y {y.shape} must be equal 1-D arrays of >= 20 samples")
-    if not (np.all(np.isfinite(t)) and np.all(np.isfinite(y))):
-        raise ModelError("t and y must be finite")
-    if np.any(np.diff(t) <= 0):
-        raise ModelError("t must be strictly increasing")
+    t, y = as_record(t, y, 20)
     if not isinstance(step_size, (int, float, np.number)) or not math.isfinite(step_size) or step_size == 0:
         raise ModelError(f"step_size = {step_size!r} must be finite and nonzero")
     t0 = float(t[0]) if t_step is None else float(t_step)
