@@ -104,3 +104,85 @@ def test_the_amplifier_lag_round_trips_and_older_files_without_it_load(tmp_path)
     assert load_model(save_model(_model(), tmp_path / "old.json")).amplifier_lag_s is None
     with pytest.raises(ConfigError, match=r"dynamics.amplifier_lag_s: .*greater than or equal to 0"):
         load_model(_write(tmp_path, lambda d: d["dynamics"].update(amplifier_lag_s=-1e-4)))
+
+
+def _full_model():
+    import dataclasses
+
+    from piezo_hil.numerics.creep import CreepModel
+    from piezo_hil.numerics.gpi import AsymmetricPIModel
+    m = _model()
+    return dataclasses.replace(m, amplifier_lag_s=4e-4,
+                               asymmetric=AsymmetricPIModel(m.pi, (0.0015, -2e-5), (-16.0, 16.0)),
+                               creep=CreepModel(fractions=(0.01, 0.004), time_constants_s=(1.0, 20.0)))
+
+
+def test_asymmetry_and_creep_round_trip_as_version_2(tmp_path):
+    m = _full_model()
+    data = model_to_dict(m)
+    assert data["version"] == 2
+    assert data["asymmetric"] == {"poly": [0.0015, -2e-5], "q_range": [-16.0, 16.0]}
+    assert data["creep"] == {"fractions": [0.01, 0.004], "time_constants_s": [1.0, 20.0]}
+    back = load_model(save_model(m, tmp_path / "full.json"))
+    assert back.asymmetric == m.asymmetric and back.asymmetric.pi == back.pi
+    assert back.creep == m.creep
+    assert model_to_dict(back) == data
+
+
+def test_files_without_the_new_sections_load_as_classical_pi_without_creep(tmp_path):
+    data = model_to_dict(_model())
+    assert data["version"] == 1 and "asymmetric" not in data and "creep" not in data
+    old = load_model(save_model(_model(), tmp_path / "old.json"))
+    assert old.asymmetric is None and old.creep is None
+    # the shipped model as on main before this change (a version-1 file)
+    shipped = json.loads(config_path("model_sim.json").read_text())
+    shipped.pop("asymmetric", None), shipped.pop("creep", None)
+    shipped["version"] = 1
+    path = tmp_path / "shipped_v1.json"
+    path.write_text(json.dumps(shipped))
+    m = load_model(path)
+    assert m.asymmetric is None and m.creep is None and m.pi.n_operators == 15
+
+
+def _write_full(tmp_path, mutate):
+    data = model_to_dict(_full_model())
+    mutate(data)
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps(data))
+    return path
+
+
+@pytest.mark.parametrize("mutate, message", [
+    (lambda d: d["creep"].update(fractions=[-0.1, 0.0]), r"creep.fractions.0: .*greater than or equal to 0 .*-0.1"),
+    (lambda d: d["creep"].update(fractions=[0.6, 0.5]), r"creep: .*fractions sum to 1.1, must be < 1"),
+    (lambda d: d["creep"].update(time_constants_s=[1e-4, 20.0]), r"creep.time_constants_s.0: .*greater than or equal to 0.001"),
+    (lambda d: d["creep"].update(time_constants_s=[1.0]), r"creep: .*time_constants_s has 1 elements and fractions 2"),
+    (lambda d: d["creep"].update(fractions=["0.01", 0.0]), r"creep.fractions.0: .*valid number"),
+    (lambda d: d["creep"].update(extra=1), r"creep.extra: Extra inputs are not permitted"),
+    (lambda d: d["asymmetric"].update(q_range=[5.0, -5.0]), r"asymmetric.q_range: .*low < high, got \[5.0, -5.0\]"),
+    (lambda d: d["asymmetric"].update(poly=[-0.2]), r"AsymmetricPIModel.poly\[0\]: a_2 = -0.2 makes P'.* <= 0"),
+    (lambda d: d["asymmetric"].update(poly=[0.0] * 7), r"asymmetric.poly: .*at most 6"),
+])
+def test_bad_new_sections_name_the_field_value_and_bound(tmp_path, mutate, message):
+    with pytest.raises(ConfigError, match=message):
+        load_model(_write_full(tmp_path, mutate))
+
+
+def test_non_finite_new_parameters_are_refused(tmp_path):
+    path = tmp_path / "nan.json"
+    path.write_text(json.dumps(model_to_dict(_full_model())).replace("0.0015", "NaN"))
+    with pytest.raises(ConfigError, match=r"asymmetric.poly.0: Input should be a finite number \(got nan\)"):
+        load_model(path)
+
+
+def test_the_asymmetric_operators_must_be_the_models_pi():
+    import dataclasses
+
+    from piezo_hil.errors import ModelError
+    from piezo_hil.numerics.gpi import AsymmetricPIModel
+    m = _model()
+    other = PIModel(m.pi.thresholds, m.pi.weights * 1.1)
+    with pytest.raises(ModelError, match=r"CompensationModel.asymmetric.pi: must equal CompensationModel.pi"):
+        dataclasses.replace(m, asymmetric=AsymmetricPIModel(other, (0.001,), (-15.0, 15.0)))
+    with pytest.raises(ModelError, match=r"CompensationModel.creep: expected a CreepModel or None, got dict"):
+        dataclasses.replace(m, creep={"fractions": [0.01]})

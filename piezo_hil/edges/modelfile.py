@@ -3,7 +3,17 @@
 A model file holds what the identification produced: the PI hysteresis model
 (thresholds, weights), the second-order dynamics (omega_n, zeta, gain), the
 input range the PI model was identified over (commands are limited to it), the
-matching deflection range, and provenance (tool, date, data, fit residuals).
+matching deflection range, and provenance (tool, date, data, fit residuals); optionally the
+asymmetric PI's output polynomial (section ``asymmetric``) and the creep elements (``creep``).
+
+One source of truth for the hysteresis operators: the file's ``pi`` section is the classical PI
+the paper's chain inverts and, when ``asymmetric`` is present, also the operator part ``Gamma`` of
+the asymmetric model ``y = P(Gamma[u])`` (the section holds only ``P``: ``poly`` and
+``q_range``). In Python, ``CompensationModel.asymmetric.pi`` must equal ``CompensationModel.pi``
+(checked on construction), so the tracker's operator state means the same for both chains.
+Files without the new sections are version 1 (every file written before them loads unchanged,
+as a classical PI without creep); a file with either is written as version 2, so an older
+piezo-hil refuses it by its version rather than by an unknown key.
 
 A file named by a remote client (``reload_model``) is read with ``quiet=True``: the errors
 never quote the file's content (a readable JSON file that is not a model may hold anything)
@@ -18,10 +28,10 @@ import os
 import stat
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from piezo_hil.edges import strictjson
 from piezo_hil.errors import ConfigError, ModelError, validation_message
@@ -29,7 +39,9 @@ from piezo_hil.errors import ConfigError, ModelError, validation_message
 __all__ = ["CompensationModel", "load_model", "save_model", "model_to_dict", "model_from_dict"]
 
 FORMAT = "piezo-hil/compensation-model"
-VERSION = 1
+VERSION = 2
+"""The version written for a model with an asymmetric or a creep section (else 1); both are read."""
+VERSIONS = (1, 2)
 
 
 @dataclass(frozen=True)
@@ -53,6 +65,15 @@ class CompensationModel:
     amplifier_lag_s : float or None
         Identified time constant (s) of the amplifier's first-order lag in front of D(s); None in
         files written before it was identified (key ``dynamics.amplifier_lag_s``, optional).
+    asymmetric : AsymmetricPIModel or None
+        The asymmetric PI ``y = P(Gamma[u])`` with ``Gamma`` equal to ``pi`` (None: classical PI).
+    creep : CreepModel or None
+        Creep elements after the hysteresis (None: no creep compensated).
+
+    Raises
+    ------
+    ModelError
+        If ``asymmetric`` is not an AsymmetricPIModel over ``pi`` or ``creep`` not a CreepModel.
     """
 
     pi: Any
@@ -62,6 +83,22 @@ class CompensationModel:
     gain_um_per_v: float
     provenance: dict = field(default_factory=dict)
     amplifier_lag_s: float | None = None
+    asymmetric: Any = None
+    creep: Any = None
+
+    def __post_init__(self) -> None:
+        from piezo_hil.numerics.creep import CreepModel
+        from piezo_hil.numerics.gpi import AsymmetricPIModel
+
+        if self.asymmetric is not None:
+            if not isinstance(self.asymmetric, AsymmetricPIModel):
+                raise ModelError(f"CompensationModel.asymmetric: expected an AsymmetricPIModel or None, got "
+                                 f"{type(self.asymmetric).__name__}")
+            if self.asymmetric.pi != self.pi:
+                raise ModelError("CompensationModel.asymmetric.pi: must equal CompensationModel.pi (one set of "
+                                 "operators for both chains; build it as AsymmetricPIModel(pi, poly, q_range))")
+        if self.creep is not None and not isinstance(self.creep, CreepModel):
+            raise ModelError(f"CompensationModel.creep: expected a CreepModel or None, got {type(self.creep).__name__}")
 
 
 class _PIFile(BaseModel):
@@ -78,6 +115,43 @@ class _DynamicsFile(BaseModel):
     amplifier_lag_s: float | None = Field(None, ge=0, allow_inf_nan=False)
 
 
+_Finite = Annotated[float, Field(allow_inf_nan=False)]
+
+
+class _AsymmetricFile(BaseModel):
+    """``P(q) = q + poly[0] q^2 + ...`` over ``q_range`` (the operators are the file's ``pi``)."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+    poly: list[_Finite] = Field(max_length=6)
+    q_range: list[_Finite] = Field(min_length=2, max_length=2)
+
+    @field_validator("q_range")
+    @classmethod
+    def _q_range(cls, v: list[float]) -> list[float]:
+        if not v[0] < v[1]:
+            raise ValueError(f"must be a (low, high) pair with low < high, got {list(v)}")
+        return v
+
+
+class _CreepFile(BaseModel):
+    """Creep elements (bounds: :mod:`piezo_hil.numerics.creep`)."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+    fractions: list[Annotated[float, Field(ge=0, lt=1, allow_inf_nan=False)]] = Field(min_length=1, max_length=8)
+    time_constants_s: list[Annotated[float, Field(ge=1e-3, le=1e5, allow_inf_nan=False)]] = Field(
+        min_length=1, max_length=8)
+
+    @model_validator(mode="after")
+    def _elements(self) -> "_CreepFile":
+        if len(self.time_constants_s) != len(self.fractions):
+            raise ValueError(f"time_constants_s has {len(self.time_constants_s)} elements and fractions "
+                             f"{len(self.fractions)}; they must match")
+        total = float(np.sum(self.fractions))
+        if not total < 1.0:
+            raise ValueError(f"fractions sum to {total}, must be < 1")
+        return self
+
+
 class _ModelFile(BaseModel):
     model_config = ConfigDict(extra="forbid")
     format: str
@@ -88,6 +162,8 @@ class _ModelFile(BaseModel):
     output_range_um: tuple[float, float]
     gain_um_per_v: float = Field(gt=0)
     provenance: dict = Field(default_factory=dict)
+    asymmetric: _AsymmetricFile | None = None
+    creep: _CreepFile | None = None
 
     @field_validator("format")
     @classmethod
@@ -99,8 +175,8 @@ class _ModelFile(BaseModel):
     @field_validator("version")
     @classmethod
     def _version(cls, v: int) -> int:
-        if v != VERSION:
-            raise ValueError(f"unsupported version {v}; this piezo-hil reads version {VERSION}")
+        if v not in VERSIONS:
+            raise ValueError(f"unsupported version {v}; this piezo-hil reads versions {list(VERSIONS)}")
         return v
 
     @field_validator("input_range_v", "output_range_um")
@@ -111,7 +187,8 @@ class _ModelFile(BaseModel):
         return v
 
 
-_KNOWN_KEYS = frozenset(_ModelFile.model_fields) | frozenset(_PIFile.model_fields) | frozenset(_DynamicsFile.model_fields)
+_KNOWN_KEYS = frozenset().union(*(m.model_fields for m in (_ModelFile, _PIFile, _DynamicsFile, _AsymmetricFile,
+                                                             _CreepFile)))
 
 
 def _pydantic_message(err: ValidationError, source: str, quiet: bool = False) -> str:
@@ -126,10 +203,17 @@ def _pydantic_message(err: ValidationError, source: str, quiet: bool = False) ->
 
 
 def model_to_dict(model: CompensationModel) -> dict:
-    """JSON-ready dict of a model (the file format)."""
+    """JSON-ready dict of a model (the file format; version 1 unless it has asymmetry or creep)."""
+    extra: dict[str, Any] = {}
+    if model.asymmetric is not None:
+        extra["asymmetric"] = {"poly": [float(a) for a in model.asymmetric.poly],
+                               "q_range": [float(q) for q in model.asymmetric.q_range]}
+    if model.creep is not None:
+        extra["creep"] = {"fractions": [float(f) for f in model.creep.fractions],
+                          "time_constants_s": [float(t) for t in model.creep.time_constants_s]}
     return {
         "format": FORMAT,
-        "version": VERSION,
+        "version": VERSION if extra else 1,
         "pi": {
             "thresholds": [float(x) for x in model.pi.thresholds],
             "weights": [float(x) for x in model.pi.weights],
@@ -144,6 +228,7 @@ def model_to_dict(model: CompensationModel) -> dict:
         "output_range_um": [float(x) for x in model.output_range_um],
         "gain_um_per_v": float(model.gain_um_per_v),
         "provenance": dict(model.provenance),
+        **extra,
     }
 
 
@@ -158,7 +243,9 @@ def model_from_dict(data: Any, source: str = "model", quiet: bool = False) -> Co
         Naming the field, the value and the bound, for a malformed file or a PI
         model with no inverse.
     """
+    from piezo_hil.numerics.creep import CreepModel
     from piezo_hil.numerics.dynamics import SecondOrder
+    from piezo_hil.numerics.gpi import AsymmetricPIModel
     from piezo_hil.numerics.hysteresis import PIModel
 
     try:
@@ -169,6 +256,9 @@ def model_from_dict(data: Any, source: str = "model", quiet: bool = False) -> Co
         pi = PIModel(np.asarray(f.pi.thresholds), np.asarray(f.pi.weights))
         pi.inverse()  # a model the loop cannot invert is refused at load, not in the loop
         dyn = SecondOrder(f.dynamics.omega_n_rad_s, f.dynamics.zeta, f.dynamics.gain)
+        asym = None if f.asymmetric is None else AsymmetricPIModel(pi, tuple(f.asymmetric.poly),
+                                                                   tuple(f.asymmetric.q_range))
+        creep = None if f.creep is None else CreepModel(tuple(f.creep.fractions), tuple(f.creep.time_constants_s))
     except ModelError as err:
         raise ConfigError(f"{source}: {err}") from None
     return CompensationModel(
@@ -179,6 +269,8 @@ def model_from_dict(data: Any, source: str = "model", quiet: bool = False) -> Co
         gain_um_per_v=f.gain_um_per_v,
         provenance=f.provenance,
         amplifier_lag_s=f.dynamics.amplifier_lag_s,
+        asymmetric=asym,
+        creep=creep,
     )
 
 
