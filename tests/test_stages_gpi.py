@@ -12,8 +12,11 @@ from piezo_hil.stages.gpi import (
     AsymmetricPIInverseStage,
     _gpi_inverse_kernel_py,
     _poly_inverse_kernel_py,
+    _poly_kernel_py,
     gpi_inverse_kernel,
     poly_inverse_kernel,
+    poly_kernel,
+    poly_pack,
 )
 
 
@@ -41,26 +44,58 @@ def test_stage_equals_numerics_and_direct_model_returns_input(poly, seed):
 
 
 @pytest.mark.parametrize("kernel", [poly_inverse_kernel, _poly_inverse_kernel_py], ids=["numba", "python"])
-def test_poly_inverse_residual_is_machine_precision(kernel):
-    m = model((-0.002, 3e-4, 1e-6))
-    stage = AsymmetricPIInverseStage(m)
-    y = np.linspace(-40.0, 40.0, 20001)
+@pytest.mark.parametrize("poly", [(), (0.0015,), (-0.01,), (0.0015, 1e-4), (-0.002, 3e-4, 1e-6), (0.004, -1e-4, 2e-6, 1e-8)])
+def test_poly_inverse_residual_is_machine_precision(kernel, poly):
+    m = model(poly)
+    pp = poly_pack(m)
+    y = np.concatenate((np.linspace(-40.0, 40.0, 20001), np.random.default_rng(1).uniform(-30, 30, 5000)))
     q = np.empty_like(y)
-    kernel(y, stage._coeffs, stage._ends, q)
+    kernel(y, pp, q)
     assert np.abs(m.output_poly(q) - y).max() <= 1e-12 * 40.0
+    np.testing.assert_allclose(q, m.inverse_output(y), rtol=0, atol=1e-12 * 40.0)  # the bracketed Newton's answer
+
+
+@pytest.mark.parametrize("kernel", [poly_kernel, _poly_kernel_py], ids=["numba", "python"])
+@pytest.mark.parametrize("poly", [(), (0.0015,), (-0.002, 3e-4, 1e-6)])
+def test_poly_kernel_is_the_models_output_polynomial(kernel, poly):
+    m = model(poly)
+    q = np.linspace(-40.0, 40.0, 4001)
+    out = np.empty_like(q)
+    kernel(q, poly_pack(m), out)
+    np.testing.assert_allclose(out, m.output_poly(q), rtol=0, atol=1e-12)
+    back = np.empty_like(q)
+    poly_inverse_kernel(out, poly_pack(m), back)
+    np.testing.assert_allclose(back, q, rtol=0, atol=1e-9)  # inverse after direct: the input back
+
+
+def test_the_pack_uses_the_analytic_inverse_where_there_is_one_and_a_checked_table_else():
+    assert poly_pack(model(()))[0] == 1.0 and poly_pack(model((0.0015,)))[0] == 2.0
+    pp = poly_pack(model((-0.002, 3e-4, 1e-6)))
+    m = int(pp[8])
+    assert pp[0] == 3.0 and 1 <= pp[7] <= 4 and int(pp[9 + m + 1]) >= 65 and pp.shape[0] == 9 + m + 2 + int(pp[9 + m + 1])
+
+
+def test_a_nearly_flat_polynomial_is_refused_at_build_time():
+    # P'(q) = 1 - 2 c q + 3 d q^2 has its minimum 1 - c^2 / (3 d) = 1e-10 at q = 18.3, inside the range:
+    # P^-1 has a cube-root corner there that no table plus a few Newton steps makes exact
+    d = 1e-3
+    c = np.sqrt(3.0 * d * (1.0 - 1e-10))
+    m = AsymmetricPIModel(model().pi, (-c, d), (-25.0, 25.0))
+    with pytest.raises(ModelError, match=r"AsymmetricPIModel.poly: P\^-1 not within 1e-12 .*nearly flat"):
+        poly_pack(m)
 
 
 def test_numba_and_python_kernels_agree():
     m = model()
     stage = AsymmetricPIInverseStage(m)
-    (rhz,) = stage._pi.kernel_args
+    pp, rhz = stage.kernel_args
     y = desired()
     out_a, out_b = np.empty_like(y), np.empty_like(y)
-    za, zb = rhz[2].copy(), rhz[2].copy()
-    gpi_inverse_kernel(y, stage._coeffs, stage._ends, rhz[0].copy(), rhz[1].copy(), za, out_a)
-    _gpi_inverse_kernel_py(y, stage._coeffs, stage._ends, rhz[0].copy(), rhz[1].copy(), zb, out_b)
+    ra, rb = rhz.copy(), rhz.copy()
+    gpi_inverse_kernel(y, pp, ra, out_a)
+    _gpi_inverse_kernel_py(y, pp, rb, out_b)
     np.testing.assert_allclose(out_a, out_b, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(za, zb, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(ra, rb, rtol=0, atol=1e-12)
 
 
 def test_block_equals_sample_by_sample_and_in_place():
