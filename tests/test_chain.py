@@ -22,7 +22,9 @@ from piezo_hil.numerics.hysteresis import PIModel
 from piezo_hil.stages.reference import ReferenceGenerator
 from piezo_hil.stages.reference import sine_program
 from piezo_hil.numerics.shaping import shaper
-from piezo_hil.stages import LimiterStage, PIStage, ShaperStage
+from piezo_hil.stages import LimiterStage, ShaperStage
+from piezo_hil.stages.compensator import Compensator
+from piezo_hil.stages.tracker import Tracker
 
 FS = 20_000.0
 N = 20
@@ -32,20 +34,17 @@ MODEL = PIModel(np.array([0.0, 5.0, 10.0, 15.0, 20.0, 25.0]), np.array([0.24, 0.
 def stages(v_max: float = 45.0, slew: float = 400_000.0):
     ref = ReferenceGenerator(FS, (-15.0, 12.0), T.FLAG_REFERENCE_LIMITED)
     ref.start(sine_program(14.0, 150.0, 0.0, 3.0, FS), 40)  # clipped at 12 um: reference_limited flags
-    return (ref, ShaperStage(shaper("zvd", 3092.0, 0.029), FS), PIStage.inverse_of(MODEL),
+    return (ref, ShaperStage(shaper("zvd", 3092.0, 0.029), FS), Compensator(MODEL, FS),
             LimiterStage(-v_max, v_max, slew, FS, clamped_flag=T.FLAG_VOLTAGE_CLAMPED, slew_flag=T.FLAG_SLEW_LIMITED),
-            PIStage(MODEL))
+            Tracker(MODEL, FS))
 
 
-def separate(ref_gen, shp, pi, inv_gain, lim, tracker, k, base, out):
+def separate(ref_gen, shp, comp, lim, tracker, k, base, out):
     """The loop's old per-stage calls."""
     ref, shaped, vcmd, volt, track, flags = out
     ref_gen.generate(k, ref, flags, base)
     shp.process(ref, shaped)
-    if pi is not None:
-        pi.process(shaped, vcmd)
-    else:
-        np.multiply(shaped, inv_gain, out=vcmd)
+    comp.process(shaped, vcmd)
     lim.process(vcmd, volt, flags)
     tracker.process(volt, track)
 
@@ -56,7 +55,7 @@ def buffers():
 
 def fused_outputs(out, scratch, tracker):
     """(ref, shaped, vcmd, volt, track, flags), the middle two from the scratch."""
-    m = tracker.state.shape[0]
+    m = tracker.save_size
     ref, shaped, volt, flags = out
     return [ref, shaped, scratch[1 + m:1 + m + N], volt, scratch[1 + m + N:1 + m + 2 * N], flags]
 
@@ -64,14 +63,15 @@ def fused_outputs(out, scratch, tracker):
 @pytest.mark.parametrize("compensate", [True, False], ids=["pi_inverse", "gain"])
 def test_compensate_block_equals_the_stages_one_after_the_other(compensate):
     a, b = stages(v_max=20.0, slew=25_000.0), stages(v_max=20.0, slew=25_000.0)  # clamps and slew limits act
+    if not compensate:
+        a, b = (x[:2] + (Compensator(0.375, FS),) + x[3:] for x in (a, b))
     scratch = chain_scratch(N, a[4])
     seen_flags = 0
     for k in range(40, 40 + 60 * N, N):
         out, ref = [np.zeros(N), np.zeros(N), np.zeros(N), np.zeros(N, np.uint8)], buffers()
-        compensate_block(a[0], a[1], a[2] if compensate else None, 1 / 0.375, a[3], a[4], k, T.FLAG_ARMED,
-                         *out, scratch)
+        compensate_block(a[0], a[1], a[2], a[3], a[4], k, T.FLAG_ARMED, *out, scratch)
         fused = fused_outputs(out, scratch, a[4])
-        separate(b[0], b[1], b[2] if compensate else None, 1 / 0.375, b[3], b[4], k, T.FLAG_ARMED, ref)
+        separate(b[0], b[1], b[2], b[3], b[4], k, T.FLAG_ARMED, ref)
         for x, y in zip(fused, ref):
             np.testing.assert_array_equal(x, y)
         seen_flags |= int(np.bitwise_or.reduce(fused[5]))
@@ -85,12 +85,14 @@ def test_numba_kernels_equal_their_python_functions():
     results = []
     for chain, output in ((chain_kernel, output_kernel), (_chain_kernel_py, _output_kernel_py)):
         ref_gen, shp, pi, lim, tracker = stages()
+        gain = Compensator(0.4, FS)
         scratch = chain_scratch(N, tracker)
         out = []
         for i, k in enumerate(range(40, 40 + 30 * N, N)):
             ref, shaped, volt, flags = np.zeros(N), np.zeros(N), np.zeros(N), np.zeros(N, np.uint8)
-            chain(*ref_gen.kernel_args, k - ref_gen.start_sample, T.FLAG_ARMED, *shp.kernel_args, i % 2 == 0,
-                  *pi.kernel_args, 2.5, *lim.kernel_args, *tracker.kernel_args, ref, shaped, volt, flags, scratch)
+            comp = pi if i % 2 == 0 else gain
+            chain(*ref_gen.kernel_args, k - ref_gen.start_sample, T.FLAG_ARMED, *shp.kernel_args,
+                  *comp.kernel_args, *lim.kernel_args, *tracker.kernel_args, ref, shaped, volt, flags, scratch)
             s1 = scratch.copy()
             vcmd2, volt2, flags2 = np.full(N, -3.0), np.zeros(N), np.zeros(N, np.uint8)
             output(vcmd2, *lim.kernel_args, *tracker.kernel_args, volt2, flags2, scratch)
@@ -127,8 +129,8 @@ def test_a_bumpless_transfer_adds_a_raised_cosine_to_the_compensator_input(chain
     for k in range(40, 40 + 5 * N, N):
         for (ref_gen, shp, pi, lim, tracker), scratch, keep in ((a, sa, got), (b, sb, plain)):
             ref, shaped, volt, flags = np.zeros(N), np.zeros(N), np.zeros(N), np.zeros(N, np.uint8)
-            chain(*ref_gen.kernel_args, k - ref_gen.start_sample, T.FLAG_ARMED, *shp.kernel_args, True,
-                  *pi.kernel_args, 2.5, *lim.kernel_args, *tracker.kernel_args, ref, shaped, volt, flags, scratch)
+            chain(*ref_gen.kernel_args, k - ref_gen.start_sample, T.FLAG_ARMED, *shp.kernel_args,
+                  *pi.kernel_args, *lim.kernel_args, *tracker.kernel_args, ref, shaped, volt, flags, scratch)
             keep.append((shaped, volt))
     shaped_a, volt_a = (np.concatenate([g[i] for g in got]) for i in (0, 1))
     shaped_b = np.concatenate([p[0] for p in plain])
@@ -149,8 +151,8 @@ def test_a_non_finite_stage_output_is_reported_with_its_index(kernel, where):
     ref_gen, shp, pi, lim, tracker = stages()
     scratch = chain_scratch(N, tracker)
     ref, shaped, volt, flags = np.zeros(N), np.zeros(N), np.zeros(N), np.zeros(N, np.uint8)
-    args = lambda k: (*ref_gen.kernel_args, k - ref_gen.start_sample, T.FLAG_ARMED, *shp.kernel_args, True,  # noqa: E731
-                      *pi.kernel_args, 2.5, *lim.kernel_args, *tracker.kernel_args, ref, shaped, volt, flags, scratch)
+    args = lambda k: (*ref_gen.kernel_args, k - ref_gen.start_sample, T.FLAG_ARMED, *shp.kernel_args,  # noqa: E731
+                      *pi.kernel_args, *lim.kernel_args, *tracker.kernel_args, ref, shaped, volt, flags, scratch)
     assert kernel(*args(40)) == -1
     taps = shp.kernel_args[0].shape[0] - 1
     if where == "shaper_ring":
@@ -158,7 +160,7 @@ def test_a_non_finite_stage_output_is_reported_with_its_index(kernel, where):
     elif where == "shaper_weight":
         shp.kernel_args[1][0] = np.nan
     else:
-        pi.kernel_args[0][1, 0] = np.nan  # a weight of the inverse: the commanded voltage is nan
+        pi.kernel_args[1][1, 0] = np.nan  # a weight of the inverse: the commanded voltage is nan
     assert kernel(*args(40 + N)) == 0
     assert np.all(np.isfinite(volt)), "the limiter never passes a non-finite value"
     assert np.all(volt == volt[0]), "it holds the last finite voltage"
@@ -168,6 +170,8 @@ def test_compensate_block_returns_the_first_non_finite_index():
     ref_gen, shp, pi, lim, tracker = stages()
     scratch = chain_scratch(N, tracker)
     out = [np.zeros(N), np.zeros(N), np.zeros(N), np.zeros(N, np.uint8)]
-    assert compensate_block(ref_gen, shp, pi, 2.5, lim, tracker, 40, T.FLAG_ARMED, *out, scratch) == -1
-    assert compensate_block(ref_gen, shp, None, np.nan, lim, tracker, 40 + N, T.FLAG_ARMED, *out, scratch) == 0
+    assert compensate_block(ref_gen, shp, pi, lim, tracker, 40, T.FLAG_ARMED, *out, scratch) == -1
+    gain = Compensator(0.4, FS)
+    gain.kernel_args[0][1] = np.nan  # 1 / gain
+    assert compensate_block(ref_gen, shp, gain, lim, tracker, 40 + N, T.FLAG_ARMED, *out, scratch) == 0
     assert np.all(np.isfinite(out[2]))

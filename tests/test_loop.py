@@ -627,7 +627,7 @@ def test_switching_hysteresis_compensation_while_armed_is_bumpless(before, after
     from piezo_hil.paths import config_path
 
     model = load_model(config_path("model_sim.json"))
-    loop, sink = make_loop({"compensation": {"hysteresis_compensation": before, "shaper": "zvd"}}, model=model)
+    loop, sink = make_loop({"compensation": {"hysteresis_compensation": before, "shaper": "zvd", "chain": "paper"}}, model=model)
     with running(loop):
         send(loop, {"type": "arm"})
         sine = send(loop, {"type": "sine", "amplitude_um": 15.0, "frequency_hz": 5.0, "cycles": 1.25})

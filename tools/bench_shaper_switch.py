@@ -33,7 +33,6 @@ from piezo_hil.edges.config import config_from_dict  # noqa: E402
 from piezo_hil.loop import ControlLoop  # noqa: E402
 from piezo_hil.edges.modelfile import load_model  # noqa: E402
 from piezo_hil.numerics.shaping import SHAPERS  # noqa: E402
-from piezo_hil.stages import PIStage  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -72,11 +71,11 @@ def main() -> int:
                          "prepare_first_us": first_us, "prepare_us": prepare_us, "loop_thread_us": swap_us})
     # baseline: one armed block through the fused chain, as the loop computes it
     ref, shaped, volt, flags = np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n, np.uint8)
-    pi = PIStage.inverse_of(model.pi)
+    comp = loop._comp.compensator()
     k = [0]
 
     def block():
-        compensate_block(loop._refgen, loop._shaper_stage, pi, 1.0, loop._limiter, loop._tracker, k[0],
+        compensate_block(loop._refgen, loop._shaper_stage, comp, loop._limiter, loop._tracker, k[0],
                          T.FLAG_ARMED, ref, shaped, volt, flags, loop._scratch)
         k[0] += n
 

@@ -373,10 +373,12 @@ class ShaperCommand(_Command):
 
 
 class HysteresisCompensation(_Command):
-    """Enable the PI inverse (true) or use the linear gain ``1 / gain_um_per_v`` (false)."""
+    """Enable the PI inverse (true) or use the linear gain ``1 / gain_um_per_v`` (false); ``chain``
+    (optional) selects the paper's chain or the full one (``compensation.chain``)."""
 
     type: Literal["hysteresis_compensation"]
     enabled: bool
+    chain: Literal["paper", "full"] | None = None
 
 
 class RunStart(_Command):

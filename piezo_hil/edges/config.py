@@ -237,9 +237,13 @@ class CompensationConfig(_Section):
     the bounds of a shaper command: :meth:`piezo_hil.commands.CommandLimits.for_model`).
     ``max_shaper_delay_ms`` bounds every shaper's duration, and sizes its input history;
     default 8 periods of the model's resonance (16 ms at 492 Hz).
+    ``chain``: ``"full"`` (default) compensates with every stage the model has (lag model, creep
+    inverse, asymmetric or classical PI inverse, lag inverse); ``"paper"`` with the paper's chain
+    (shaper -> classical PI inverse -> limiter). The ``hysteresis_compensation`` command switches it.
     """
 
     shaper: str = Field("zvd", min_length=1)
+    chain: Literal["paper", "full"] = "full"
     omega_n_rad_s: float | None = Field(None, gt=0)
     zeta: float | None = Field(None, ge=0, lt=1)
     hysteresis_compensation: bool = True

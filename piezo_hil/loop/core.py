@@ -129,8 +129,9 @@ class ControlLoop:
 
     # ------------------------------------------------------------------ model and shaper
 
-    def _install_model(self, model: CompensationModel, path: str | None, state: np.ndarray | None = None) -> None:
-        self._comp.install(model, path, state, self._sample)
+    def _install_model(self, model: CompensationModel, path: str | None, state: np.ndarray | None,
+                       chains) -> None:
+        self._comp.install(model, path, state, self._sample, chains)
         self._sensor.set_envelope(model.output_range_um)
 
     @property
@@ -336,7 +337,7 @@ class ControlLoop:
         # the stages in one numba call (piezo_hil.chain); the tracker advances with the limiter,
         # and both are taken back if the driver refuses the block
         if self._armed:
-            bad = compensate_block(c.refgen, c.shaper_stage, c.pi, c.inv_gain, c.limiter, c.tracker, k,
+            bad = compensate_block(c.refgen, c.shaper_stage, c.active, c.limiter, c.tracker, k,
                                    T.FLAG_ARMED | late_flag, ref, shaped, volt, flags, scratch)
             if bad >= 0:
                 faults.non_finite(self, k, bad, rows)  # the block becomes the start of the ramp to 0 V

@@ -32,10 +32,11 @@ from piezo_hil.edges.modelfile import load_model
 from piezo_hil.stages.reference import hold_program
 from piezo_hil.stages.reference import sine_program
 from piezo_hil.stages.reference import trajectory_program
-from piezo_hil.stages import PIStage, ShaperStage
+from piezo_hil.stages import ShaperStage
 from piezo_hil.stages.chain import start_transfer
 from piezo_hil.stages.pi import carry_play_state
 from piezo_hil.loop import faults, ramp
+from piezo_hil.loop.models import Chains, build_chains
 from piezo_hil.loop.inbox import PendingCommand, cancelled_reply
 from piezo_hil.loop.runs import PreparedRun
 from piezo_hil.loop.stats import driver_health, model_info, shaper_info
@@ -54,12 +55,13 @@ class Handler(NamedTuple):
 
 
 class PreparedModel:
-    """A model file read and checked for ``reload_model``, with the shaper designed for it."""
+    """A model file read and checked for ``reload_model``, with the shaper designed and the chains built for it."""
 
-    __slots__ = ("model", "path", "stage", "shaper_key")
+    __slots__ = ("model", "path", "stage", "shaper_key", "chains")
 
-    def __init__(self, model: CompensationModel, path: str, stage: ShaperStage, shaper_key: tuple) -> None:
-        self.model, self.path, self.stage, self.shaper_key = model, path, stage, shaper_key
+    def __init__(self, model: CompensationModel, path: str, stage: ShaperStage, shaper_key: tuple,
+                 chains: Chains) -> None:
+        self.model, self.path, self.stage, self.shaper_key, self.chains = model, path, stage, shaper_key, chains
 
 
 def _refuse_unless_armed(loop: ControlLoop) -> None:
@@ -134,14 +136,14 @@ def _apply_arm(loop: ControlLoop, cmd: Arm, prepared: PreparedRun | None, k: int
         raise CommandError(refusal)
     # bumpless: start the reference where the model says the actuator rests, the
     # compensator from the matching state, so the first voltage is the current one
-    z = loop._comp.tracker.state
-    lo, hi = loop._comp.refgen.range_um
-    start = min(max(loop._comp.tracker.output(), lo), hi) if loop._comp.hyst else min(max(0.0, lo), hi)
-    pi = PIStage.inverse_of(loop._comp.model.pi, z) if loop._comp.hyst else None
+    comp = loop._comp
+    lo, hi = comp.refgen.range_um
+    start = min(max(comp.tracker.output(), lo), hi) if comp.hyst else min(max(0.0, lo), hi)
     path = ramp.open_run(loop, label, k, prepared)  # RecordingError: refused, nothing changed
     loop._runs.session_label = label
-    loop._comp.pi = pi
-    start_transfer(loop._comp.scratch, 0.0, 0)  # the chain starts bumpless: no transfer left from before
+    # the compensator's input that gives the voltage sent last fades to the reference (0 if equal)
+    offset = comp.take_over(comp.compensator()) - start
+    start_transfer(comp.scratch, offset, comp.transfer_n if offset != 0.0 else 0)
     loop._comp.refgen.start(hold_program(start), k)
     loop._comp.shaper_stage.reset(start)
     loop._sensor.restart()
@@ -210,19 +212,18 @@ def _apply_shaper(loop: ControlLoop, cmd: ShaperCommand, stage: ShaperStage, k: 
 
 
 def _apply_hysteresis(loop: ControlLoop, cmd: HysteresisCompensation, prepared: None, k: int) -> dict[str, Any]:
+    comp = loop._comp
     transfer: dict[str, Any] = {}
-    if loop._armed and cmd.enabled != loop._comp.hyst:
-        # bumpless: the new compensator's input starts where it gives the voltage on the
-        # actuator now (the inverse from the matched state maps the tracked deflection to
-        # it), then fades to the shaped reference (piezo_hil.chain)
-        model, tracker = loop._comp.model, loop._comp.tracker
-        pi = PIStage.inverse_of(model.pi, tracker.state) if cmd.enabled else None
-        now_um = tracker.output() if cmd.enabled else loop._comp.limiter.last_v * model.gain_um_per_v
-        loop._comp.pi = pi
-        transfer = loop._comp.bumpless(now_um)
-    loop._comp.hyst = cmd.enabled
-    loop._event(k, "hysteresis_compensation", enabled=cmd.enabled, **transfer)
-    return {"enabled": cmd.enabled, **transfer}
+    chain = comp.chain if cmd.chain is None else cmd.chain
+    if loop._armed and (cmd.enabled, chain) != (comp.hyst, comp.chain):
+        # bumpless: the new compensator (built with the model) is matched to the tracker, its
+        # input starts where it gives the voltage on the actuator now, then fades to the
+        # shaped reference (piezo_hil.stages.chain)
+        transfer = comp.bumpless(comp.take_over(comp.compensator(chain, cmd.enabled)))
+    comp.hyst, comp.chain = cmd.enabled, chain
+    stages = list(comp.compensator().stages)
+    loop._event(k, "hysteresis_compensation", enabled=cmd.enabled, chain=chain, stages=stages, **transfer)
+    return {"enabled": cmd.enabled, "chain": chain, "stages": stages, **transfer}
 
 
 def _prepare_reload(loop: ControlLoop, cmd: ReloadModel) -> PreparedModel:
@@ -232,7 +233,7 @@ def _prepare_reload(loop: ControlLoop, cmd: ReloadModel) -> PreparedModel:
                        bound="commands.max_model_bytes", quiet=True, shown=cmd.path)
     name, override = loop._comp.shaper_stage.shaper.name, loop._comp.shaper_override
     stage = loop._comp.stage_for(name, *override, model=model)
-    return PreparedModel(model, str(path), stage, (name, override))
+    return PreparedModel(model, str(path), stage, (name, override), build_chains(model, loop._fs))
 
 
 def _apply_reload(loop: ControlLoop, cmd: ReloadModel, prepared: PreparedModel, k: int) -> dict[str, Any]:
@@ -242,7 +243,7 @@ def _apply_reload(loop: ControlLoop, cmd: ReloadModel, prepared: PreparedModel, 
     # what can fail comes first, so a refused reload changes nothing
     model = prepared.model
     state = carry_play_state(loop._comp.model.pi.thresholds, loop._comp.tracker.state, model.pi.thresholds)
-    loop._install_model(model, prepared.path, state)
+    loop._install_model(model, prepared.path, state, prepared.chains)
     loop._comp.shaper_stage = prepared.stage
     loop._comp.shaper_stage.reset(loop._comp.hold_ref)
     loop._event(k, "reload_model", path=prepared.path)

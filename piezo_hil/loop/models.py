@@ -1,4 +1,5 @@
-"""The model side of the loop: command bounds for a model, shaper stages within them, the model folder.
+"""The model side of the loop: command bounds for a model, shaper stages within them, the chains
+built for a model (:func:`build_chains`), the model folder.
 
 Everything here allocates or reads files: it runs off the loop thread (at start-up or
 while a command is prepared), never in a block.
@@ -17,8 +18,42 @@ from piezo_hil.edges.modelfile import CompensationModel
 from piezo_hil.numerics.shaping import shaper
 from piezo_hil.numerics.shaping import shaper_names
 from piezo_hil.stages import ShaperStage
+from piezo_hil.stages.compensator import Compensator
+from piezo_hil.stages.tracker import Tracker
 
-__all__ = ["ModelFolder", "limits_for", "shaper_stage_for"]
+__all__ = ["ModelFolder", "Chains", "CHAINS", "build_chains", "limits_for", "shaper_stage_for"]
+
+CHAINS = ("paper", "full")
+"""The compensation chains: the paper's (shaper -> PI inverse -> limiter) and the full one (every
+stage the model has: lag model, creep inverse, asymmetric or classical PI inverse, lag inverse)."""
+
+
+class Chains:
+    """Everything the loop compensates ``model`` with, built once (off the loop thread).
+
+    ``tracker`` runs the model's whole direct part (lag, PI, P, creep: those it has) whatever the
+    chain; ``compensators[(chain, hysteresis_on)]`` are the four compensators a command may switch
+    between while armed, each matched to the tracker when it takes over (no allocation then).
+    """
+
+    __slots__ = ("model", "tracker", "compensators")
+
+    def __init__(self, model: CompensationModel, fs: float) -> None:
+        lag = model.amplifier_lag_s if model.amplifier_lag_s else None  # 0 or None: no lag
+        self.model = model
+        self.tracker = Tracker(model.pi, fs, asymmetric=model.asymmetric, creep=model.creep, lag_s=lag)
+        full = model.asymmetric if model.asymmetric is not None else model.pi
+        self.compensators = {
+            ("paper", True): Compensator(model.pi, fs),
+            ("paper", False): Compensator(float(model.gain_um_per_v), fs),
+            ("full", True): Compensator(full, fs, creep=model.creep, lag_s=lag),
+            ("full", False): Compensator(float(model.gain_um_per_v), fs, creep=model.creep, lag_s=lag),
+        }
+
+
+def build_chains(model: CompensationModel, fs: float) -> Chains:
+    """The tracker and the compensators for ``model`` at ``fs`` (Hz). Raises ModelError (a part that cannot be built)."""
+    return Chains(model, fs)
 
 
 def limits_for(config: DaemonConfig, model: CompensationModel) -> tuple[CommandLimits, int]:

@@ -45,7 +45,7 @@ def start_ramp(loop: ControlLoop, start: int) -> None:
     """Leave the chain: from sample ``start`` the output ramps from its voltage to 0 V."""
     comp = loop._comp
     loop._armed = False
-    comp.pi = None
+    comp.active = None
     comp.hold_ref = comp.refgen.last_um
     shaped = float(loop._cur[1][-1])
     comp.hold_shaped = shaped if math.isfinite(shaped) else comp.hold_ref
@@ -91,5 +91,5 @@ def open_run(loop: ControlLoop, label: str, k: int, prepared: PreparedRun | None
     # The settings in force when the run opens, so a run cut by run_start is analysable alone.
     stage = loop._comp.shaper_stage
     loop._event(k, "run_open", label=label, shaper=shaper_info(stage.shaper, stage),
-                hysteresis_compensation=loop._comp.hyst)
+                hysteresis_compensation=loop._comp.hyst, chain=loop._comp.chain)
     return path

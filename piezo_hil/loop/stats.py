@@ -108,6 +108,7 @@ def loop_status(loop: ControlLoop) -> dict[str, Any]:
         "time": time.time(),
         "shaper": shaper_info(stage.shaper, stage),
         "hysteresis_compensation": loop._comp.hyst,
+        "chain": {"name": loop._comp.chain, "stages": list(loop._comp.compensator().stages)},
         "model": model_info(loop.model, loop._comp.model_path),
         "reference": {**refgen.program.description, "start_sample": refgen.start_sample,
                       "value_um": float(refgen.last_um)},

@@ -1,5 +1,10 @@
-"""The loop's per-block chain in one numba call: reference -> shaper -> PI inverse (or
-1/gain) -> limiter -> actuator tracker.
+"""The loop's per-block chain in one numba call: reference -> shaper -> compensator -> limiter ->
+actuator tracker.
+
+The compensator (:mod:`piezo_hil.stages.compensator`) is the paper's (the PI inverse, or
+1/gain) or the full chain that follows the physics ([lag model] -> [creep inverse] ->
+hysteresis inverse -> [lag inverse]); the tracker (:mod:`piezo_hil.stages.tracker`) runs the
+direct model ([lag] -> PI -> [P] -> [creep]) on the limited voltage.
 
 Called per 20-sample block, each stage's numba call costs about 0.2 us plus 65 ns per array
 argument, and its Python method as much again: 4 to 5 us per block for the five stages,
@@ -9,23 +14,24 @@ as ``kernel_args`` (updated in place, never replaced) and run the stages' own ke
 order, so the result is the stages' result, sample for sample.
 
 Each array argument costs about 65 ns to pass, so the stages expose their arrays packed
-(the shaper's in two, the PI stages' as the rows of one, the limiter's parameters with its
-state) and the kernels' scratch (commanded voltage, tracker output) is one array.
+(the shaper's in two, the compensator's and the tracker's in two each: the PI's rows and one
+array for every other stage, the limiter's parameters with its state) and the kernels' scratch
+(commanded voltage, tracker output) is one array.
 
-The tracker (the direct PI model, following the actuator's operator state) runs before the
-driver gets the block; the scratch keeps the limiter's and the tracker's state from before
-the block, so a block the driver refused can be taken back (:func:`undo_block`).
+The tracker runs before the driver gets the block; the scratch keeps the limiter's and the
+tracker's state from before the block, so a block the driver refused can be taken back
+(:func:`undo_block`).
 
 Bumpless transfer (:func:`start_transfer`): when the compensator changes while armed (PI
-inverse on or off), the new one would map the same shaped reference to another voltage (6.8 V
-in one sample after a 15 um sine). Its input starts instead at the deflection that makes it
-give the voltage on the actuator now (the tracked deflection for the PI inverse from the
-matched state, ``v gain`` for the linear gain), and the offset to the shaped reference fades
+inverse on or off, paper or full chain), the new one would map the same shaped reference to
+another voltage (6.8 V in one sample after a 15 um sine). Its input starts instead where it
+gives the voltage on the actuator now (:meth:`~piezo_hil.stages.compensator.Compensator.transfer`
+matches its states to the tracker's and returns that input), and the offset to the shaped reference fades
 out as a raised cosine, ``offset (1 + cos(pi j / n)) / 2`` at sample ``j < n``: the first
 voltage is the last one plus the usual per-sample change, the slope is continuous at both
 ends, and over ``n`` samples of ``N`` resonance periods the residual vibration is about
 ``1 / (N^2 - 1)`` of the offset. The shaped signal the loop hands on includes the offset (it
-is the compensator's input), so ``P(voltage) = shaped`` holds throughout.
+is the compensator's input), so the model maps the voltage to the shaped signal throughout.
 """
 
 from __future__ import annotations
@@ -35,22 +41,21 @@ import math
 import numpy as np
 from numba import njit
 
+from piezo_hil.stages import LimiterStage, ShaperStage
+from piezo_hil.stages.compensator import Compensator, compensator_kernel
+from piezo_hil.stages.limiter import limiter_kernel
 from piezo_hil.stages.reference import ReferenceGenerator
 from piezo_hil.stages.reference import reference_kernel
-from piezo_hil.stages import LimiterStage, PIStage, ShaperStage
-from piezo_hil.stages.limiter import limiter_kernel
-from piezo_hil.stages.pi import pi_kernel
 from piezo_hil.stages.shaper import shaper_kernel
+from piezo_hil.stages.tracker import Tracker, restore_kernel, save_kernel, tracker_kernel
 
 __all__ = ["chain_kernel", "output_kernel", "chain_scratch", "compensate_block", "output_block", "undo_block",
-           "start_transfer", "transfer_left"]
+           "start_transfer", "transfer_left", "vcmd_offset"]
 
 _TRANSFER = 3  # the scratch's last values: [offset (um), samples done, samples in the transfer]
 
-_NO_PI = (np.zeros((3, 1)),)  # a typed placeholder when the compensator is 1/gain
 
-
-def _output_kernel_py(vcmd, limiter_params, clamped_flag, slew_flag, tracker, volt, flags, scratch):
+def _output_kernel_py(vcmd, limiter_params, clamped_flag, slew_flag, tp, trhz, volt, flags, scratch):
     """Limiter then tracker over one block, keeping their previous state.
 
     Parameters
@@ -60,34 +65,31 @@ def _output_kernel_py(vcmd, limiter_params, clamped_flag, slew_flag, tracker, vo
     limiter_params, clamped_flag, slew_flag
         :class:`~piezo_hil.stages.LimiterStage` ``kernel_args``: ``[v_min, v_max, max_step,
         last output]`` (the last is updated) and the flag bits.
-    tracker : ndarray, float64, shape (3, M)
-        The tracker's thresholds, weights and operator state (updated), :class:`~piezo_hil.stages.PIStage`
-        ``kernel_args``.
+    tp, trhz : ndarray
+        :class:`~piezo_hil.stages.tracker.Tracker` ``kernel_args`` (updated).
     volt : ndarray, float64, shape (N,)
         Receives the limited voltage (V).
     flags : ndarray, uint8, shape (N,)
         OR-ed with the limiter's bits.
-    scratch : ndarray, float64, shape (1 + M + 2 N,)
+    scratch : ndarray, float64
         From :func:`chain_scratch`: receives the limiter's and the tracker's state from before
-        the block (``[0]``, ``[1:1 + M]``), then room for the commanded voltage and the
+        the block (``[0]``, ``[1:1 + S]``), then room for the commanded voltage and the
         tracker's output (um).
     """
     n = volt.shape[0]
-    m = tracker.shape[1]
+    s = tp.shape[0] + trhz.shape[1]
     scratch[0] = limiter_params[3]
-    for i in range(m):
-        scratch[1 + i] = tracker[2, i]
+    save_kernel(tp, trhz, scratch[1:1 + s])
     limiter_kernel(vcmd, limiter_params[0], limiter_params[1], limiter_params[2], limiter_params[3:],
                    clamped_flag, slew_flag, volt, flags)
-    pi_kernel(volt, tracker[0], tracker[1], tracker[2], scratch[1 + m + n:1 + m + 2 * n])
+    tracker_kernel(volt, tp, trhz, scratch[1 + s + n:1 + s + 2 * n])
 
 
 output_kernel = njit(cache=True)(_output_kernel_py)
 
 
 def _chain_kernel_py(ref_kind, ref_params, ref_table, ref_lo, ref_hi, ref_flag, j0, base_flags,
-                     shaper_ints, shaper_floats, use_pi, pi_inverse, inv_gain,
-                     limiter_params, clamped_flag, slew_flag, tracker,
+                     shaper_ints, shaper_floats, cp, crhz, limiter_params, clamped_flag, slew_flag, tp, trhz,
                      ref, shaped, volt, flags, scratch):
     """The armed block: reference (um) -> shaped (um) -> commanded (V) -> limited (V) -> tracked.
 
@@ -99,10 +101,9 @@ def _chain_kernel_py(ref_kind, ref_params, ref_table, ref_lo, ref_hi, ref_flag, 
     shaper_ints, shaper_floats : ndarray
         :class:`~piezo_hil.stages.ShaperStage` ``kernel_args``: ``[pos, delays...]`` and
         ``[weights..., ring...]`` of :func:`~piezo_hil.stages.shaper.shaper_kernel`; it writes ``shaped``.
-    use_pi : bool
-        Compensate with the PI inverse ``pi_inverse`` (shape (3, K): thresholds, weights,
-        state), else ``vcmd = shaped * inv_gain`` (V/um).
-    limiter_params, clamped_flag, slew_flag, tracker
+    cp, crhz : ndarray
+        :class:`~piezo_hil.stages.compensator.Compensator` ``kernel_args`` (updated): shaped -> command.
+    limiter_params, clamped_flag, slew_flag, tp, trhz
         As in :func:`output_kernel`.
     ref, shaped, volt : ndarray, float64, shape (N,)
         Reference (um), shaped reference (um), limited voltage (V).
@@ -120,7 +121,7 @@ def _chain_kernel_py(ref_kind, ref_params, ref_table, ref_lo, ref_hi, ref_flag, 
     """
     n = ref.shape[0]
     taps = shaper_ints.shape[0] - 1
-    v0 = 1 + tracker.shape[1]
+    v0 = 1 + tp.shape[0] + trhz.shape[1]
     vcmd = scratch[v0:v0 + n]
     reference_kernel(ref_kind, j0, ref_params, ref_table, ref_lo, ref_hi, base_flags, ref_flag, ref, flags)
     shaper_kernel(ref, shaper_ints[1:], shaper_floats[:taps], shaper_floats[taps:], shaper_ints[:1], shaped)
@@ -132,12 +133,8 @@ def _chain_kernel_py(ref_kind, ref_params, ref_table, ref_lo, ref_hi, ref_flag, 
             if j < total:
                 shaped[i] += offset * 0.5 * (1.0 + math.cos(math.pi * j / total))
         scratch[t + 1] = min(done + n, total)
-    if use_pi:
-        pi_kernel(shaped, pi_inverse[0], pi_inverse[1], pi_inverse[2], vcmd)
-    else:
-        for i in range(n):
-            vcmd[i] = shaped[i] * inv_gain
-    output_kernel(vcmd, limiter_params, clamped_flag, slew_flag, tracker, volt, flags, scratch)
+    compensator_kernel(shaped, cp, crhz, vcmd)
+    output_kernel(vcmd, limiter_params, clamped_flag, slew_flag, tp, trhz, volt, flags, scratch)
     for i in range(n):  # a stage gone wrong must not go unnoticed: the caller faults
         if not (math.isfinite(shaped[i]) and math.isfinite(vcmd[i]) and math.isfinite(volt[i])):
             return i
@@ -147,14 +144,19 @@ def _chain_kernel_py(ref_kind, ref_params, ref_table, ref_lo, ref_hi, ref_flag, 
 chain_kernel = njit(cache=True)(_chain_kernel_py)
 
 
-def chain_scratch(block_size: int, tracker: PIStage) -> np.ndarray:
+def chain_scratch(block_size: int, tracker: Tracker) -> np.ndarray:
     """The kernels' scratch for blocks of up to ``block_size`` samples and this tracker.
 
     Layout: the limiter's and the tracker's state from before the last block
-    (``1 + n_operators``), the commanded voltage, the tracker's output (``block_size`` each),
-    the bumpless transfer (3: offset, samples done, samples in all; none at first).
+    (``1 + tracker.save_size``), the commanded voltage, the tracker's output (``block_size``
+    each), the bumpless transfer (3: offset, samples done, samples in all; none at first).
     """
-    return np.zeros(1 + tracker.kernel_args[0].shape[1] + 2 * int(block_size) + _TRANSFER)
+    return np.zeros(1 + tracker.save_size + 2 * int(block_size) + _TRANSFER)
+
+
+def vcmd_offset(tracker: Tracker) -> int:
+    """Where the last block's commanded voltage starts in the scratch."""
+    return 1 + tracker.save_size
 
 
 def start_transfer(scratch: np.ndarray, offset_um: float, n_samples: int) -> None:
@@ -181,8 +183,8 @@ def transfer_left(scratch: np.ndarray) -> int:
     return int(scratch[t + 2] - scratch[t + 1])
 
 
-def compensate_block(reference: ReferenceGenerator, shaper: ShaperStage, compensator: PIStage | None,
-                     inv_gain: float, limiter: LimiterStage, tracker: PIStage, first_sample: int, base_flags: int,
+def compensate_block(reference: ReferenceGenerator, shaper: ShaperStage, compensator: Compensator,
+                     limiter: LimiterStage, tracker: Tracker, first_sample: int, base_flags: int,
                      ref: np.ndarray, shaped: np.ndarray, volt: np.ndarray, flags: np.ndarray,
                      scratch: np.ndarray) -> int:
     """One armed block through every stage (one kernel call; no checks but one: the hot path).
@@ -190,7 +192,7 @@ def compensate_block(reference: ReferenceGenerator, shaper: ShaperStage, compens
     Parameters
     ----------
     reference, shaper, compensator, limiter, tracker
-        The stages; ``compensator`` None compensates with ``inv_gain`` (V/um) instead.
+        The stages.
     first_sample : int
         Loop index of the block's first sample (at or after the reference program's start).
     base_flags : int
@@ -207,24 +209,23 @@ def compensate_block(reference: ReferenceGenerator, shaper: ShaperStage, compens
     int
         -1 if every shaped, commanded and limited sample is finite, else the first index that
         is not (the caller faults; :func:`chain_kernel`). The commanded voltage is in
-        ``scratch[1 + M:1 + M + N]`` (``M`` the tracker's operators).
+        ``scratch[vcmd_offset(tracker):][:N]``.
     """
-    pa = _NO_PI if compensator is None else compensator.kernel_args
     bad = chain_kernel(*reference.kernel_args, first_sample - reference.start_sample, base_flags,
-                       *shaper.kernel_args, compensator is not None, *pa, inv_gain,
-                       *limiter.kernel_args, *tracker.kernel_args, ref, shaped, volt, flags, scratch)
+                       *shaper.kernel_args, *compensator.kernel_args, *limiter.kernel_args, *tracker.kernel_args,
+                       ref, shaped, volt, flags, scratch)
     reference.last_um = ref[-1]
     return bad
 
 
-def output_block(limiter: LimiterStage, tracker: PIStage, vcmd: np.ndarray, volt: np.ndarray, flags: np.ndarray,
+def output_block(limiter: LimiterStage, tracker: Tracker, vcmd: np.ndarray, volt: np.ndarray, flags: np.ndarray,
                  scratch: np.ndarray) -> None:
     """Limiter then tracker over one block of commanded voltage ``vcmd`` (V); see :func:`compensate_block`."""
     output_kernel(vcmd, *limiter.kernel_args, *tracker.kernel_args, volt, flags, scratch)
 
 
-def undo_block(limiter: LimiterStage, tracker: PIStage, scratch: np.ndarray) -> None:
+def undo_block(limiter: LimiterStage, tracker: Tracker, scratch: np.ndarray) -> None:
     """Put the limiter and the tracker back in their state from before the last block."""
-    m = tracker.kernel_args[0].shape[1]
     limiter.reset(float(scratch[0]))
-    tracker.reset(scratch[1:1 + m])
+    tp, trhz = tracker.kernel_args
+    restore_kernel(tp, trhz, scratch[1:1 + tracker.save_size])

@@ -112,9 +112,10 @@ def gpi_inverse_kernel(x, pp, rhz, out):
     pi_kernel(out, rhz[0], rhz[1], rhz[2], out)
 
 
-def poly_pack(model: AsymmetricPIModel) -> np.ndarray:
+def poly_pack(model: AsymmetricPIModel, inverse: bool = True) -> np.ndarray:
     """The array of ``model``'s ``P`` for :func:`poly_kernel` and :func:`poly_inverse_kernel` (layout:
-    module notes), with the inverse's table and Newton steps checked against the exact inverse.
+    module notes), with the inverse's table and Newton steps checked against the exact inverse
+    (``inverse=False``: no table, for :func:`poly_kernel` only).
 
     Raises
     ------
@@ -128,8 +129,8 @@ def poly_pack(model: AsymmetricPIModel) -> np.ndarray:
     pv = np.polynomial.polynomial.polyval
     p_lo, p_hi = float(pv(lo, c)), float(pv(hi, c))
     head = [0.0, lo, hi, p_lo, p_hi, float(pv(lo, dc)), float(pv(hi, dc)), 0.0, float(c.shape[0]), *c]
-    if c.shape[0] <= 3:
-        head[0] = float(c.shape[0] - 1 if c.shape[0] > 1 else 1)
+    if c.shape[0] <= 3 or not inverse:
+        head[0] = float(min(c.shape[0] - 1, 3))
         return np.array(head + [0.0, 0.0])
     head[0] = 3.0
     grids: dict[int, tuple] = {}

@@ -6,7 +6,9 @@ The amplifier follows a held command ``u`` with time constant ``tau``; sampled e
     y[k+1] = y[k] + b (u[k] - y[k]),      b = 1 - exp(-dt / tau).
 
 The direct stage writes ``out[k] = y[k+1]``: the output one sample after input ``k``, the value
-the hysteresis sees next. The inverse maps a desired output sequence ``w`` (``w[k]`` wanted one
+the hysteresis sees next. Once within ``1e-13 (1 + |u|)`` of its input it takes the input's value
+(a hold settles exactly instead of decaying through subnormal numbers, which also made the
+inverse's command dither at 1e-161 V). The inverse maps a desired output sequence ``w`` (``w[k]`` wanted one
 sample after command ``k``) to the command, ``u[k] = w[k-1] + (w[k] - w[k-1]) / b``, i.e.
 ``(w[k] - a w[k-1]) / (1 - a)`` with ``a = 1 - b``; its state is ``w[k-1]`` (the amplifier's
 output now), so the inverse from the direct stage's state returns the direct stage's input. It
@@ -31,6 +33,7 @@ __all__ = ["LagStage", "lag_kernel", "lag_inverse_kernel", "lag_rate", "LAG_SIZE
 
 LAG_SIZE = 3
 """Length of a lag stage's array: ``[b, 1 / b, state]``."""
+_SNAP = 1e-13  # |input - output| below this (relative to 1 + |input|): the lag has settled on the input
 
 
 def lag_rate(time_constant_s: float, sample_rate_hz: float) -> float:
@@ -52,7 +55,12 @@ def _lag_kernel_py(x, p, out):
     b = p[0]
     y = p[2]
     for k in range(x.shape[0]):
-        y = y + b * (x[k] - y)
+        xk = x[k]
+        d = xk - y
+        if abs(d) <= _SNAP * (1.0 + abs(xk)):
+            y = xk  # settled: without this a hold at 0 decays through 1e-300 and subnormals forever
+        else:
+            y = y + b * d
         out[k] = y
     p[2] = y
 
