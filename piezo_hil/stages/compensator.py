@@ -7,7 +7,8 @@ output polynomial -> creep -> D(s)):
 
 with the hysteresis inverse ``1 / gain``, the classical PI inverse, or the asymmetric PI's
 (``P^{-1}`` then the PI inverse from the matched state); each bracketed stage is present when
-built with it. The lag model's output at ``k`` is the lagged reference one sample after input
+built with it. A non-finite value reaching the PI inverse makes the command non-finite from
+that sample on (the play operators would hold their state on it and hide it; the chain faults). The lag model's output at ``k`` is the lagged reference one sample after input
 ``k``, so the lag inverse (``u[k] = w[k-1] + (w[k] - w[k-1]) / b``) is causal, and the whole is
 exact: from the direct model's state, actuator(compensator(x)) is the lag model's output, a
 linear first-order filter of the shaped reference that the shaper design may include. The
@@ -59,6 +60,7 @@ def _compensator_kernel_py(x, cp, rhz, out):
     if o >= 0:
         _creep_inverse_kernel_py(out, cp[o:o + int(cp[5])], out)
     kind = cp[0]
+    bad = n
     if kind == _KIND_GAIN:
         g = cp[1]
         for i in range(n):
@@ -67,10 +69,16 @@ def _compensator_kernel_py(x, cp, rhz, out):
         o = int(cp[6])
         if o >= 0:
             _poly_inverse_kernel_py(out, cp[o:o + int(cp[7])], out)
+        for i in range(n):  # the play operators hold on a nan input: find it before they hide it
+            if not math.isfinite(out[i]):
+                bad = i
+                break
         _pi_kernel_py(out, rhz[0], rhz[1], rhz[2], out)
     o = int(cp[8])
     if o >= 0:
         _lag_inverse_kernel_py(out, cp[o:o + LAG_SIZE], out)
+    for i in range(bad, n):
+        out[i] = math.nan
 
 
 @njit(cache=True)
@@ -87,6 +95,7 @@ def compensator_kernel(x, cp, rhz, out):
     if o >= 0:
         creep_inverse_kernel(out, cp[o:o + int(cp[5])], out)
     kind = cp[0]
+    bad = n
     if kind == _KIND_GAIN:
         g = cp[1]
         for i in range(n):
@@ -95,20 +104,28 @@ def compensator_kernel(x, cp, rhz, out):
         o = int(cp[6])
         if o >= 0:
             poly_inverse_kernel(out, cp[o:o + int(cp[7])], out)
+        for i in range(n):  # the play operators hold on a nan input: find it before they hide it
+            if not math.isfinite(out[i]):
+                bad = i
+                break
         pi_kernel(out, rhz[0], rhz[1], rhz[2], out)
     o = int(cp[8])
     if o >= 0:
         lag_inverse_kernel(out, cp[o:o + LAG_SIZE], out)
+    for i in range(bad, n):
+        out[i] = math.nan
 
 
 def _transfer_kernel_py(cp, rhz, tp, trhz, u_last):
     """Match ``cp``/``rhz`` to the tracker's ``tp``/``trhz`` and return the input giving ``u_last`` next.
 
     The amplifier's output now ``v`` (the tracker's lag state, else ``u_last``); one sample of
-    ``u_last`` brings it to ``v1``; the hysteresis from the operators ``z`` (not changed) then
-    gives ``s1``, the creep ``p1 = s1 + sum c``. The stages' states: the lag model ``p1``, the
-    creep inverse ``c``, the inverse PI the state matched to ``z``, the lag inverse ``v``. Input
-    ``p1`` then runs the chain to ``v1`` and the command ``u_last``.
+    ``u_last`` brings it to ``v1``. The static model from the operators ``z`` (not changed) and
+    the creep ``c`` gives ``p1`` at ``v1`` and ``pu`` at ``u_last``. The input is ``pu`` and the lag
+    model's state ``(p1 - b pu) / (1 - b)``, so its next output is ``p1`` (the chain's command is
+    then ``u_last`` exactly) and the ones after continue the amplifier's own approach to
+    ``u_last`` (without a lag: input ``p1 = pu``). The other states: the creep inverse ``c``, the
+    inverse PI the state matched to ``z``, the lag inverse ``v``.
     """
     r = trhz[0]
     h = trhz[1]
@@ -117,38 +134,9 @@ def _transfer_kernel_py(cp, rhz, tp, trhz, u_last):
     to = int(tp[0])
     v = tp[to + 2] if to >= 0 else u_last
     lo = int(cp[3])
-    v1 = v + cp[lo] * (u_last - v) if lo >= 0 else u_last
+    b = cp[lo] if lo >= 0 else 1.0
+    v1 = v + b * (u_last - v)
     kind = cp[0]
-    if kind == _KIND_GAIN:
-        s1 = v1 * cp[2]
-    else:
-        q = 0.0
-        for i in range(m):
-            zi = min(max(z[i], v1 - r[i]), v1 + r[i])
-            q += h[i] * zi
-        s1 = q
-        po = int(cp[6])
-        if po >= 0:  # P, tangent lines beyond its range (pp layout: piezo_hil.stages.gpi)
-            pp = cp[po:po + int(cp[7])]
-            if q <= pp[1]:
-                s1 = pp[3] + pp[5] * (q - pp[1])
-            elif q >= pp[2]:
-                s1 = pp[4] + pp[6] * (q - pp[2])
-            else:
-                top = 9 + int(pp[8]) - 1
-                s1 = pp[top]
-                for j in range(top - 1, 8, -1):
-                    s1 = s1 * q + pp[j]
-        # the inverse's state matched to z: z'_i = S_i z_i + sum_{j>i} h_j z_j
-        zs = rhz[2]
-        tail = 0.0
-        for i in range(m - 1, -1, -1):
-            zs[i] = tail
-            tail += h[i] * z[i]
-        part = 0.0
-        for i in range(m):
-            part += h[i]
-            zs[i] += part * z[i]
     total = 0.0
     co = int(cp[4])
     if co >= 0:
@@ -158,12 +146,50 @@ def _transfer_kernel_py(cp, rhz, tp, trhz, u_last):
             c = tp[tc + 2 * k + j] if tc >= 0 and int(tp[4]) // 3 == k else 0.0
             cp[co + 2 * k + j] = c
             total += c
-    p1 = s1 + total
-    if lo >= 0:
-        cp[lo + 2] = p1
+    p1 = 0.0
+    pu = 0.0
+    for which in range(2):
+        vv = v1 if which == 0 else u_last
+        if kind == _KIND_GAIN:
+            sv = vv * cp[2]
+        else:
+            q = 0.0
+            for i in range(m):
+                zi = min(max(z[i], vv - r[i]), vv + r[i])
+                q += h[i] * zi
+            sv = q
+            po = int(cp[6])
+            if po >= 0:  # P, tangent lines beyond its range (pp layout: piezo_hil.stages.gpi)
+                pp = cp[po:po + int(cp[7])]
+                if q <= pp[1]:
+                    sv = pp[3] + pp[5] * (q - pp[1])
+                elif q >= pp[2]:
+                    sv = pp[4] + pp[6] * (q - pp[2])
+                else:
+                    top = 9 + int(pp[8]) - 1
+                    sv = pp[top]
+                    for j in range(top - 1, 8, -1):
+                        sv = sv * q + pp[j]
+        if which == 0:
+            p1 = sv + total
+        else:
+            pu = sv + total
+    if kind != _KIND_GAIN:  # the inverse's state matched to z: z'_i = S_i z_i + sum_{j>i} h_j z_j
+        zs = rhz[2]
+        tail = 0.0
+        for i in range(m - 1, -1, -1):
+            zs[i] = tail
+            tail += h[i] * z[i]
+        part = 0.0
+        for i in range(m):
+            part += h[i]
+            zs[i] += part * z[i]
     li = int(cp[8])
     if li >= 0:
         cp[li + 2] = v
+    if lo >= 0:
+        cp[lo + 2] = (p1 - b * pu) / (1.0 - b)
+        return pu
     return p1
 
 
