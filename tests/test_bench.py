@@ -104,6 +104,11 @@ def test_bench_stages_small(tmp_path):
     assert chk["python_plant_max_abs_diff_um"] < 1e-6
     assert chk["c_chain_max_abs_diff_v"] is None or chk["c_chain_max_abs_diff_v"] < 1e-9
     assert "zvdd" in r["stage_chain"] and "limiter" in r["stage_chain"]
+    # the full chain (every stage, the cubic P's table path) and its C twin, computing the same voltages
+    assert st["full_chain"] > 0 and st["full_chain_tracker"] > 0
+    assert st["c_full_chain"] is None or st["c_full_chain"] > 0
+    assert chk["c_full_chain_max_abs_diff_v"] is None or chk["c_full_chain_max_abs_diff_v"] < 1e-9
+    assert "lag_model -> creep_inverse -> asymmetric_pi_inverse -> lag_inverse" in r["stage_full_chain"]
 
 
 def test_child_measure_reads_a_run(tmp_path):

@@ -15,6 +15,7 @@ PARTS = ("stages", "loop", "throughput", "latency", "recording", "analysis", "st
 TARGETS = {
     "chain_ns": 25.0,
     "plant_ns": 40.0,
+    "full_chain_ns": 60.0,  # issue 11: the chain with the new stages, one block
     "loop_p99_margin_us": 100.0,
     "lost_samples": 0,
     "throughput_samples_per_s": 1_000_000.0,
@@ -23,7 +24,7 @@ TARGETS = {
     "analysis_rss_growth": 0.10,
     "startup_s": 3.0,
 }
-"""The targets of issue 5 (analysis memory: at most 10 % more for a run 3 times longer)."""
+"""The targets of issue 5 (analysis memory: at most 10 % more for a run 3 times longer), and issue 11's full chain."""
 
 RAW_FLOAT32_BYTES_PER_SAMPLE = 4 * 4 + 1
 """Raw size of one sample: four float32 signals and one uint8 of flags (bytes)."""

@@ -90,7 +90,7 @@ def c_chain(workdir: Path) -> Callable[..., None] | None:
         return None
     lib = workdir / "chain.so"
     try:
-        subprocess.run([cc, "-O2", "-shared", "-fPIC", "-o", str(lib), str(C_SOURCE)], check=True,
+        subprocess.run([cc, "-O2", "-shared", "-fPIC", "-o", str(lib), str(C_SOURCE), "-lm"], check=True,
                        capture_output=True, timeout=60)
         fn = ctypes.CDLL(str(lib)).chain
     except (OSError, subprocess.SubprocessError):
@@ -103,6 +103,24 @@ def c_chain(workdir: Path) -> Callable[..., None] | None:
         fn(x.ctypes.data, x.shape[0], delays.ctypes.data, sw.ctypes.data, delays.shape[0], ring.ctypes.data,
            ring.shape[0], pos.ctypes.data, r.ctypes.data, h.ctypes.data, z.ctypes.data, r.shape[0],
            vmin, vmax, step, last.ctypes.data, out.ctypes.data)
+
+    return call
+
+
+def c_chain_full(workdir: Path) -> Callable[..., None] | None:
+    """The full chain's C baseline (``chain_full`` of :data:`C_SOURCE`), compiled by :func:`c_chain`, or None."""
+    if c_chain(workdir) is None:
+        return None
+    fn = ctypes.CDLL(str(workdir / "chain.so")).chain_full
+    p, L, D = ctypes.c_void_p, ctypes.c_long, ctypes.c_double
+    fn.argtypes = [p, L, p, p, L, p, L, p, p, p, L, p, p, p, p, L, p, D, D, D, p, p]
+    fn.restype = None
+
+    def call(x, delays, sw, ring, pos, lagm, creep, pp, r, h, z, laginv, vmin, vmax, step, last, out):
+        fn(x.ctypes.data, x.shape[0], delays.ctypes.data, sw.ctypes.data, delays.shape[0], ring.ctypes.data,
+           ring.shape[0], pos.ctypes.data, lagm.ctypes.data, creep.ctypes.data, creep.shape[0] // 3, pp.ctypes.data,
+           r.ctypes.data, h.ctypes.data, z.ctypes.data, r.shape[0], laginv.ctypes.data, vmin, vmax, step,
+           last.ctypes.data, out.ctypes.data)
 
     return call
 
@@ -166,6 +184,7 @@ def bench_stages(workdir: Path, n_block: int = 1_000_000, n_python: int = 40_000
     t_blocks = _best(chain_blocks, repeats)
     samples_small = len(blocks) * n
     t_loop_fused, t_loop_separate = _loop_chain_blocks(model, design, cfg, n, len(blocks), repeats)
+    t_loop_full, _ = _loop_chain_blocks(model, design, cfg, n, len(blocks), repeats, full=True)
 
     # the Python chain, compared with the numba chain from the same (rest) state
     sh2, pi2, li2 = stages()
@@ -222,6 +241,8 @@ def bench_stages(workdir: Path, n_block: int = 1_000_000, n_python: int = 40_000
     ok = np.isfinite(y_nb) & np.isfinite(y_py)
     plant_diff = float(np.max(np.abs(y_nb[ok] - y_py[ok]))) if ok.any() else None
 
+    full = _full_chain(model, design, cfg, workdir, x, repeats)
+
     per = 1e9 / x.shape[0]
     chain_ns = (t_sh + t_pi + t_li) * per
     block_ns = t_blocks / samples_small * 1e9
@@ -238,6 +259,9 @@ def bench_stages(workdir: Path, n_block: int = 1_000_000, n_python: int = 40_000
             "limiter": t_li * per,
             "chain_block20": block_ns,
             "plant_block20": t_plant_blocks / samples_small * 1e9,
+            "full_chain": full["ns"],
+            "full_chain_tracker": full["tracker_ns"],
+            "c_full_chain": full["c_ns"],
         },
         "stage_call_overhead_us": {
             "chain_block": (t_blocks - chain_ns * 1e-9 * samples_small) / n_blocks * 1e6,
@@ -245,12 +269,15 @@ def bench_stages(workdir: Path, n_block: int = 1_000_000, n_python: int = 40_000
             "plant_block": (t_plant_blocks - t_plant * per * 1e-9 * samples_small) / n_blocks * 1e6,
             "loop_chain_fused_block": t_loop_fused / n_blocks * 1e6,
             "loop_chain_separate_block": t_loop_separate / n_blocks * 1e6,
+            "loop_full_chain_fused_block": t_loop_full / n_blocks * 1e6,
         },
         "stage_check": {
             "python_chain_max_abs_diff_v": py_diff,
             "c_chain_max_abs_diff_v": c_diff,
             "python_plant_max_abs_diff_um": plant_diff,
+            "c_full_chain_max_abs_diff_v": full["c_diff"],
         },
+        "stage_full_chain": full["description"],
         "stage_chain": (f"{design.name} shaper ({design.impulses} impulses, {sh.delays.shape[0]} taps after "
                         f"discretisation) -> PI inverse ({inv.n_operators} operators) -> limiter "
                         f"(range, slew); block size {n}; best of {repeats}"),
@@ -271,25 +298,32 @@ def _sim_plant(fs: float, block_size: int):
     return drv.plant
 
 
-def _loop_chain_blocks(model, design, cfg, n: int, blocks: int, repeats: int) -> tuple[float, float]:
+def _loop_chain_blocks(model, design, cfg, n: int, blocks: int, repeats: int, full: bool = False) -> tuple[float, float]:
     """Seconds for ``blocks`` armed blocks of the loop's whole chain (sine reference -> shaper ->
-    PI inverse -> limiter -> tracker): one fused call per block (:func:`piezo_hil.chain.compensate_block`,
+    PI inverse (``full``: the full compensator) -> limiter -> tracker): one fused call per block (:func:`piezo_hil.chain.compensate_block`,
     as the loop runs it) and the same stages called one by one (the baseline)."""
     from piezo_hil.edges import telemetry as T
     from piezo_hil.stages.chain import chain_scratch
     from piezo_hil.stages.chain import compensate_block
     from piezo_hil.stages.reference import ReferenceGenerator
     from piezo_hil.stages.reference import sine_program
-    from piezo_hil.stages import LimiterStage, PIStage, ShaperStage
+    from piezo_hil.stages import LimiterStage, ShaperStage
+    from piezo_hil.stages.compensator import Compensator
+    from piezo_hil.stages.tracker import Tracker
 
     fs, lim = float(cfg.sample_rate_hz), cfg.limits
     lo, hi = (float(v) for v in model.output_range_um)
+    asym, creep, lag = _full_model(model)
 
     def stages():
         ref = ReferenceGenerator(fs, (lo, hi), T.FLAG_REFERENCE_LIMITED)
         ref.start(sine_program(0.4 * (hi - lo), 20.0, 0.5 * (hi + lo), 1000.0, fs), 0)
-        return (ref, ShaperStage(design, fs), PIStage.inverse_of(model.pi),
-                LimiterStage(lim.v_min, lim.v_max, lim.slew_v_per_s, fs), PIStage(model.pi))
+        if full:
+            comp = Compensator(asym, fs, creep=creep, lag_s=lag)
+            tracker = Tracker(asym.pi, fs, asymmetric=asym, creep=creep, lag_s=lag)
+        else:
+            comp, tracker = Compensator(model.pi, fs), Tracker(model.pi, fs)
+        return (ref, ShaperStage(design, fs), comp, LimiterStage(lim.v_min, lim.v_max, lim.slew_v_per_s, fs), tracker)
 
     ref, shaped, vcmd, volt, track = (np.empty(n) for _ in range(5))
     flags = np.zeros(n, np.uint8)
@@ -298,7 +332,7 @@ def _loop_chain_blocks(model, design, cfg, n: int, blocks: int, repeats: int) ->
 
     def fused():
         for i in range(blocks):
-            compensate_block(rg, sh, pi, 1.0, li, tr, i * n, T.FLAG_ARMED, ref, shaped, volt, flags, scratch)
+            compensate_block(rg, sh, pi, li, tr, i * n, T.FLAG_ARMED, ref, shaped, volt, flags, scratch)
 
     rg2, sh2, pi2, li2, tr2 = stages()
 
@@ -312,3 +346,75 @@ def _loop_chain_blocks(model, design, cfg, n: int, blocks: int, repeats: int) ->
 
     fused(), separate()
     return _best(fused, repeats), _best(separate, repeats)
+
+
+def _full_model(model):
+    """``model``'s asymmetric PI and creep, or (a model file without them) a cubic ``P`` and the shipped
+    truth's creep elements, so the full chain is timed with every stage and the table path of ``P^-1``."""
+    from piezo_hil.numerics.creep import CreepModel
+    from piezo_hil.numerics.gpi import AsymmetricPIModel
+
+    lo, hi = (float(v) for v in model.output_range_um)
+    asym = model.asymmetric or AsymmetricPIModel(model.pi, (0.0015, 1e-5), (1.2 * lo, 1.2 * hi))
+    creep = model.creep or CreepModel(fractions=(0.001, 0.001), time_constants_s=(1.0, 20.0))
+    lag = model.amplifier_lag_s or 3.954801e-4
+    return asym, creep, lag
+
+
+def _full_chain(model, design, cfg, workdir: Path, x: np.ndarray, repeats: int) -> dict[str, Any]:
+    """ns/sample of shaper -> full compensator -> limiter in one block (and of the tracker), and the C baseline."""
+    from piezo_hil.stages import LimiterStage, ShaperStage
+    from piezo_hil.stages.compensator import Compensator
+    from piezo_hil.stages.tracker import Tracker
+
+    fs, lim = float(cfg.sample_rate_hz), cfg.limits
+    asym, creep, lag = _full_model(model)
+
+    def stages():
+        return (ShaperStage(design, fs), Compensator(asym, fs, creep=creep, lag_s=lag),
+                LimiterStage(lim.v_min, lim.v_max, lim.slew_v_per_s, fs), Tracker(asym.pi, fs, asymmetric=asym,
+                                                                                   creep=creep, lag_s=lag))
+
+    sh, comp, li, tr = stages()
+    a, b, v, y = (np.empty_like(x) for _ in range(4))
+    flags = np.zeros(x.shape[0], np.uint8)
+
+    def run():
+        sh.process(x, a)
+        comp.process(a, b)
+        li.process(b, v, flags)
+
+    run()
+    t = _best(run, repeats)
+    tr.process(v, y)
+    t_tr = _best(lambda: tr.process(v, y), repeats)
+    c_ns = c_diff = None
+    c_fn = c_chain_full(workdir)
+    if c_fn is not None:
+        sh2, comp2, li2, _ = stages()
+        cp, rhz = comp2.kernel_args
+        delays, weights = np.ascontiguousarray(sh2.delays, np.int64), np.ascontiguousarray(sh2.weights)
+        o_lag, o_creep, o_pp, o_inv = (int(cp[i]) for i in (3, 4, 6, 8))
+        pp = np.ascontiguousarray(cp[o_pp:o_pp + int(cp[7])])
+        r, h = np.ascontiguousarray(rhz[0]), np.ascontiguousarray(rhz[1])
+
+        def c_run(out):
+            lagm, cr = cp[o_lag:o_lag + 3].copy(), cp[o_creep:o_creep + int(cp[5])].copy()
+            laginv, z = cp[o_inv:o_inv + 3].copy(), rhz[2].copy()
+            c_fn(x, delays, weights, np.zeros(sh2.history), np.zeros(1, np.int64), lagm, cr, pp, r, h, z, laginv,
+                 lim.v_min, lim.v_max, lim.slew_v_per_s / fs, np.zeros(1), out)
+
+        sh3, comp3, li3, _ = stages()  # numba from rest, as the C run starts
+        ref = np.empty_like(x)
+        sh3.process(x, a)
+        comp3.process(a, b)
+        li3.process(b, ref, flags)
+        cout = np.empty_like(x)
+        c_run(cout)
+        c_diff = float(np.max(np.abs(cout - ref)))
+        c_ns = _best(lambda: c_run(cout), repeats) / x.shape[0] * 1e9
+    kind = "analytic (quadratic)" if len(asym.poly) == 1 else "table + Newton"
+    return {"ns": t / x.shape[0] * 1e9, "tracker_ns": t_tr / x.shape[0] * 1e9, "c_ns": c_ns, "c_diff": c_diff,
+            "description": (f"{design.name} shaper -> {' -> '.join(comp.stages)} (P of degree {asym.degree}, "
+                            f"P^-1 {kind}; {asym.pi.n_operators} operators; {creep.n_elements} creep elements) -> "
+                            f"limiter, one block of {x.shape[0]} samples; tracker: lag -> PI -> P -> creep")}

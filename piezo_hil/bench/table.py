@@ -37,12 +37,23 @@ def table_rows(r: dict[str, Any]) -> list[list[str]]:
                      f"Python {_f(st['python_chain'], '.0f')}{c}",
                      _f(_ratio(st["python_chain"], st["chain"]), ".0f") + "x",
                      _verdict(st["chain"] < T["chain_ns"])])
+        if st.get("full_chain") is not None:
+            cf = st.get("c_full_chain")
+            rows.append(["full chain ns/sample (one block)", _f(st["full_chain"], ".1f"), f"<= {T['full_chain_ns']:g}",
+                         f"C {_f(cf, '.1f')}", _f(_ratio(st["full_chain"], cf), ".2f") + "x",
+                         _verdict(st["full_chain"] <= T["full_chain_ns"])])
+            rows.append(["  tracker ns/sample (lag, PI, P, creep)", _f(st["full_chain_tracker"], ".1f"), "-", "-", "-",
+                         "-"])
         rows.append(["chain ns/sample (20-sample blocks)", _f(st["chain_block20"], ".1f"), "-",
                      f"call {_f(ov['per_stage_call'], '.2f')} us x3/block", "-", "-"])
         if ov.get("loop_chain_fused_block") is not None:
             rows.append(["loop chain us/block (ref->...->tracker, fused)", _f(ov["loop_chain_fused_block"], ".2f"),
                          "-", f"stage by stage {_f(ov['loop_chain_separate_block'], '.2f')}",
                          _f(_ratio(ov["loop_chain_fused_block"], ov["loop_chain_separate_block"]), ".2f"), "-"])
+        if ov.get("loop_full_chain_fused_block") is not None:
+            rows.append(["loop full chain us/block (fused)", _f(ov["loop_full_chain_fused_block"], ".2f"), "-",
+                         f"paper's {_f(ov.get('loop_chain_fused_block'), '.2f')}",
+                         _f(_ratio(ov["loop_full_chain_fused_block"], ov.get("loop_chain_fused_block")), ".2f"), "-"])
         rows.append(["plant ns/sample (one block)", _f(st["plant"], ".1f"), f"< {T['plant_ns']:g}",
                      f"Python {_f(st['python_plant'], '.0f')}",
                      _f(_ratio(st["python_plant"], st["plant"]), ".0f") + "x",

@@ -37,9 +37,9 @@ from piezo_hil.numerics.creep import CreepModel
 from piezo_hil.numerics.gpi import AsymmetricPIModel
 from piezo_hil.numerics.hysteresis import PIModel
 from piezo_hil.stages.creep import CreepStage, _creep_inverse_kernel_py, creep_inverse_kernel
-from piezo_hil.stages.gpi import AsymmetricPIInverseStage, _poly_inverse_kernel_py, poly_inverse_kernel
+from piezo_hil.stages.gpi import AsymmetricPIInverseStage, _poly_inverse_kernel_py, pi_fast_kernel, poly_inverse_kernel
 from piezo_hil.stages.lag import LAG_SIZE, LagStage, _lag_inverse_kernel_py, _lag_kernel_py, lag_inverse_kernel, lag_kernel
-from piezo_hil.stages.pi import PIStage, _pi_kernel_py, pi_kernel
+from piezo_hil.stages.pi import PIStage, _pi_kernel_py
 
 __all__ = ["Compensator", "compensator_kernel", "transfer_kernel"]
 
@@ -108,7 +108,7 @@ def compensator_kernel(x, cp, rhz, out):
             if not math.isfinite(out[i]):
                 bad = i
                 break
-        pi_kernel(out, rhz[0], rhz[1], rhz[2], out)
+        pi_fast_kernel(out, rhz[0], rhz[1], rhz[2], out)
     o = int(cp[8])
     if o >= 0:
         lag_inverse_kernel(out, cp[o:o + LAG_SIZE], out)

@@ -41,15 +41,18 @@ creep_kernel = njit(cache=True)(_creep_kernel_py)
 def _creep_inverse_kernel_py(x, p, out):
     """``out[k] = x[k] - sum c``, then ``c`` advances with it; ``p`` as in :func:`_creep_kernel_py`."""
     m = p.shape[0] // 3
+    total = 0.0
+    for j in range(m):
+        total += p[2 * m + j]
     for k in range(x.shape[0]):
-        total = 0.0
-        for j in range(m):
-            total += p[2 * m + j]
         s = x[k] - total
+        out[k] = s
+        total = 0.0  # the elements' next sum, accumulated as they advance: one pass per sample
         for j in range(m):
             c = p[2 * m + j]
-            p[2 * m + j] = c + p[m + j] * (p[j] * s - c)
-        out[k] = s
+            c = c + p[m + j] * (p[j] * s - c)
+            p[2 * m + j] = c
+            total += c
 
 
 creep_inverse_kernel = njit(cache=True)(_creep_inverse_kernel_py)

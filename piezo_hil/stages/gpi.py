@@ -27,9 +27,15 @@ from numba import njit
 
 from piezo_hil.errors import ModelError
 from piezo_hil.numerics.gpi import AsymmetricPIModel, poly_inverse
-from piezo_hil.stages.pi import PIStage, _pi_kernel_py, pi_kernel
+from piezo_hil.stages.pi import PIStage, _pi_kernel_py
 
-__all__ = ["AsymmetricPIInverseStage", "poly_pack", "poly_kernel", "poly_inverse_kernel", "gpi_inverse_kernel"]
+__all__ = ["AsymmetricPIInverseStage", "poly_pack", "poly_kernel", "poly_inverse_kernel", "gpi_inverse_kernel",
+           "pi_fast_kernel"]
+
+pi_fast_kernel = njit(cache=True, fastmath={"reassoc"})(_pi_kernel_py)
+""":func:`~piezo_hil.stages.pi.pi_kernel` compiled with reassociation allowed: the weighted sum over the
+operators vectorises (15 operators: about half the time), results differ by rounding only (no
+finite-math assumption: a nan still propagates). The fused chain's compensator and tracker use it."""
 
 _HEAD = 9  # kind, lo, hi, p_lo, p_hi, d_lo, d_hi, newton steps, m
 _TABLE_START = 64
@@ -109,7 +115,7 @@ def _gpi_inverse_kernel_py(x, pp, rhz, out):
 def gpi_inverse_kernel(x, pp, rhz, out):
     """The numba twin of :func:`_gpi_inverse_kernel_py`."""
     poly_inverse_kernel(x, pp, out)
-    pi_kernel(out, rhz[0], rhz[1], rhz[2], out)
+    pi_fast_kernel(out, rhz[0], rhz[1], rhz[2], out)
 
 
 def poly_pack(model: AsymmetricPIModel, inverse: bool = True) -> np.ndarray:

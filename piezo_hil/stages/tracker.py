@@ -27,9 +27,9 @@ from piezo_hil.numerics.creep import CreepModel
 from piezo_hil.numerics.gpi import AsymmetricPIModel
 from piezo_hil.numerics.hysteresis import PIModel
 from piezo_hil.stages.creep import CreepStage, _creep_kernel_py, creep_kernel
-from piezo_hil.stages.gpi import _poly_kernel_py, poly_kernel, poly_pack
+from piezo_hil.stages.gpi import _poly_kernel_py, pi_fast_kernel, poly_kernel, poly_pack
 from piezo_hil.stages.lag import LAG_SIZE, LagStage, _lag_kernel_py, lag_kernel
-from piezo_hil.stages.pi import PIStage, _pi_kernel_py, pi_kernel
+from piezo_hil.stages.pi import PIStage, _pi_kernel_py
 
 __all__ = ["Tracker", "tracker_kernel"]
 
@@ -62,9 +62,9 @@ def tracker_kernel(volt, tp, rhz, out):
     o = int(tp[0])
     if o >= 0:
         lag_kernel(volt, tp[o:o + LAG_SIZE], out)
-        pi_kernel(out, rhz[0], rhz[1], rhz[2], out)
+        pi_fast_kernel(out, rhz[0], rhz[1], rhz[2], out)
     else:
-        pi_kernel(volt, rhz[0], rhz[1], rhz[2], out)
+        pi_fast_kernel(volt, rhz[0], rhz[1], rhz[2], out)
     o = int(tp[1])
     if o >= 0:
         poly_kernel(out, tp[o:o + int(tp[2])], out)
