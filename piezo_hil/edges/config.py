@@ -25,6 +25,7 @@ from piezo_hil.edges.rig import RIG_PATTERN
 
 __all__ = [
     "DaemonConfig",
+    "RunsConfig",
     "DriverConfig",
     "LimitsConfig",
     "SafetyConfig",
@@ -328,6 +329,10 @@ class SecurityConfig(_Section):
         first line, relative to the config file's folder; like ``dictionary_file`` it
         must not be readable by other users). This is the place for router credentials:
         they never reach a run file, unlike ``zenoh.options``, whose secrets are redacted.
+    archivers : list of str
+        Users (besides the operators) allowed to confirm that a run is archived (query
+        ``runs/<name>/archived``), which lets retention delete the rig's copy; see
+        ``docs/archive.md``.
     """
 
     enabled: bool = False
@@ -336,10 +341,11 @@ class SecurityConfig(_Section):
     observers_read: bool = True
     user: str | None = Field(None, min_length=1)
     password_file: Path | None = Field(None, strict=False)
+    archivers: list[str] = Field(default_factory=list)
 
     @model_validator(mode="after")
     def _complete(self) -> SecurityConfig:
-        bad = [u for u in self.operators if not u or ":" in u]
+        bad = [u for u in self.operators + self.archivers if not u or ":" in u]
         if bad:
             raise ValueError(f"operators: {bad} are not user names (non-empty, no ':')")
         if (self.user is None) != (self.password_file is None):
@@ -348,6 +354,31 @@ class SecurityConfig(_Section):
             raise ValueError("enabled = true needs dictionary_file (the accepted user:password lines) "
                              "and at least one of them in operators")
         return self
+
+
+class RunsConfig(_Section):
+    """``[runs]``: retention of the run folder and the ``runs`` queryable (``docs/archive.md``).
+
+    Attributes
+    ----------
+    retention_gb : float, optional
+        Keep at most this many GB (1e9 bytes) of run files: beyond, the oldest runs the
+        archive has confirmed are deleted. Never an unconfirmed run or one being written.
+    keep_free_gb : float, optional
+        Keep at least this much free space on the run folder's disk, the same way.
+    prune_interval_s : float
+        How often retention is checked (also after every archive confirmation).
+    max_chunk_bytes : int
+        Largest chunk one fetch query of a run file may ask for.
+    max_concurrent_reads : int
+        Fetch and confirmation queries served at once; more are refused with "busy".
+    """
+
+    retention_gb: float | None = Field(None, gt=0, le=1e6)
+    keep_free_gb: float | None = Field(None, ge=0, le=1e6)
+    prune_interval_s: float = Field(60.0, ge=0.1, le=86_400)
+    max_chunk_bytes: int = Field(1 << 20, ge=4096, le=16 << 20)
+    max_concurrent_reads: int = Field(4, ge=1, le=64)
 
 
 class DaemonConfig(_Section):
@@ -385,6 +416,7 @@ class DaemonConfig(_Section):
     status: StatusConfig = StatusConfig()
     zenoh: ZenohConfig = ZenohConfig()
     security: SecurityConfig = SecurityConfig()
+    runs: RunsConfig = RunsConfig()
 
     @model_validator(mode="after")
     def _consistent(self) -> DaemonConfig:

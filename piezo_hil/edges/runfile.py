@@ -242,7 +242,8 @@ class RunFile:
         -------
         dict
             ``path``, ``size_bytes``, ``rig``, ``label``, ``sample_rate_hz``,
-            ``start_time_ns``, ``first_sample``, ``last_sample``,
+            ``start_time_ns``, ``end_time_ns`` (wall clock at close, or of the
+            last record read), ``first_sample``, ``last_sample``,
             ``sample_count``, ``duration_s`` (samples / rate), ``truncated``,
             ``damage``. From the summary section and metadata when the file
             was closed cleanly, else from one streaming pass.
@@ -256,10 +257,11 @@ class RunFile:
         except RecordingError:
             info = {}
         rate = info.get("sample_rate_hz", scan.sample_rate_hz)
-        return self._summary_dict(info, scan.first_sample, scan.sample_count, rate, scan.truncated, scan.damage)
+        return self._summary_dict(info, scan.first_sample, scan.sample_count, rate, scan.truncated, scan.damage,
+                                  scan.last_log_time_ns)
 
     # ------------------------------------------------------------------ internals
-    def _summary_dict(self, info, first, count, rate, truncated, damage) -> dict[str, Any]:
+    def _summary_dict(self, info, first, count, rate, truncated, damage, end_ns=None) -> dict[str, Any]:
         return {
             "path": str(self._path),
             "size_bytes": self._size,
@@ -267,6 +269,7 @@ class RunFile:
             "label": info.get("label"),
             "sample_rate_hz": rate,
             "start_time_ns": info.get("start_time_ns"),
+            "end_time_ns": end_ns,
             "first_sample": first,
             "last_sample": None if first is None or count == 0 else first + count - 1,
             "sample_count": count,
@@ -299,7 +302,8 @@ class RunFile:
         if run is None or end is None:
             return None
         first = end.get("first_sample")
-        self._closed_summary = self._summary_dict(run, first, int(end.get("sample_count", 0)), run.get("sample_rate_hz"), False, None)
+        self._closed_summary = self._summary_dict(run, first, int(end.get("sample_count", 0)), run.get("sample_rate_hz"), False, None,
+                                                  end.get("end_time_ns"))
         return self._closed_summary
 
     def _scanned(self) -> _Pass:

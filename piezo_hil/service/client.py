@@ -73,6 +73,11 @@ class Subscription:
         self.errors = 0
         self.last_error: BaseException | None = None
 
+    @property
+    def session(self):
+        """The open Zenoh session (for :mod:`piezo_hil.service.runs_client` and other keys)."""
+        return self._session
+
     def close(self) -> None:
         """Undeclare the subscriber."""
         if self._sub is not None:
@@ -149,6 +154,11 @@ class Client:
 
     def __exit__(self, *exc: Any) -> None:
         self.close()
+
+    @property
+    def session(self):
+        """The open Zenoh session (for :mod:`piezo_hil.service.runs_client` and other keys)."""
+        return self._session
 
     def close(self) -> None:
         """Close the Zenoh session (and every subscription made through it)."""

@@ -10,7 +10,8 @@ Zenoh does the enforcing; this module only writes its configuration:
 - authorisation, ``access_control``: everything is denied by default; users listed in
   ``security.operators`` may query ``piezo/<rig>/cmd`` (and get its replies), and every
   authenticated user (with ``security.observers_read``, the default) or only the
-  operators may subscribe to ``telemetry`` and ``status`` and see the ``alive`` token.
+  operators may subscribe to ``telemetry`` and ``status``, see the ``alive`` token, and
+  list and fetch ``runs``; operators and ``security.archivers`` may confirm a run archived.
   A denied command query is dropped by Zenoh before the daemon sees it: the client gets
   no reply.
 
@@ -31,7 +32,7 @@ Examples
 --------
 >>> rules = access_control("lab1", ["alice"])
 >>> rules["default_permission"], [p["subjects"] for p in rules["policies"]]
-('deny', [['authenticated'], ['operators']])
+('deny', [['authenticated'], ['operators'], ['operators']])
 """
 
 from __future__ import annotations
@@ -124,7 +125,8 @@ def read_password(path: str | os.PathLike, what: str = "password file") -> str:
     return password
 
 
-def access_control(rig: str, operators: Sequence[str], observers_read: bool = True) -> dict[str, Any]:
+def access_control(rig: str, operators: Sequence[str], observers_read: bool = True,
+                   archivers: Sequence[str] = ()) -> dict[str, Any]:
     """Zenoh's ``access_control`` block for one rig (deny by default).
 
     Parameters
@@ -134,8 +136,11 @@ def access_control(rig: str, operators: Sequence[str], observers_read: bool = Tr
     operators : sequence of str
         User names allowed to query ``cmd``; they may also observe.
     observers_read : bool
-        Every authenticated session may read telemetry, status and the token (True), or
-        only the operators (False).
+        Every authenticated session may read telemetry, status and the token, list the
+        runs and fetch them (True), or only the operators (False).
+    archivers : sequence of str
+        Users besides the operators allowed to confirm a run archived (``runs/*/archived``),
+        which lets retention delete it on the rig.
     """
     if not operators:
         raise ConfigError("security.operators: at least one user must be allowed to send commands")
@@ -152,8 +157,24 @@ def access_control(rig: str, operators: Sequence[str], observers_read: bool = Tr
          "key_exprs": [f"{prefix}/cmd"]},
         {"id": "command-out", "permission": "allow", "flows": ["egress"], "messages": ["reply", "declare_queryable"],
          "key_exprs": [f"{prefix}/cmd"]},
+        # discovery of every rig at once (an archive, `piezo-hil runs --connect`): only this rig answers
+        {"id": "discover-in", "permission": "allow", "flows": ["ingress"], "messages": ["liveliness_query", "query"],
+         "key_exprs": ["piezo/*/alive", "piezo/*/runs"]},
+        # runs: list and fetch (service.runs); confirming one archived lets retention delete it
+        {"id": "runs-in", "permission": "allow", "flows": ["ingress"], "messages": ["query"],
+         "key_exprs": [f"{prefix}/runs", f"{prefix}/runs/*"]},
+        {"id": "runs-out", "permission": "allow", "flows": ["egress"], "messages": ["reply", "declare_queryable"],
+         "key_exprs": [f"{prefix}/runs", f"{prefix}/runs/*"]},
+        {"id": "archive-in", "permission": "allow", "flows": ["ingress"], "messages": ["query"],
+         "key_exprs": [f"{prefix}/runs/*/archived"]},
+        {"id": "archive-out", "permission": "allow", "flows": ["egress"], "messages": ["reply", "declare_queryable"],
+         "key_exprs": [f"{prefix}/runs/*/archived"]},
     ]
     subjects = [{"id": "operators", "usernames": list(operators)}]
+    confirmers = ["operators"]
+    if archivers:
+        subjects.append({"id": "archivers", "usernames": list(archivers)})
+        confirmers.append("archivers")
     observers = ["operators"]
     if observers_read:
         subjects.insert(0, {"id": "authenticated"})  # usrpwd admits no one else
@@ -163,8 +184,12 @@ def access_control(rig: str, operators: Sequence[str], observers_read: bool = Tr
         "default_permission": "deny",
         "rules": rules,
         "subjects": subjects,
-        "policies": [{"rules": ["observe-in", "observe-out", "rig-claims"], "subjects": observers},
-                     {"rules": ["command-in", "command-out"], "subjects": ["operators"]}],
+        "policies": [{"rules": ["observe-in", "observe-out", "rig-claims", "discover-in", "runs-in", "runs-out"],
+                      "subjects": observers},
+                     {"rules": ["command-in", "command-out"], "subjects": ["operators"]},
+                     {"rules": ["archive-in", "archive-out", "discover-in", "runs-in", "runs-out", "observe-in",
+                                "observe-out"],
+                      "subjects": confirmers}],
     }
 
 
@@ -200,7 +225,11 @@ def session_options(config) -> dict[str, Any]:
             raise ConfigError(f"security.operators: {missing} not in security.dictionary_file "
                               f"{sec.dictionary_file} (users there: {sorted(users)})")
         auth["dictionary_file"] = str(Path(sec.dictionary_file).resolve())
-        options["access_control"] = access_control(config.rig, sec.operators, sec.observers_read)
+        missing = [u for u in sec.archivers if u not in users]
+        if missing:
+            raise ConfigError(f"security.archivers: {missing} not in security.dictionary_file "
+                              f"{sec.dictionary_file} (users there: {sorted(users)})")
+        options["access_control"] = access_control(config.rig, sec.operators, sec.observers_read, sec.archivers)
     if sec.user is not None:
         auth["user"] = sec.user
         auth["password"] = read_password(sec.password_file, "security.password_file")

@@ -44,6 +44,9 @@ class DaemonSink:
         self.telemetry_errors = 0
         self.last_run_error: str | None = None
         self._telemetry_throttle = Throttle()
+        self._writing: set[str] = set()  # run files created and not yet closed (any thread)
+        self.runs_disk = None
+        """Callable giving the ``runs_disk`` status field (cached figures; never blocks), or None."""
 
     def attach(self, telemetry_publisher, io_queue: queue.SimpleQueue) -> None:
         """Publish telemetry on ``telemetry_publisher``; hand status publications to ``io_queue``."""
@@ -87,8 +90,22 @@ class DaemonSink:
             while path.exists():  # two runs started within the same millisecond
                 n += 1
                 path = run_path(runs_dir, self.config.rig, f"{label}-{n}")
-            return RunWriter(path, rig=self.config.rig, label=label, sample_rate_hz=self._fs,
-                             config=self.config.to_dict(), models=models)
+            self._writing.add(path.name)
+            try:
+                return RunWriter(path, rig=self.config.rig, label=label, sample_rate_hz=self._fs,
+                                 config=self.config.to_dict(), models=models)
+            except BaseException:
+                self._writing.discard(path.name)
+                raise
+
+    def writing(self) -> frozenset[str]:
+        """Names of the run files created and not yet finished (prepared, open or closing)."""
+        with self._create_lock:
+            return frozenset(self._writing)
+
+    def _finished(self, writer: RunWriter) -> None:
+        with self._create_lock:
+            self._writing.discard(Path(writer.path).name)
 
     def open_run(self, label: str, first_sample: int, models: dict[str, Any], prepared: RunWriter | None = None) -> str:
         """Record from ``first_sample`` into ``prepared`` (or a file created now)."""
@@ -106,6 +123,7 @@ class DaemonSink:
                 pass
             if prepared.samples_written == 0:
                 Path(prepared.path).unlink(missing_ok=True)
+            self._finished(prepared)
 
         threading.Thread(target=discard, name="piezo-hil-run-discard", daemon=True).start()
 
@@ -134,6 +152,8 @@ class DaemonSink:
                 log.error("%s", err)
             else:
                 log.info("run %s closed: %d samples", writer.path, writer.samples_written)
+            finally:
+                self._finished(writer)
 
         self._closers = [t for t in self._closers if t.is_alive()]
         t = threading.Thread(target=finish, name="piezo-hil-run-close", daemon=False)
@@ -176,4 +196,5 @@ class DaemonSink:
             "runs_dir": str(self.config.runs_dir),
             "telemetry_errors": self.telemetry_errors,
             "last_run_error": self.last_run_error,
+            "runs_disk": self.runs_disk() if self.runs_disk is not None else None,
         }
