@@ -1,4 +1,4 @@
-"""``piezo-hil send / status / runs``: the shell's side of :class:`~piezo_hil.service.client.Client`.
+"""``piezo-hil send / status``: the shell's side of :class:`~piezo_hil.service.client.Client`.
 
 Exit status: 0 accepted (or printed), 1 refused by the daemon, 2 no daemon answered or a usage error.
 """
@@ -9,7 +9,6 @@ import argparse
 import json
 import sys
 import threading
-import time
 from collections.abc import Sequence
 from typing import Any
 
@@ -19,8 +18,7 @@ from piezo_hil.errors import CommandError, PiezoHilError
 from piezo_hil.service.client import DEFAULT_ENDPOINT, Client, DaemonUnreachable
 from piezo_hil.service.zenoh_session import key
 
-__all__ = ["parse_fields", "configure_send", "run_send", "configure_status", "run_status", "configure_runs",
-           "run_runs"]
+__all__ = ["parse_fields", "configure_send", "run_send", "configure_status", "run_status"]
 
 EXIT_OK, EXIT_REFUSED, EXIT_NO_DAEMON = 0, 1, 2
 
@@ -191,35 +189,4 @@ def _watch(c: Client, args: argparse.Namespace) -> int:
     finally:
         done.set()
         sub.close()
-    return EXIT_OK
-
-
-def configure_runs(parser: argparse.ArgumentParser) -> None:
-    """Arguments of ``piezo-hil runs``."""
-    parser.description = "List the recorded runs (MCAP files) of a runs folder."
-    parser.add_argument("--runs", default="runs", metavar="DIR", help="runs folder (default: ./runs)")
-    parser.add_argument("--json", action="store_true", help="print the summaries as a JSON list")
-
-
-def run_runs(args: argparse.Namespace) -> int:
-    """Print one line per run: start time, label, samples, duration, state, file."""
-    from piezo_hil.edges.runfile import list_runs
-
-    runs = list_runs(args.runs)
-    if args.json:
-        print(json.dumps(runs, indent=2, default=str))
-        return EXIT_OK
-    if not runs:
-        print(f"no runs in {args.runs}")
-        return EXIT_OK
-    print(f"{'start (UTC)':19}  {'label':16}  {'samples':>10}  {'duration':>9}  {'state':10}  file")
-    for r in runs:
-        if "error" in r:
-            print(f"{'?':19}  {'?':16}  {'?':>10}  {'?':>9}  {'unreadable':10}  {r['path']}: {r['error']}")
-            continue
-        start = r.get("start_time_ns")
-        when = time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime(start / 1e9)) if start else "?"
-        state = "truncated" if r.get("truncated") else ("damaged" if r.get("damage") else "complete")
-        print(f"{when:19}  {str(r.get('label') or '-')[:16]:16}  {r.get('sample_count', 0):>10}  "
-              f"{r.get('duration_s', 0.0):>8.2f}s  {state:10}  {r['path']}")
     return EXIT_OK
