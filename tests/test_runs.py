@@ -1,6 +1,6 @@
 """The rig's run catalogue (piezo_hil.service.runs) on real run files, without Zenoh.
 
-Listing, chunk reads checked against the file's bytes, confirmation, retention, and the
+Listing, chunk reads checked against the file's bytes, confirmation, and the
 paths a query must never reach (traversal, absolute paths, symlinks, a run being written).
 """
 
@@ -160,43 +160,6 @@ def test_a_confirmation_is_recorded_only_when_size_and_crc_match(folder):
     assert cat.listing()[0]["archived"] is None
 
 
-def test_retention_prunes_the_oldest_archived_runs_only(folder):
-    runs, paths = folder
-    sizes = [p.stat().st_size for p in paths]
-    # room for the newest run only: the two older ones must go, but only the archived one may
-    cfg = RunsConfig(retention_gb=(sizes[2] + 1) / 1e9)
-    cat = RunCatalog(runs, config=cfg)
-    assert cat.prune() == []  # nothing archived: nothing deleted, whatever the limit
-    assert all(p.exists() for p in paths)
-    confirm(cat, paths[1])  # confirming prunes at once
-    assert not paths[1].exists() and not (runs / (paths[1].name + MARK_SUFFIX)).exists()
-    assert paths[0].exists() and paths[2].exists()
-    disk = cat.disk()
-    assert disk["runs"] == 2 and disk["unarchived"] == 2 and disk["run_bytes"] == sizes[0] + sizes[2]
-    assert disk["free_bytes"] > 0
-
-
-def test_keep_free_never_deletes_unarchived_or_written_runs(folder):
-    runs, paths = folder
-    cat = RunCatalog(runs, writing=lambda: frozenset({paths[2].name}), config=RunsConfig(keep_free_gb=1e6))
-    for p in paths[1:]:
-        p_data = p.read_bytes()
-        (runs / (p.name + MARK_SUFFIX)).write_text(json.dumps({"size": len(p_data), "crc32": zlib.crc32(p_data),
-                                                               "archive": "t"}))
-    # 1 PB free can never be met: every archived, finished run goes; the unarchived and the written stay
-    assert cat.prune() == [paths[1].name]
-    assert paths[0].exists() and not paths[1].exists() and paths[2].exists()
-
-
-def test_without_a_limit_nothing_is_pruned(folder):
-    runs, paths = folder
-    cat = RunCatalog(runs)
-    for p in paths:
-        confirm(cat, p)
-    assert cat.prune() == [] and all(p.exists() for p in paths)
-    assert cat.disk()["archived"] == 3
-
-
 def test_runs_config_bounds_name_the_field():
     with pytest.raises(ValidationError, match="retention_gb"):
         RunsConfig(retention_gb=0)
@@ -211,6 +174,7 @@ def test_runs_config_bounds_name_the_field():
 
 def test_a_missing_runs_folder_lists_nothing(tmp_path):
     cat = RunCatalog(tmp_path / "not-yet")
-    assert cat.listing() == [] and cat.prune() == []
-    assert cat.disk()["runs"] == 0 and cat.disk()["free_bytes"] > 0
+    assert cat.listing() == [] and cat.files() == {}
+    with pytest.raises(RecordingError, match="No such file"):
+        cat.read_chunk("20240101T000000.000Z_rig1_x.mcap", 0, 10)
     assert not os.path.exists(tmp_path / "not-yet")

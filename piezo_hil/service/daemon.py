@@ -66,6 +66,7 @@ from piezo_hil.loop import ControlLoop, PendingCommand
 from piezo_hil.edges.modelfile import CompensationModel
 from piezo_hil.edges.modelfile import load_model
 from piezo_hil.formatting import json_dumps
+from piezo_hil.service.retention import Retention
 from piezo_hil.service.runs import RunCatalog
 from piezo_hil.service.security import session_options
 from piezo_hil.service.sink import DaemonSink
@@ -185,7 +186,9 @@ class Daemon:
         self.sink = DaemonSink(config)
         self.loop = ControlLoop(config, driver, model, self.sink, model_path=model_path)
         self.runs = RunCatalog(config.runs_dir, self.sink.writing, config.runs)  # runs, runs/<name>[/archived]
-        self.sink.runs_disk = self.runs.disk
+        self.retention = Retention(self.runs, config.runs)
+        self.runs.on_confirmed = self.retention.prune
+        self.sink.runs_disk = self.retention.disk
         self._io: queue.SimpleQueue = queue.SimpleQueue()
         self._outstanding: dict[int, tuple[Any, PendingCommand, float]] = {}
         self._outstanding_lock = threading.Lock()
@@ -258,7 +261,7 @@ class Daemon:
         self._io_thread.start()
         queryable = session.declare_queryable(key(rig, "cmd"), self._on_query)
         runs_queryables = self.runs.declare(session, self.prefix)
-        self.runs.start()
+        self.retention.start()
         previous = {}
         if install_signals and threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
@@ -279,7 +282,7 @@ class Daemon:
             queryable.undeclare()
             for q in runs_queryables:
                 q.undeclare()
-            self.runs.stop()
+            self.retention.stop()
             self.sink.join()
             self._io.put(("stop",))
             self._io_thread.join(5.0)

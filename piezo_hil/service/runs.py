@@ -1,4 +1,4 @@
-"""The rig's recorded runs on Zenoh: listing, chunked fetch, archive confirmation, retention.
+"""The rig's recorded runs on Zenoh: listing, chunked fetch, archive confirmation.
 
 Keys (prefix ``piezo/<rig>``), served on Zenoh's threads (the loop never waits for them):
 
@@ -16,7 +16,7 @@ Keys (prefix ``piezo/<rig>``), served on Zenoh's threads (the loop never waits f
 - ``runs/<name>/archived``: the archive's confirmation, a JSON payload ``{"size", "crc32",
   "archive"}`` (the whole file's size and CRC-32 as stored, and who stores it). The daemon
   checks both against its own copy and records them next to it in ``<name>.archived``;
-  only confirmed runs are ever deleted by retention (:meth:`RunCatalog.prune`).
+  only confirmed runs are ever deleted by retention (:mod:`piezo_hil.service.retention`).
 
 Only the names of regular files in the run folder matching :data:`RUN_NAME` are served,
 opened relative to the folder with ``O_NOFOLLOW``, so no query reaches a path outside it
@@ -30,7 +30,7 @@ import json
 import logging
 import os
 import re
-import shutil
+
 import stat
 import threading
 import time
@@ -42,9 +42,9 @@ from piezo_hil.edges.config import RunsConfig
 from piezo_hil.edges.runfile import RunFile
 from piezo_hil.errors import RecordingError
 from piezo_hil.formatting import json_dumps
-from piezo_hil.logs import SERVICE, Throttle
+from piezo_hil.logs import SERVICE
 
-__all__ = ["RunCatalog", "RUN_NAME", "MARK_SUFFIX", "DISK_REFRESH_S", "parse_range"]
+__all__ = ["RunCatalog", "RUN_NAME", "MARK_SUFFIX", "parse_range"]
 
 log = logging.getLogger(SERVICE)
 
@@ -52,8 +52,6 @@ RUN_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,250}\.mcap")
 """A run file's name (what :func:`~piezo_hil.edges.runfolder.run_path` writes); nothing else is served."""
 MARK_SUFFIX = ".archived"
 """``<name>.archived`` beside a run file: the archive's confirmation (JSON)."""
-DISK_REFRESH_S = 5.0
-"""How often the ``runs_disk`` status figures are refreshed (and retention checked at most)."""
 _READ_BYTES = 1 << 20
 _NUMBER = re.compile(r"[0-9]{1,15}")
 _ARCHIVE_MAX = 200
@@ -84,7 +82,7 @@ def parse_range(parameters: Any, max_chunk_bytes: int) -> tuple[int, int]:
 
 
 class RunCatalog:
-    """The run folder as the rig serves it: listing, chunks, confirmations and retention.
+    """The run folder as the rig serves it: listing, chunks and confirmations.
 
     Parameters
     ----------
@@ -94,7 +92,7 @@ class RunCatalog:
         Names of the run files the daemon is writing now
         (:meth:`~piezo_hil.service.sink.DaemonSink.writing`): listed unfinished, never served.
     config : RunsConfig, optional
-        Retention and the bounds of fetch queries.
+        The bounds of fetch queries.
     """
 
     def __init__(self, runs_dir: str | os.PathLike, writing: Callable[[], frozenset[str]] = frozenset,
@@ -105,15 +103,12 @@ class RunCatalog:
         self._slots = threading.BoundedSemaphore(self.config.max_concurrent_reads)
         self._summaries: dict[str, tuple[tuple[int, int], dict[str, Any] | None]] = {}
         self._lock = threading.Lock()
-        self._prune_lock = threading.Lock()
-        self._disk: dict[str, Any] | None = None
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-        self._throttle = Throttle(interval_s=300.0)
+        self.on_confirmed: Callable[[], Any] | None = None
+        """Called after each recorded confirmation (the daemon's retention check)."""
 
     # -- the folder -----------------------------------------------------------------------
 
-    def _files(self) -> dict[str, os.stat_result]:
+    def files(self) -> dict[str, os.stat_result]:
         """Regular files (not symlinks) named like a run, name -> stat, oldest first."""
         out = {}
         try:
@@ -149,6 +144,10 @@ class RunCatalog:
             raise RecordingError(f"run {name!r}: not a regular file")
         return fd
 
+    def writing(self) -> frozenset[str]:
+        """Names of the run files being written now."""
+        return self._writing()
+
     def mark(self, name: str) -> dict[str, Any] | None:
         """The archive's confirmation of run ``name`` (``<name>.archived``), or None."""
         try:
@@ -163,7 +162,7 @@ class RunCatalog:
     def listing(self) -> list[dict[str, Any]]:
         """One JSON-ready object per run file, oldest first (see the module docstring)."""
         writing = self._writing()
-        files = self._files()
+        files = self.files()
         out = []
         for name, st in files.items():
             finished = name not in writing
@@ -299,112 +298,9 @@ class RunCatalog:
             tmp.unlink(missing_ok=True)
             raise RecordingError(f"archived: cannot record the confirmation of {name!r}: {err.strerror or err}") from None
         log.info("run %s confirmed archived by %s (%d bytes, CRC-32 %08x)", name, claim["archive"], size, crc)
-        self.prune()
+        if self.on_confirmed is not None:
+            self.on_confirmed()
         return mark
-
-    # -- retention ------------------------------------------------------------------------
-
-    def prune(self) -> list[str]:
-        """Delete the oldest confirmed runs while over ``retention_gb`` or under ``keep_free_gb``.
-
-        A run the archive has not confirmed (or confirmed with another size), or one being
-        written, is never deleted. Returns the deleted names; refreshes :meth:`disk`.
-        """
-        cfg = self.config
-        with self._prune_lock:
-            files = self._files()
-            deleted: list[str] = []
-            if cfg.retention_gb is not None or cfg.keep_free_gb is not None:
-                total = sum(st.st_size for st in files.values())
-                free = self._free_bytes()
-                limit = None if cfg.retention_gb is None else cfg.retention_gb * 1e9
-                keep = None if cfg.keep_free_gb is None else cfg.keep_free_gb * 1e9
-                writing = self._writing()
-
-                def over() -> bool:
-                    return (limit is not None and total > limit) or (keep is not None and free is not None
-                                                                     and free < keep)
-                for name, st in files.items():
-                    if not over():
-                        break
-                    mark = self.mark(name)
-                    if name in writing or mark is None or mark.get("size") != st.st_size:
-                        continue
-                    try:
-                        (self.runs_dir / name).unlink()
-                        (self.runs_dir / (name + MARK_SUFFIX)).unlink(missing_ok=True)
-                    except OSError as err:
-                        log.error("retention: cannot delete run %s: %s", name, err)
-                        continue
-                    deleted.append(name)
-                    total -= st.st_size
-                    if free is not None:
-                        free += st.st_size
-                    log.info("retention: deleted run %s (%d bytes, archived by %s)", name, st.st_size,
-                             mark.get("archive"))
-                if over():
-                    self._throttle.log(log, logging.WARNING, "retention: %.3f GB of runs, %s free: the limit "
-                                       "is not met and every run left is unarchived or being written",
-                                       total / 1e9, "?" if free is None else f"{free / 1e9:.3f} GB")
-            for name in deleted:
-                files.pop(name, None)
-            self._refresh_disk(files)
-            return deleted
-
-    def _free_bytes(self) -> int | None:
-        try:
-            return shutil.disk_usage(self._existing_dir()).free
-        except OSError:
-            return None
-
-    def _existing_dir(self) -> Path:
-        p = self.runs_dir.absolute()
-        while not p.exists() and p != p.parent:
-            p = p.parent
-        return p
-
-    def _refresh_disk(self, files: dict[str, os.stat_result]) -> None:
-        try:
-            usage = shutil.disk_usage(self._existing_dir())
-            free, total = usage.free, usage.total
-        except OSError:
-            free = total = None
-        archived = sum(1 for name, st in files.items() if (m := self.mark(name)) and m.get("size") == st.st_size)
-        self._disk = {"free_bytes": free, "total_bytes": total, "runs": len(files),
-                      "run_bytes": sum(st.st_size for st in files.values()), "archived": archived,
-                      "unarchived": len(files) - archived, "checked_time": time.time()}
-
-    def disk(self) -> dict[str, Any] | None:
-        """The run folder's disk as last checked (status field ``runs_disk``); never touches the disk."""
-        return self._disk
-
-    def start(self) -> None:
-        """Check retention and the disk now, then every :data:`DISK_REFRESH_S` on a thread of its own."""
-        self._stop.clear()
-        self._thread = threading.Thread(target=self._main, name="piezo-hil-runs", daemon=True)
-        self._thread.start()
-
-    def stop(self) -> None:
-        """End the retention thread."""
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(10.0)
-            self._thread = None
-
-    def _main(self) -> None:
-        last_prune = -float("inf")
-        while True:
-            try:
-                now = time.monotonic()
-                if now - last_prune >= self.config.prune_interval_s:
-                    last_prune = now
-                    self.prune()
-                else:
-                    self._refresh_disk(self._files())
-            except Exception as err:  # the thread must not die: status would go stale
-                self._throttle.log(log, logging.ERROR, "runs folder check failed: %s", err)
-            if self._stop.wait(min(DISK_REFRESH_S, self.config.prune_interval_s)):
-                return
 
     # -- Zenoh queryables (Zenoh threads) -------------------------------------------------
 
