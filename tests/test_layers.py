@@ -24,7 +24,7 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
     ("analysis", ("piezo_hil.analysis",)),
     ("loop", ("piezo_hil.loop",)),
     ("service", ("piezo_hil.service",)),
-    ("apps", ("piezo_hil.apps",)),
+    ("apps", ("piezo_hil.apps", "piezo_hil.bluesky")),
     ("testing", ("piezo_hil.testing",)),
     ("bench", ("piezo_hil.bench",)),
     ("cli", ("piezo_hil.cli",)),

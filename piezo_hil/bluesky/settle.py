@@ -1,0 +1,158 @@
+"""When a step has settled, judged from the rig's telemetry with :func:`piezo_hil.analysis.step_metrics`.
+
+A step to ``target_um`` has settled once the measured deflection has stayed inside the
+settling band of the target for the settling window: the last time it was outside the
+band (the step's settling time, interpolated by ``step_metrics``) lies at least
+``window_s`` before the newest sample. The band's half-width is the widest of ``band``
+times the step's size (the project's 2 % settling band), ``accuracy`` times the target's
+distance from 0 um (the feed-forward model's static accuracy: open loop, the rig rests
+only that close to a target; ``piezo-hil calibrate`` passes a model whose step ends within
+3 % of its target), and ``min_band_um`` (the sensor's noise: a 0 um step needs a band too).
+
+Samples without a valid deflection (sensor invalid, NaN) restart the judgement after them:
+a window counts only continuously measured samples. A sample no longer armed (a disarm, a
+fault) ends the move at once: :attr:`SettleWatcher.failure` says why.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from piezo_hil.analysis import StepMetrics, step_metrics
+from piezo_hil.errors import ConfigError
+from piezo_hil.flags import FLAG_ARMED
+
+__all__ = ["SettleCriterion", "SettleWatcher"]
+
+
+@dataclass(frozen=True)
+class SettleCriterion:
+    """What "settled" means for one move.
+
+    Attributes
+    ----------
+    band : float
+        Settling band as a fraction of the step, in (0, 1) (``step_metrics``' ``band``).
+    accuracy : float
+        The model's static accuracy as a fraction of ``|target|``, in [0, 1).
+    min_band_um : float
+        Narrowest band in um, > 0.
+    window_s : float
+        How long the deflection must stay inside the band, s, > 0.
+    timeout_s : float
+        How long a move may take to settle before it fails, s, > ``window_s``.
+    """
+
+    band: float = 0.02
+    accuracy: float = 0.03
+    min_band_um: float = 0.05
+    window_s: float = 0.01
+    timeout_s: float = 2.0
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.band < 1.0:
+            raise ConfigError(f"settle band = {self.band!r} is outside (0, 1) (a fraction of the step)")
+        if not 0.0 <= self.accuracy < 1.0:
+            raise ConfigError(f"settle accuracy = {self.accuracy!r} is outside [0, 1) (a fraction of the target)")
+        for name in ("min_band_um", "window_s", "timeout_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0.0):
+                raise ConfigError(f"settle {name} = {value!r} must be finite and > 0")
+        if not self.timeout_s > self.window_s:
+            raise ConfigError(f"settle timeout_s = {self.timeout_s!r} s must exceed window_s = {self.window_s!r} s")
+
+    def band_um(self, initial_um: float, target_um: float) -> float:
+        """The band's half-width in um for a step from ``initial_um`` to ``target_um``."""
+        return max(self.band * abs(target_um - initial_um), self.accuracy * abs(target_um), self.min_band_um)
+
+
+class SettleWatcher:
+    """Collects the telemetry of one step and says when it has settled.
+
+    Parameters
+    ----------
+    step_sample : int
+        The loop sample at which the step took effect (the daemon's reply ``sample``).
+    target_um, initial_um : float
+        The step's target and where it started (the reference before it).
+    sample_rate_hz : float
+        The loop's sample rate.
+    criterion : SettleCriterion
+    """
+
+    def __init__(self, step_sample: int, target_um: float, initial_um: float, sample_rate_hz: float,
+                 criterion: SettleCriterion) -> None:
+        self.step_sample = int(step_sample)
+        self.target_um = float(target_um)
+        self.criterion = criterion
+        self.band_um = criterion.band_um(float(initial_um), self.target_um)
+        # step_metrics' band is a fraction of |final - initial|: an initial that far from the
+        # target makes its band exactly band_um (wider than band times the step, or a 0 um step)
+        step = self.target_um - float(initial_um)
+        self._initial = self.target_um - math.copysign(self.band_um / criterion.band, step if step else -1.0)
+        self._fs = float(sample_rate_hz)
+        self._t: list[np.ndarray] = []
+        self._y: list[np.ndarray] = []
+        self._next = self.step_sample  # first sample not yet taken
+        self._unjudged = 0
+        self.samples = 0
+        self.failure: str | None = None
+        self.metrics: StepMetrics | None = None
+        self.last_error_um = math.nan
+
+    def add(self, block: dict[str, Any]) -> None:
+        """Take the samples of one telemetry block (:func:`~piezo_hil.telemetry.decode_block`) from the step on."""
+        first = int(block["first_sample"])
+        y = np.asarray(block["deflection_um"], dtype=np.float64)
+        flags = np.asarray(block["flags"])
+        k = np.arange(first, first + y.size)
+        keep = k >= self._next
+        if not keep.any():
+            return
+        k, y, flags = k[keep], y[keep], flags[keep]
+        self._next = int(k[-1]) + 1
+        off = np.flatnonzero((flags & FLAG_ARMED) == 0)
+        if off.size and self.failure is None:
+            self.failure = f"the rig left the armed state at sample {int(k[off[0]])} during the move"
+        bad = np.flatnonzero(~np.isfinite(y))
+        if bad.size:  # a window counts continuously measured samples only
+            self._t.clear()
+            self._y.clear()
+            k, y = k[bad[-1] + 1:], y[bad[-1] + 1:]
+        if y.size:
+            self._t.append((k - self.step_sample) / self._fs)
+            self._y.append(y)
+            self.last_error_um = float(y[-1] - self.target_um)
+        self.samples += int(keep.sum())
+        self._unjudged += int(keep.sum())
+
+    @property
+    def elapsed_s(self) -> float:
+        """Time from the step to the newest sample taken, s."""
+        return self.samples / self._fs
+
+    def settled(self) -> bool:
+        """Whether the deflection has stayed in the band for the window (judged at most every window / 4)."""
+        if self.metrics is not None:
+            return True
+        if self._unjudged < max(1, int(self.criterion.window_s * self._fs / 4)) or not self._y:
+            return False
+        self._unjudged = 0
+        t, y = np.concatenate(self._t), np.concatenate(self._y)
+        if t.size < 2 or t[-1] - t[0] < self.criterion.window_s:
+            return False
+        m = step_metrics(t, y, final=self.target_um, band=self.criterion.band, initial=self._initial)
+        if t[-1] - (t[0] + m.settling_time_s) >= self.criterion.window_s:  # inf - never settled: False
+            self.metrics = m
+            return True
+        return False
+
+    def describe(self) -> str:
+        """Where the move stands, for a timeout's message."""
+        return (f"{self.elapsed_s * 1e3:.1f} ms after the step to {self.target_um:g} um, the deflection is "
+                f"{self.last_error_um:+.4g} um from it (band +-{self.band_um:.4g} um, window "
+                f"{self.criterion.window_s * 1e3:g} ms)")
