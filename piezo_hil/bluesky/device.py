@@ -86,13 +86,11 @@ class PiezoPosition(StandardReadable, StandardMovable[float]):
     Created by :class:`PiezoRig` (``rig.position_um``), not on its own.
     """
 
-    def __init__(self, link: RigLink, criterion: SettleCriterion, shared_config: list, hold_run, release_run,
-                 name: str = "") -> None:
+    def __init__(self, link: RigLink, criterion: SettleCriterion, shared_config: list, name: str = "") -> None:
         self._link = link
         self.criterion = criterion
-        self._hold_run, self._release_run = hold_run, release_run
-        self.last_settle = None
-        """The :class:`~piezo_hil.analysis.StepMetrics` of the last settled move (None before one)."""
+        self.last_move: SettleWatcher | None = None
+        """The judgement of the last move (its ``metrics``, ``band_um``, ``settled_sample``)."""
         with self.add_children_as_readables(Format.HINTED_SIGNAL):
             self.readback, self._set_readback = soft_signal_r_and_setter(float, math.nan, units="um", precision=4)
         with self.add_children_as_readables(Format.CONFIG_SIGNAL):
@@ -118,18 +116,6 @@ class PiezoPosition(StandardReadable, StandardMovable[float]):
             self.criterion = replace(self.criterion, **{field: float(value)})  # ConfigError: nothing changed
 
         return put
-
-    @AsyncStatus.wrap
-    async def stage(self) -> None:
-        """Start caching the readback; cut to a run file of this plan (see :class:`PiezoRig`)."""
-        await super().stage()
-        await self._hold_run()
-
-    @AsyncStatus.wrap
-    async def unstage(self) -> None:
-        """Close this plan's run file; stop caching."""
-        await super().unstage()
-        await self._release_run()
 
     # ------------------------------------------------------------------ the move
 
@@ -174,12 +160,14 @@ class PiezoPosition(StandardReadable, StandardMovable[float]):
         for block in list(link.recent):  # samples of the step that arrived before its reply
             on_block(block)
         link.block_listeners.append(on_block)
+        self.last_move = watcher
         limit = timeout() if timeout is not None else self.criterion.timeout_s
+        total = getattr(timeout, "timeout", limit)  # the move's whole timeout (MoveTimeout), for the message
         try:
-            self.last_settle = await asyncio.wait_for(done, limit)
+            await asyncio.wait_for(done, limit)
         except TimeoutError:
             raise CommandError(f"piezo/{link.rig}: the step to {target_um:g} um did not settle within "
-                               f"{limit:g} s: {watcher.describe()}") from None
+                               f"{total:g} s: {watcher.describe()}") from None
         finally:
             link.block_listeners.remove(on_block)
 
@@ -232,7 +220,7 @@ class PiezoRig(StandardReadable):
 
     Notes
     -----
-    Staging (``bp.scan`` stages its detectors and motors) sends ``run_start`` with
+    Staging (``bp.scan`` stages its detectors' and motors' root device, the rig) sends ``run_start`` with
     ``run_label``, so the plan's samples land in a run file of their own, whose path is in
     ``run_path`` and so in every descriptor's configuration; unstaging sends ``run_stop``
     (recording goes on, no gap, in a new unlabelled file). Staging needs the rig armed (the
@@ -253,8 +241,7 @@ class PiezoRig(StandardReadable):
         with self.add_children_as_readables(Format.CONFIG_SIGNAL):
             self.shaper = soft_signal_rw(str, "", getter=self._shaper_name, setter=self._send_shaper, poll_period=0.2)
             self.run_path, _ = soft_signal_r_and_setter(str, "", getter=self._current_run, poll_period=0.2)
-        self.position_um = PiezoPosition(self._link, settle or SettleCriterion(), [self.shaper, self.run_path],
-                                         self._hold_run, self._release_run)
+        self.position_um = PiezoPosition(self._link, settle or SettleCriterion(), [self.shaper, self.run_path])
 
         def on_block(block: dict[str, Any]) -> None:
             set_deflection(_block_mean(block, "deflection_um"))

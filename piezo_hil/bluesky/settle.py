@@ -82,6 +82,18 @@ class SettleWatcher:
     sample_rate_hz : float
         The loop's sample rate.
     criterion : SettleCriterion
+
+    Attributes
+    ----------
+    band_um : float
+        The band's half-width for this step, um.
+    metrics : StepMetrics or None
+        Once settled: ``step_metrics`` of the judged record (its ``settling_time_s`` from the
+        first judged sample; the band refers to ``band_um``).
+    settled_sample : int or None
+        Once settled: the newest sample of the judged record (the move completed there).
+    failure : str or None
+        Why the move cannot settle (the rig left the armed state).
     """
 
     def __init__(self, step_sample: int, target_um: float, initial_um: float, sample_rate_hz: float,
@@ -102,6 +114,7 @@ class SettleWatcher:
         self.samples = 0
         self.failure: str | None = None
         self.metrics: StepMetrics | None = None
+        self.settled_sample: int | None = None
         self.last_error_um = math.nan
 
     def add(self, block: dict[str, Any]) -> None:
@@ -147,7 +160,7 @@ class SettleWatcher:
             return False
         m = step_metrics(t, y, final=self.target_um, band=self.criterion.band, initial=self._initial)
         if t[-1] - (t[0] + m.settling_time_s) >= self.criterion.window_s:  # inf - never settled: False
-            self.metrics = m
+            self.metrics, self.settled_sample = m, self._next - 1
             return True
         return False
 

@@ -1,0 +1,352 @@
+"""piezo_hil.bluesky: the settle judgement on analytic responses, then PiezoRig with a real RunEngine
+against real daemons (``piezo-hil serve`` on the sim driver, loopback).
+
+The device's claims are checked on telemetry received by a second, independent client
+(:class:`tests.conftest.Observer`), with plain numpy, not with the device's own judgement.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("bluesky", reason="the bluesky extra (pip install '.[bluesky]') is not installed")
+pytest.importorskip("ophyd_async", reason="the bluesky extra (pip install '.[bluesky]') is not installed")
+
+import bluesky.plan_stubs as bps  # noqa: E402
+import bluesky.plans as bp  # noqa: E402
+from bluesky import RunEngine  # noqa: E402
+from bluesky.utils import FailedStatus  # noqa: E402
+from ophyd_async.core import init_devices  # noqa: E402
+
+from piezo_hil.bluesky import PiezoRig, SettleCriterion, SettleWatcher  # noqa: E402
+from piezo_hil.errors import CommandError, ConfigError  # noqa: E402
+from piezo_hil.flags import FLAG_ARMED  # noqa: E402
+from piezo_hil.edges.telemetry import peek_block  # noqa: E402
+from tests.conftest import DaemonProcess, Observer, closed_run, daemon_config, free_port, telemetry_arrays, \
+    wait_for  # noqa: E402
+
+FS = 20_000.0
+
+
+# ----------------------------------------------------------------------------- the settle judgement
+
+
+def _blocks(y: np.ndarray, first: int, n: int = 20, flags: int = FLAG_ARMED):
+    for i in range(0, y.size, n):
+        chunk = y[i:i + n].astype(np.float32)
+        yield {"first_sample": first + i, "sample_rate_hz": FS, "deflection_um": chunk,
+               "reference_um": np.zeros_like(chunk), "flags": np.full(chunk.size, flags, np.uint8)}
+
+
+def _settle_sample(watcher: SettleWatcher, y: np.ndarray, first: int) -> int | None:
+    for block in _blocks(y, first):
+        watcher.add(block)
+        if watcher.settled():
+            return watcher.settled_sample
+    return None
+
+
+def test_a_first_order_step_settles_a_window_after_its_band_time():
+    """5 um step, y = 5 (1 - exp(-t/tau)): inside the 2 % band from tau ln 50; settled one window later."""
+    tau, window = 2e-3, 0.01
+    crit = SettleCriterion(band=0.02, accuracy=0.0, min_band_um=1e-3, window_s=window)
+    k = np.arange(int(0.1 * FS))
+    y = 5.0 * (1.0 - np.exp(-(k / FS) / tau))
+    w = SettleWatcher(1000, 5.0, 0.0, FS, crit)
+    done = _settle_sample(w, y, 1000)
+    expected = 1000 + (tau * math.log(50.0) + window) * FS
+    # judged every window / 4 (50 samples), rounded up to a 20-sample block
+    assert done is not None and expected <= done <= expected + 50 + 20, (done, expected)
+    assert w.band_um == pytest.approx(0.1)
+
+
+def test_the_band_is_the_widest_of_step_accuracy_and_floor():
+    crit = SettleCriterion(band=0.02, accuracy=0.03, min_band_um=0.05)
+    assert crit.band_um(0.0, 5.0) == pytest.approx(0.15)      # accuracy: 3 % of 5 um
+    assert crit.band_um(10.0, -10.0) == pytest.approx(0.4)    # 2 % of the 20 um step
+    assert crit.band_um(0.0, 0.0) == pytest.approx(0.05)      # a 0 um step: the floor
+
+
+def test_a_zero_step_settles_inside_the_floor_and_not_outside_it():
+    crit = SettleCriterion(min_band_um=0.05, window_s=0.005)
+    rng = np.random.default_rng(3)
+    inside = 2.0 + rng.uniform(-0.04, 0.04, 2000)
+    assert _settle_sample(SettleWatcher(0, 2.0, 2.0, FS, crit), inside, 0) is not None
+    outside = inside + 0.07 * np.sign(np.sin(np.arange(2000) * 2 * np.pi / 40))  # +-0.07 um square wave
+    assert _settle_sample(SettleWatcher(0, 2.0, 2.0, FS, crit), outside, 0) is None
+
+
+def test_invalid_samples_restart_the_window_and_a_disarm_fails_the_move():
+    crit = SettleCriterion(min_band_um=0.05, window_s=0.005)
+    y = np.full(1000, 1.0)
+    y[80] = np.nan  # sensor invalid at sample 80, before a window is complete: it starts again after it
+    done = _settle_sample(SettleWatcher(0, 1.0, 1.0, FS, crit), y, 0)
+    assert done is not None and done >= 81 + crit.window_s * FS - 1
+    y[80] = 1.0
+    assert _settle_sample(SettleWatcher(0, 1.0, 1.0, FS, crit), y, 0) < 81 + crit.window_s * FS - 1
+    w = SettleWatcher(0, 1.0, 0.0, FS, crit)
+    for block in _blocks(np.full(40, 0.5), 0, flags=0):
+        w.add(block)
+    assert w.failure is not None and "left the armed state at sample 0" in w.failure
+
+
+def test_samples_before_the_step_are_not_judged():
+    crit = SettleCriterion(min_band_um=0.05, window_s=0.005)
+    w = SettleWatcher(400, 1.0, 0.0, FS, crit)
+    for block in _blocks(np.full(400, 1.0), 0):  # in band, but before the step
+        w.add(block)
+    assert not w.settled() and w.samples == 0
+
+
+@pytest.mark.parametrize("field, value, words", [("band", 1.5, "outside (0, 1)"), ("accuracy", -0.1, "outside [0, 1)"),
+                                                 ("window_s", 0.0, "must be finite and > 0"),
+                                                 ("timeout_s", 0.001, "must exceed window_s")])
+def test_a_bad_criterion_is_refused_naming_field_and_value(field, value, words):
+    with pytest.raises(ConfigError, match=rf"{field} = {value!r}.*{words}".replace("(", r"\(").replace(")", r"\)")
+                       .replace("[", r"\[")):
+        SettleCriterion(**{field: value})
+
+
+# ----------------------------------------------------------------------------- real daemons
+
+
+class Rig:
+    """A daemon on loopback, an independent observer of its telemetry, a RunEngine and a PiezoRig."""
+
+    def __init__(self, tmp: Path, RE: RunEngine, overrides: dict | None = None) -> None:
+        self.port = free_port()
+        self.name = f"bs{self.port}"
+        self.daemon = DaemonProcess(daemon_config(tmp, self.name, self.port, overrides))
+        self.daemon.wait_serving()
+        self.obs = Observer(self.port, self.name, telemetry=True)
+        self.RE = RE
+        with init_devices():
+            rig = PiezoRig(self.name, f"tcp/127.0.0.1:{self.port}",
+                           run_label=lambda: f"scan{RE.md.get('scan_id', 0) + 1}")
+        self.rig = rig
+
+    def arm(self) -> None:
+        if self.obs.send({"type": "status"})["state"] != "armed":
+            assert self.obs.send({"type": "arm", "label": "bluesky-test"})["ok"]
+
+    def close(self) -> None:
+        self.rig.close()
+        self.obs.close()
+        rc = self.daemon.stop()
+        assert rc == 0, self.daemon.log_tail()
+
+    def fresh(self) -> "Rig":
+        """Forget the telemetry observed so far (a test reads only its own)."""
+        self.obs.telemetry.clear()
+        return self
+
+    def telemetry(self, upto_sample: int, timeout_s: float = 10.0) -> dict[str, np.ndarray]:
+        """The observer's telemetry once it has reached ``upto_sample``."""
+        def reached() -> bool:
+            if not self.obs.telemetry:
+                return False
+            first, _, n = peek_block(self.obs.telemetry[-1])
+            return first + n > upto_sample
+
+        wait_for(reached, timeout_s, f"telemetry up to sample {upto_sample}")
+        return telemetry_arrays(self.obs.telemetry)
+
+
+@pytest.fixture(scope="module")
+def RE():
+    return RunEngine({}, call_returns_result=True)
+
+
+def rd(RE: RunEngine, signal):
+    """The value of ``signal`` read by a plan (``bps.rd``)."""
+    return RE(bps.rd(signal)).plan_result
+
+
+@pytest.fixture(scope="module")
+def shipped(tmp_path_factory, RE):
+    rig = Rig(tmp_path_factory.mktemp("bluesky"), RE)
+    yield rig
+    rig.close()
+
+
+@pytest.fixture
+def armed(shipped):
+    shipped.arm()
+    return shipped.fresh()
+
+
+def _in_band_before_completion(r: Rig, target: float):
+    """The move's claim checked on the observer's telemetry: the window before completion was in band."""
+    move = r.rig.position_um.last_move
+    a = r.telemetry(move.settled_sample + int(0.02 * FS))
+    k, y = a["sample"], a["deflection_um"]
+    n_window = int(move.criterion.window_s * FS)
+    window = (k > move.settled_sample - n_window) & (k <= move.settled_sample)
+    assert window.sum() >= n_window * 0.9, "the observer lost the window's telemetry"
+    worst = float(np.max(np.abs(y[window] - target)))
+    assert worst <= move.band_um, f"completed with the deflection {worst:.4f} um from {target} (band {move.band_um})"
+    return k, y, move
+
+
+def test_mv_ends_settled_near_the_target(armed):
+    RE, rig = armed.RE, armed.rig
+    RE(bps.mv(rig.position_um, 0.0))
+    RE(bps.mv(rig.position_um, 5.0))
+    k, y, move = _in_band_before_completion(armed, 5.0)
+    # the model's accuracy (settle_accuracy, 3 % of the target: what calibrate passes) bounds the rest
+    after = (k > move.settled_sample) & (k <= move.settled_sample + int(0.02 * FS))
+    tol = 0.03 * 5.0
+    assert abs(float(np.mean(y[after])) - 5.0) <= tol, f"rests at {np.mean(y[after]):.4f} um, not 5 +- {tol} um"
+    # it moved: the deflection left the band after the step, before completing
+    moving = (k >= move.step_sample) & (k < move.settled_sample)
+    assert np.max(np.abs(y[moving] - 5.0)) > move.band_um
+    reading = rd(RE, rig.position_um)
+    assert abs(reading - 5.0) <= tol
+    assert armed.obs.send({"type": "status"})["reference"]["value_um"] == 5.0
+    print(f"[bluesky] step 0 -> 5 um: settled (2 % band) {move.metrics.settling_time_s * 1e3:.2f} ms after the step, "
+          f"completed {(move.settled_sample - move.step_sample) / FS * 1e3:.1f} ms after it (window "
+          f"{move.criterion.window_s * 1e3:g} ms); rests at {np.mean(y[after]):.4f} um")
+
+
+def test_scan_records_readings_and_the_run_file_in_the_documents(armed):
+    RE, rig = armed.RE, armed.rig
+    docs: list[tuple[str, dict]] = []
+    token = RE.subscribe(lambda name, doc: docs.append((name, doc)))
+    try:
+        (uid,) = RE(bp.scan([rig.deflection_um, rig.voltage_v], rig.position_um, 0, 10, 3)).run_start_uids
+    finally:
+        RE.unsubscribe(token)
+    start = next(d for n, d in docs if n == "start")
+    (descriptor,) = [d for n, d in docs if n == "descriptor"]
+    events = [d for n, d in docs if n == "event"]
+    assert start["uid"] == uid and [e["seq_num"] for e in events] == [1, 2, 3]
+    for event, target in zip(events, (0.0, 5.0, 10.0)):
+        data = event["data"]
+        assert set(data) == {"rig-deflection_um", "rig-voltage_v", "rig-position_um"}
+        band = max(0.02 * 5.0, 0.03 * target, 0.05)
+        assert abs(data["rig-deflection_um"] - target) <= band, (target, data)
+        assert data["rig-position_um"] == pytest.approx(data["rig-deflection_um"], abs=0.05)
+    volts = [e["data"]["rig-voltage_v"] for e in events]
+    assert volts[0] < volts[1] - 5.0 < volts[2] - 10.0, volts  # the compensator's voltage follows the steps
+    assert descriptor["data_keys"]["rig-deflection_um"]["units"] == "um"
+    config = descriptor["configuration"]["rig-position_um"]["data"]
+    path = config["rig-run_path"]
+    assert path.endswith(f"_scan{start['scan_id']}.mcap"), path
+    assert config["rig-shaper"] == armed.obs.send({"type": "status"})["shaper"]["name"]
+    assert config["rig-position_um-settle_window_s"] == 0.01
+    # unstaged: the daemon cut to the next file; the scan's file holds the three steps
+    now = armed.obs.send({"type": "status"})["run"]["path"]
+    assert now != path
+    run = closed_run(path)
+    steps = [c["command"]["target_um"] for c in run.commands() if c["command"]["type"] == "step"]
+    assert steps == [0.0, 5.0, 10.0]
+    assert rd(RE, rig.run_path) == now
+
+
+def test_a_refused_move_fails_with_the_daemons_message(armed):
+    RE, rig = armed.RE, armed.rig
+    with pytest.raises(FailedStatus) as err:
+        RE(bps.mv(rig.position_um, 99.0))
+    assert isinstance(err.value.__cause__, CommandError)
+    assert "target_um = 99.0 um is outside the model's identified output range" in str(err.value.__cause__)
+    assert armed.obs.send({"type": "disarm"})["ok"]
+    wait_for(lambda: not armed.obs.send({"type": "status"})["ramping"], 10, "the ramp to 0 V")
+    with pytest.raises(FailedStatus) as err:
+        RE(bps.mv(rig.position_um, 2.0))
+    assert "refused in state 'disarmed': send arm first" in str(err.value.__cause__)
+    # a plan that stages needs the rig armed too: run_start is refused with the daemon's message
+    with pytest.raises(FailedStatus) as err:
+        RE(bp.scan([rig.deflection_um], rig.position_um, 0, 1, 2))
+    assert "refused {\"type\": \"run_start\"" in str(err.value.__cause__)
+    assert "send arm first" in str(err.value.__cause__)
+
+
+def test_the_shaper_set_reaches_the_daemon(armed):
+    RE, rig = armed.RE, armed.rig
+    RE(bps.mv(rig.shaper, "zvdd"))
+    assert armed.obs.send({"type": "status"})["shaper"]["name"] == "zvdd"
+    assert rd(RE, rig.shaper) == "zvdd"
+    RE(bps.mv(rig.position_um, 2.0))  # moves with the new shaper
+    with pytest.raises(FailedStatus) as err:
+        RE(bps.mv(rig.shaper, "warp9"))
+    assert "warp9" in str(err.value.__cause__) and "refused" in str(err.value.__cause__)
+    assert armed.obs.send({"type": "status"})["shaper"]["name"] == "zvdd"
+    RE(bps.mv(rig.shaper, "zvd"))
+    assert armed.obs.send({"type": "status"})["shaper"]["name"] == "zvd"
+
+
+def _unreachable(RE, rig, timeout_s: float) -> None:
+    """A band narrower than the sensor's noise: the move cannot settle."""
+    p = rig.position_um
+    RE(bps.mv(p.settle_accuracy, 0.0, p.settle_min_band_um, 1e-4, p.settle_band, 1e-4, p.settle_timeout_s, timeout_s))
+
+
+def _restore(RE, rig) -> None:
+    p = rig.position_um
+    RE(bps.mv(p.settle_accuracy, 0.03, p.settle_min_band_um, 0.05, p.settle_band, 0.02, p.settle_timeout_s, 2.0))
+
+
+def test_a_move_that_does_not_settle_times_out_with_where_it_stands(armed):
+    RE, rig = armed.RE, armed.rig
+    _unreachable(RE, rig, 0.3)
+    try:
+        with pytest.raises(FailedStatus) as err:
+            RE(bps.mv(rig.position_um, 3.0))
+    finally:
+        _restore(RE, rig)
+    text = str(err.value.__cause__)
+    assert "the step to 3 um did not settle within 0.3 s" in text, text
+    assert re.search(r"the deflection is [+-][0-9.e-]+ um from it \(band \+-0\.000[0-9]+ um, window 10 ms\)", text), text
+    assert armed.obs.send({"type": "status"})["state"] == "armed"
+
+
+def test_stop_ends_the_move_holds_the_reference_and_stays_armed(armed):
+    RE, rig = armed.RE, armed.rig
+    _unreachable(RE, rig, 30.0)
+
+    def plan():
+        yield from bps.abs_set(rig.position_um, 4.0, group="move")
+        yield from bps.sleep(0.2)
+        yield from bps.stop(rig.position_um)
+        yield from bps.wait("move")
+
+    try:
+        with pytest.raises(FailedStatus) as err:
+            RE(plan())
+    finally:
+        _restore(RE, rig)
+    assert "was stopped" in str(err.value.__cause__)
+    status = armed.obs.send({"type": "status"})
+    assert status["state"] == "armed" and status["reference"]["value_um"] == 4.0
+
+
+def _ring_s(r: Rig, target: float) -> tuple[float, float]:
+    """A step 0 -> ``target``: when the deflection last left the band, and when the move completed (s)."""
+    RE = r.RE
+    RE(bps.mv(r.rig.position_um, 0.0))
+    RE(bps.mv(r.rig.position_um, target))
+    k, y, move = _in_band_before_completion(r, target)
+    outside = np.flatnonzero((k >= move.step_sample) & (np.abs(y - target) > move.band_um))
+    last_out = int(k[outside[-1]])
+    assert move.settled_sample >= last_out + move.criterion.window_s * FS, "completed before a full window in band"
+    return (last_out - move.step_sample) / FS, (move.settled_sample - move.step_sample) / FS
+
+
+def test_a_truth_the_model_was_not_fitted_to_is_waited_for(armed, tmp_path, RE):
+    """A stiffer, less damped truth than the model: the ZVD shaper no longer cancels the ringing,
+    so the step rings for longer; the move completes only once the telemetry is in band."""
+    baseline, _ = _ring_s(armed, -8.0)  # the shipped truth, measured in the same run
+    r = Rig(tmp_path, RE, {"driver": {"options": {"dynamics": {"omega_n_rad_s": 4500.0, "zeta": 0.01}}}})
+    try:
+        r.arm()
+        rang, done = _ring_s(r.fresh(), -8.0)
+    finally:
+        r.close()
+    print(f"[bluesky] step 0 -> -8 um, out of the band until: shipped truth {baseline * 1e3:.1f} ms, truth at "
+          f"omega_n 4500 rad/s, zeta 0.01 {rang * 1e3:.1f} ms (completed {done * 1e3:.1f} ms after the step)")
+    assert rang > 3 * baseline, (rang, baseline)
