@@ -41,7 +41,9 @@ __all__ = ["PiezoRig", "PiezoPosition"]
 Format = StandardReadableFormat
 
 
-def _block_mean(block: dict[str, Any], signal: str) -> float:
+def _block_mean(block: dict[str, Any] | None, signal: str) -> float:
+    if block is None:
+        return math.nan
     x = np.asarray(block[signal], dtype=np.float64)
     finite = x[np.isfinite(x)]
     return float(finite.mean()) if finite.size else math.nan
@@ -91,8 +93,9 @@ class PiezoPosition(StandardReadable, StandardMovable[float]):
         self.criterion = criterion
         self.last_move: SettleWatcher | None = None
         """The judgement of the last move (its ``metrics``, ``band_um``, ``settled_sample``)."""
-        with self.add_children_as_readables(Format.HINTED_SIGNAL):
-            self.readback, self._set_readback = soft_signal_r_and_setter(float, math.nan, units="um", precision=4)
+        with self.add_children_as_readables(Format.HINTED_UNCACHED_SIGNAL):  # read fresh, never a cached value
+            self.readback, _ = soft_signal_r_and_setter(float, math.nan, units="um", precision=4, poll_period=0.1,
+                                                        getter=lambda: _block_mean(link.latest(), "deflection_um"))
         with self.add_children_as_readables(Format.CONFIG_SIGNAL):
             self.settle_band = soft_signal_rw(float, criterion.band, setter=self._criterion_setter("band"))
             self.settle_accuracy = soft_signal_rw(float, criterion.accuracy, setter=self._criterion_setter("accuracy"))
@@ -104,7 +107,6 @@ class PiezoPosition(StandardReadable, StandardMovable[float]):
                                                    setter=self._criterion_setter("timeout_s"))
         self.setpoint = soft_signal_rw(float, math.nan, units="um", precision=4)
         self.add_readables(shared_config, Format.CONFIG_SIGNAL)
-        link.block_listeners.append(lambda block: self._set_readback(_block_mean(block, "deflection_um")))
         super().__init__(name=name)
 
     @cached_property
@@ -121,6 +123,7 @@ class PiezoPosition(StandardReadable, StandardMovable[float]):
 
     def _reference_before(self, sample: int) -> float:
         """The reference (um) at ``sample`` from the kept telemetry, else the newest one known."""
+        self._link.drain()
         for block in reversed(self._link.recent):
             i = sample - int(block["first_sample"])
             if 0 <= i < len(block["flags"]):
@@ -157,9 +160,11 @@ class PiezoPosition(StandardReadable, StandardMovable[float]):
             elif watcher.settled():
                 done.set_result(watcher.metrics)
 
+        link.drain()
         for block in list(link.recent):  # samples of the step that arrived before its reply
             on_block(block)
         link.block_listeners.append(on_block)
+        link.drain()  # what came meanwhile
         self.last_move = watcher
         limit = timeout() if timeout is not None else self.criterion.timeout_s
         total = getattr(timeout, "timeout", limit)  # the move's whole timeout (MoveTimeout), for the message
@@ -174,9 +179,10 @@ class PiezoPosition(StandardReadable, StandardMovable[float]):
     async def hold(self) -> None:
         """Hold the reference where it is now (a ``step`` to it); a refusal (e.g. disarmed) is only logged."""
         link = self._link
-        if not link.recent or link.status.get("state") != "armed":
+        latest = link.latest()
+        if latest is None or link.status.get("state") != "armed":
             return
-        here = float(link.recent[-1]["reference_um"][-1])
+        here = float(latest["reference_um"][-1])
         reply = await link.command({"type": "step", "target_um": here})
         if not reply.get("ok"):
             log.warning("piezo/%s: stop could not hold the reference at %g um: %s", link.rig, here, reply.get("error"))
@@ -234,20 +240,18 @@ class PiezoRig(StandardReadable):
         self._link = RigLink(rig, connect, user=user, password_file=password_file,
                              command_timeout_s=command_timeout_s)
         self._run_label = run_label
-        with self.add_children_as_readables(Format.HINTED_SIGNAL):
-            self.deflection_um, set_deflection = soft_signal_r_and_setter(float, math.nan, units="um", precision=4)
+        link = self._link
+        # read fresh from the newest telemetry block (uncached: never a value from before a move)
+        with self.add_children_as_readables(Format.HINTED_UNCACHED_SIGNAL):
+            self.deflection_um, _ = soft_signal_r_and_setter(float, math.nan, units="um", precision=4,
+                                                             getter=lambda: _block_mean(link.latest(), "deflection_um"))
         with self.add_children_as_readables(Format.UNCACHED_SIGNAL):
-            self.voltage_v, set_voltage = soft_signal_r_and_setter(float, math.nan, units="V", precision=4)
+            self.voltage_v, _ = soft_signal_r_and_setter(float, math.nan, units="V", precision=4,
+                                                         getter=lambda: _block_mean(link.latest(), "voltage_v"))
         with self.add_children_as_readables(Format.CONFIG_SIGNAL):
             self.shaper = soft_signal_rw(str, "", getter=self._shaper_name, setter=self._send_shaper, poll_period=0.2)
             self.run_path, _ = soft_signal_r_and_setter(str, "", getter=self._current_run, poll_period=0.2)
         self.position_um = PiezoPosition(self._link, settle or SettleCriterion(), [self.shaper, self.run_path])
-
-        def on_block(block: dict[str, Any]) -> None:
-            set_deflection(_block_mean(block, "deflection_um"))
-            set_voltage(_block_mean(block, "voltage_v"))
-
-        self._link.block_listeners.append(on_block)
         super().__init__(name=name, connector=_LinkConnector(self._link))
 
     @property

@@ -3,7 +3,9 @@
 Commands run on the event loop's default executor (``Client.command`` blocks on a Zenoh
 query). Telemetry and status arrive on Zenoh's threads and are handed to the event loop with
 ``loop.call_soon_threadsafe``, so every listener, signal and settle watcher runs on the loop
-only.
+only. A telemetry block (1000 a second at 20 kHz) wakes the loop only while a listener (a move's
+settle watcher) waits for it; otherwise it waits in a bounded inbox, taken in by :meth:`RigLink.latest`
+when a signal is read.
 """
 
 from __future__ import annotations
@@ -54,6 +56,8 @@ class RigLink:
         self.loop: asyncio.AbstractEventLoop | None = None
         self.status: dict[str, Any] = {}
         self.recent: deque[dict[str, Any]] = deque(maxlen=_RECENT_BLOCKS)
+        self._inbox: deque[dict[str, Any]] = deque(maxlen=_RECENT_BLOCKS)  # appended on Zenoh's thread
+        self._wake_pending = False
         self.block_listeners: list[Callable[[dict[str, Any]], None]] = []
         self.status_listeners: list[Callable[[dict[str, Any]], None]] = []
         self._subs: list = []
@@ -162,19 +166,30 @@ class RigLink:
     # ------------------------------------------------------------------ Zenoh threads -> the loop
 
     def _block_from_zenoh(self, block: dict[str, Any]) -> None:
+        self._inbox.append(block)  # deque.append is atomic: no lock
         loop = self.loop
-        if loop is not None and not loop.is_closed():
-            loop.call_soon_threadsafe(self._take_block, block)
+        if self.block_listeners and not self._wake_pending and loop is not None and not loop.is_closed():
+            self._wake_pending = True
+            loop.call_soon_threadsafe(self.drain)
 
     def _status_from_zenoh(self, status: dict[str, Any]) -> None:
         loop = self.loop
         if loop is not None and not loop.is_closed():
             loop.call_soon_threadsafe(self._take_status, status)
 
-    def _take_block(self, block: dict[str, Any]) -> None:
-        self.recent.append(block)
-        for listener in list(self.block_listeners):
-            listener(block)
+    def drain(self) -> None:
+        """Take in the telemetry received so far: into :attr:`recent`, and to every block listener (loop only)."""
+        self._wake_pending = False
+        while self._inbox:
+            block = self._inbox.popleft()
+            self.recent.append(block)
+            for listener in list(self.block_listeners):
+                listener(block)
+
+    def latest(self) -> dict[str, Any] | None:
+        """The newest telemetry block (after :meth:`drain`), None before the first."""
+        self.drain()
+        return self.recent[-1] if self.recent else None
 
     def _take_status(self, status: dict[str, Any], fresh: bool = False) -> None:
         if not fresh and isinstance(status.get("sample"), int) and status["sample"] <= self._applied_sample:
