@@ -21,7 +21,7 @@ import bluesky.plan_stubs as bps  # noqa: E402
 import bluesky.plans as bp  # noqa: E402
 from bluesky import RunEngine  # noqa: E402
 from bluesky.utils import FailedStatus  # noqa: E402
-from ophyd_async.core import init_devices  # noqa: E402
+from ophyd_async.core import NotConnectedError, init_devices  # noqa: E402
 
 from piezo_hil.bluesky import PiezoRig, SettleCriterion, SettleWatcher  # noqa: E402
 from piezo_hil.errors import CommandError, ConfigError  # noqa: E402
@@ -118,16 +118,17 @@ def test_a_bad_criterion_is_refused_naming_field_and_value(field, value, words):
 class Rig:
     """A daemon on loopback, an independent observer of its telemetry, a RunEngine and a PiezoRig."""
 
-    def __init__(self, tmp: Path, RE: RunEngine, overrides: dict | None = None) -> None:
+    def __init__(self, tmp: Path, RE: RunEngine, overrides: dict | None = None, observer: dict | None = None,
+                 **rig_kw) -> None:
         self.port = free_port()
         self.name = f"bs{self.port}"
         self.daemon = DaemonProcess(daemon_config(tmp, self.name, self.port, overrides))
         self.daemon.wait_serving()
-        self.obs = Observer(self.port, self.name, telemetry=True)
+        self.obs = Observer(self.port, self.name, telemetry=True, **(observer or {}))
         self.RE = RE
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
         with init_devices():
-            rig = PiezoRig(self.name, f"tcp/127.0.0.1:{self.port}",
-                           run_label=lambda: f"scan{RE.md.get('scan_id', 0) + 1}")
+            rig = PiezoRig(self.name, self.endpoint, run_label=lambda: f"scan{RE.md.get('scan_id', 0) + 1}", **rig_kw)
         self.rig = rig
 
     def arm(self) -> None:
@@ -350,3 +351,51 @@ def test_a_truth_the_model_was_not_fitted_to_is_waited_for(armed, tmp_path, RE):
     print(f"[bluesky] step 0 -> -8 um, out of the band until: shipped truth {baseline * 1e3:.1f} ms, truth at "
           f"omega_n 4500 rad/s, zeta 0.01 {rang * 1e3:.1f} ms (completed {done * 1e3:.1f} ms after the step)")
     assert rang > 3 * baseline, (rang, baseline)
+
+
+def test_the_rig_as_a_detector_carries_its_configuration(armed):
+    RE, rig = armed.RE, armed.rig
+    docs: list[tuple[str, dict]] = []
+    token = RE.subscribe(lambda name, doc: docs.append((name, doc)))
+    try:
+        RE(bp.count([rig], 2))
+    finally:
+        RE.unsubscribe(token)
+    start = next(d for n, d in docs if n == "start")
+    (descriptor,) = [d for n, d in docs if n == "descriptor"]
+    events = [d for n, d in docs if n == "event"]
+    assert [set(e["data"]) for e in events] == [{"rig-deflection_um", "rig-voltage_v"}] * 2
+    assert descriptor["hints"]["rig"]["fields"] == ["rig-deflection_um"]
+    config = descriptor["configuration"]["rig"]["data"]
+    assert set(config) == {"rig-shaper", "rig-run_path"}
+    assert config["rig-run_path"].endswith(f"_scan{start['scan_id']}.mcap")
+
+
+def test_no_daemon_fails_the_connect_naming_the_endpoint(RE):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with pytest.raises(NotConnectedError) as err:
+        with init_devices():
+            nowhere = PiezoRig("nowhere", endpoint)  # noqa: F841
+    assert endpoint in str(err.value) and "no daemon reachable" in str(err.value), str(err.value)
+
+
+def test_credentials_as_the_command_lines(tmp_path, RE):
+    """A daemon with [security]: the operator's user and password file move the rig; a viewer's cannot connect."""
+    users = {"operator": "s3cret-op", "viewer": "look-only"}
+    for path, text in ((tmp_path / "users.txt", "".join(f"{u}:{p}\n" for u, p in users.items())),
+                       (tmp_path / "operator.pw", users["operator"] + "\n"), (tmp_path / "viewer.pw", users["viewer"])):
+        path.write_text(text)
+        path.chmod(0o600)
+    security = {"security": {"enabled": True, "dictionary_file": str(tmp_path / "users.txt"), "operators": ["operator"]}}
+    r = Rig(tmp_path, RE, security, observer={"user": "operator", "password": users["operator"]},
+            user="operator", password_file=tmp_path / "operator.pw")
+    try:
+        r.arm()
+        RE(bps.mv(r.rig.position_um, 2.0))
+        assert r.obs.send({"type": "status"})["reference"]["value_um"] == 2.0
+        with pytest.raises(NotConnectedError) as err:
+            with init_devices():
+                viewer = PiezoRig(r.name, r.endpoint, user="viewer", password_file=tmp_path / "viewer.pw")  # noqa: F841
+        assert "security.operators" in str(err.value), str(err.value)
+    finally:
+        r.close()
