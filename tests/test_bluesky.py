@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import re
+import time
 from pathlib import Path
 
 import numpy as np
@@ -324,6 +325,14 @@ def test_stop_ends_the_move_holds_the_reference_and_stays_armed(armed):
     assert "was stopped" in str(err.value.__cause__)
     status = armed.obs.send({"type": "status"})
     assert status["state"] == "armed" and status["reference"]["value_um"] == 4.0
+    # a sine another client started: stop holds the reference where the sine is, still armed
+    assert armed.obs.send({"type": "sine", "amplitude_um": 2.0, "frequency_hz": 1.0, "offset_um": 4.0,
+                           "cycles": 20})["ok"]
+    time.sleep(0.3)
+    RE(bps.stop(rig.position_um))
+    ref = armed.obs.send({"type": "status"})["reference"]
+    assert ref["kind"] == "hold" and 2.0 <= ref["value_um"] <= 6.0 and ref["value_um"] != 4.0, ref
+    assert armed.obs.send({"type": "status"})["state"] == "armed"
 
 
 def _ring_s(r: Rig, target: float) -> tuple[float, float]:
