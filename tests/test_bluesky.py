@@ -44,8 +44,11 @@ def _blocks(y: np.ndarray, first: int, n: int = 20, flags: int = FLAG_ARMED):
                "reference_um": np.zeros_like(chunk), "flags": np.full(chunk.size, flags, np.uint8)}
 
 
-def _settle_sample(watcher: SettleWatcher, y: np.ndarray, first: int) -> int | None:
+def _settle_sample(watcher: SettleWatcher, y: np.ndarray, first: int, lost: tuple[int, ...] = ()) -> int | None:
+    """Feed ``y`` from sample ``first`` in 20-sample blocks (less those starting at ``lost``); where it settled."""
     for block in _blocks(y, first):
+        if block["first_sample"] in lost:
+            continue
         watcher.add(block)
         if watcher.settled():
             return watcher.settled_sample
@@ -82,7 +85,7 @@ def test_a_zero_step_settles_inside_the_floor_and_not_outside_it():
     assert _settle_sample(SettleWatcher(0, 2.0, 2.0, FS, crit), outside, 0) is None
 
 
-def test_invalid_samples_restart_the_window_and_a_disarm_fails_the_move():
+def test_invalid_or_lost_samples_restart_the_window_and_a_disarm_fails_the_move():
     crit = SettleCriterion(min_band_um=0.05, window_s=0.005)
     y = np.full(1000, 1.0)
     y[80] = np.nan  # sensor invalid at sample 80, before a window is complete: it starts again after it
@@ -90,6 +93,9 @@ def test_invalid_samples_restart_the_window_and_a_disarm_fails_the_move():
     assert done is not None and done >= 81 + crit.window_s * FS - 1
     y[80] = 1.0
     assert _settle_sample(SettleWatcher(0, 1.0, 1.0, FS, crit), y, 0) < 81 + crit.window_s * FS - 1
+    w = SettleWatcher(0, 1.0, 1.0, FS, crit)  # a lost block (samples 60..79) restarts it too
+    done = _settle_sample(w, np.full(1000, 1.0), 0, lost=(60,))
+    assert done is not None and done >= 80 + crit.window_s * FS - 1
     w = SettleWatcher(0, 1.0, 0.0, FS, crit)
     for block in _blocks(np.full(40, 0.5), 0, flags=0):
         w.add(block)
@@ -217,6 +223,7 @@ def test_mv_ends_settled_near_the_target(armed):
 
 def test_scan_records_readings_and_the_run_file_in_the_documents(armed):
     RE, rig = armed.RE, armed.rig
+    RE(bps.mv(rig.position_um, 0.0))  # each step of the scan then at most 5 um: bands as computed below
     docs: list[tuple[str, dict]] = []
     token = RE.subscribe(lambda name, doc: docs.append((name, doc)))
     try:

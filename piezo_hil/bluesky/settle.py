@@ -9,8 +9,8 @@ distance from 0 um (the feed-forward model's static accuracy: open loop, the rig
 only that close to a target; ``piezo-hil calibrate`` passes a model whose step ends within
 3 % of its target), and ``min_band_um`` (the sensor's noise: a 0 um step needs a band too).
 
-Samples without a valid deflection (sensor invalid, NaN) restart the judgement after them:
-a window counts only continuously measured samples. A sample no longer armed (a disarm, a
+Samples without a valid deflection (sensor invalid, NaN) and telemetry blocks lost on the
+way restart the judgement after them: a window counts only continuously measured samples. A sample no longer armed (a disarm, a
 fault) ends the move at once: :attr:`SettleWatcher.failure` says why.
 """
 
@@ -127,6 +127,9 @@ class SettleWatcher:
         if not keep.any():
             return
         k, y, flags = k[keep], y[keep], flags[keep]
+        if k[0] > self._next:  # blocks lost on the way (telemetry drops, never delays): a new window
+            self._t.clear()
+            self._y.clear()
         self._next = int(k[-1]) + 1
         off = np.flatnonzero((flags & FLAG_ARMED) == 0)
         if off.size and self.failure is None:
