@@ -10,8 +10,9 @@ only that close to a target; ``piezo-hil calibrate`` passes a model whose step e
 3 % of its target), and ``min_band_um`` (the sensor's noise: a 0 um step needs a band too).
 
 Samples without a valid deflection (sensor invalid, NaN) and telemetry blocks lost on the
-way restart the judgement after them: a window counts only continuously measured samples. A sample no longer armed (a disarm, a
-fault) ends the move at once: :attr:`SettleWatcher.failure` says why.
+way restart the judgement after them: a window counts only continuously measured samples.
+A sample no longer armed (a disarm, a fault) ends the move at once:
+:attr:`SettleWatcher.failure` says why.
 """
 
 from __future__ import annotations
@@ -149,7 +150,7 @@ class SettleWatcher:
     @property
     def elapsed_s(self) -> float:
         """Time from the step to the newest sample taken, s."""
-        return self.samples / self._fs
+        return (self._next - self.step_sample) / self._fs
 
     def settled(self) -> bool:
         """Whether the deflection has stayed in the band for the window (judged at most every window / 4)."""
