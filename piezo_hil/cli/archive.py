@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import sys
 import threading
@@ -52,6 +53,9 @@ def configure_archive(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--name", metavar="TEXT", help="this archive's name in the rigs' confirmations "
                                                        "(default host:DIR)")
     parser.add_argument("--json", action="store_true", help="print one JSON line per run handled")
+    parser.add_argument("--nice", type=int, default=10, choices=range(0, 20), metavar="N",
+                        help="lower this process's CPU priority by N (0 to 19, default 10): the analysis of each "
+                             "run is CPU-bound, and a rig's loop on the same machine must come first")
     add_log_level_argument(parser)
 
 
@@ -59,6 +63,8 @@ def run_archive(args: argparse.Namespace) -> int:
     """One pass (``--once``: exit 1 if a run failed) or passes until SIGINT / SIGTERM (exit 0)."""
     from piezo_hil.apps.archive import Archiver
 
+    if args.nice:
+        os.nice(args.nice)
     with lab_session(args) as client:
         archiver = Archiver(client.session, args.dir, name=args.name, chunk_bytes=args.chunk_bytes,
                             timeout=args.timeout, rigs=args.rig)

@@ -202,7 +202,7 @@ def fetch_run(session, rig: str, name: str, dest: str | os.PathLike, *, chunk_by
     Parameters
     ----------
     dest : str or Path
-        A folder (the file keeps ``name``) or a file path.
+        An existing folder (the file keeps ``name``) or the file's path (its folder is created).
     on_chunk : callable, optional
         ``on_chunk(offset, data) -> data`` applied to each chunk as received, before it is
         verified: the test hook that corrupts a chunk in flight.
