@@ -168,3 +168,27 @@ def test_retention_deletes_what_the_archive_confirmed_and_never_the_rest(tmp_pat
             assert obs.client.status()["runs_disk"]["unarchived"] == 1
         finally:
             obs.close()
+
+
+def test_a_run_cut_by_a_crash_is_archived_as_truncated(tmp_path):
+    port = free_port()
+    rig = f"ac{port}"
+    cfg = daemon_config(tmp_path, rig, port)
+    cut = write_run(tmp_path / "runs", "cut", 2.0, 1.7e9, close=False)  # no summary, no footer: a crash
+    with InProcessDaemon(cfg):
+        obs = Observer(port, rig)
+        try:
+            (listed,) = list_runs(obs.client.session, rig)
+            assert listed["finished"] and listed["truncated"] and listed["summary"]["sample_count"] > 0
+            archiver = Archiver(obs.client.session, tmp_path / "archive", rigs=[rig])
+            try:
+                (report,) = archiver.run_pass()
+            finally:
+                archiver.close()
+            assert report["action"] == "archived" and report["chunks"] > 0, report
+            assert (tmp_path / "archive" / rig / cut.name).read_bytes() == cut.read_bytes()
+            (row,) = query(tmp_path / "archive" / INDEX_NAME)
+            assert row["truncated"] == 1 and row["sample_count"] == listed["summary"]["sample_count"]
+            assert list_runs(obs.client.session, rig)[0]["archived"]["size"] == cut.stat().st_size
+        finally:
+            obs.close()

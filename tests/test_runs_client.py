@@ -235,3 +235,20 @@ def _try_list(session, rig):
 
 def rig_in(rigs, rig):
     return rig in rigs
+
+
+def test_archivers_must_be_users_of_the_dictionary(tmp_path):
+    from piezo_hil.edges.config import load_config
+    from piezo_hil.errors import ConfigError
+    from piezo_hil.service.security import session_options
+    from tests.test_access_control import secret_file
+
+    secret_file(tmp_path / "users.txt", "operator:a\nkeeper:b\n")
+    base = {"enabled": True, "dictionary_file": str(tmp_path / "users.txt"), "operators": ["operator"]}
+    cfg = load_config(daemon_config(tmp_path, "r1", 1, {"security": {**base, "archivers": ["nobody"]}}))
+    with pytest.raises(ConfigError, match=r"security.archivers: \['nobody'\] not in"):
+        session_options(cfg)
+    cfg = load_config(daemon_config(tmp_path, "r1", 1, {"security": {**base, "archivers": ["keeper"]}}))
+    policies = session_options(cfg)["access_control"]["policies"]
+    assert policies[2]["subjects"] == ["operators", "archivers"] and "archive-in" in policies[2]["rules"]
+    assert "archive-in" not in policies[0]["rules"]
