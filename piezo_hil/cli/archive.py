@@ -30,11 +30,18 @@ def add_lab_args(parser: argparse.ArgumentParser) -> None:
 def lab_session(args: argparse.Namespace):
     """A :class:`~piezo_hil.service.client.Client` of the options of :func:`add_lab_args`; its
     ``session`` reaches every rig behind the endpoint (the client's own rig is not used)."""
-    from piezo_hil.service.client import Client
+    from piezo_hil.errors import CommandError
+    from piezo_hil.service.client import Client, DaemonUnreachable
 
     user, password = credentials_from_args(args)
     connect = args.connect or ([] if args.listen else [DEFAULT_ENDPOINT])
-    return Client("lab", connect, args.listen, user=user, password=password)
+    try:
+        return Client("lab", connect, args.listen, user=user, password=password)
+    except DaemonUnreachable as err:
+        if "accepts connections" in str(err) or "authentication" in str(err):
+            raise
+        raise CommandError(f"nothing reachable at {connect}: start the lab's router (or a rig) there, or give "
+                           "--connect ENDPOINT") from None
 
 
 def configure_archive(parser: argparse.ArgumentParser) -> None:
@@ -63,6 +70,9 @@ def run_archive(args: argparse.Namespace) -> int:
     """One pass (``--once``: exit 1 if a run failed) or passes until SIGINT / SIGTERM (exit 0)."""
     from piezo_hil.apps.archive import Archiver
 
+    if not 4096 <= args.chunk_bytes <= 16 << 20:
+        print(f"piezo-hil archive: --chunk-bytes {args.chunk_bytes} outside [4096, {16 << 20}]", file=sys.stderr)
+        return 2
     if args.nice:
         os.nice(args.nice)
     with lab_session(args) as client:
@@ -75,9 +85,12 @@ def run_archive(args: argparse.Namespace) -> int:
                 signal.signal(sig, lambda *_: stop.set())
         try:
             while True:
-                for r in archiver.run_pass():
+                reports = archiver.run_pass()
+                for r in reports:
                     failed = failed or r.get("action") == "error"
                     print(json.dumps(r) if args.json else _line(r), flush=True)
+                if args.once and not reports:
+                    print("piezo-hil archive: nothing new to archive", file=sys.stderr)
                 if args.once or stop.wait(args.interval):
                     break
         finally:
