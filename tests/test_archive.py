@@ -192,3 +192,31 @@ def test_a_run_cut_by_a_crash_is_archived_as_truncated(tmp_path):
             assert list_runs(obs.client.session, rig)[0]["archived"]["size"] == cut.stat().st_size
         finally:
             obs.close()
+
+
+def test_through_a_zenoh_router_two_rigs_are_found_listed_and_archived(tmp_path):
+    from piezo_hil.service.zenoh_session import open_session
+
+    router_port = free_port()
+    router = open_session(listen=[f"tcp/127.0.0.1:{router_port}"], mode="router")
+    endpoint = f"tcp/127.0.0.1:{router_port}"
+    daemons, names = [], []
+    try:
+        for i in range(2):
+            port = free_port()
+            rig = f"rr{i}-{port}"
+            (tmp_path / rig).mkdir()
+            cfg = daemon_config(tmp_path / rig, rig, port, {"zenoh": {"connect": [endpoint], "listen": []}})
+            names.append(write_run(tmp_path / rig / "runs", f"on-{i}", 0.5, 1.7e9 + i).name)
+            daemons.append(InProcessDaemon(cfg).__enter__())
+        out = cli("archive", "--dir", str(tmp_path / "archive"), "--connect", endpoint, "--once", "--json")
+        assert out.returncode == 0, out.stderr
+        got = sorted((json.loads(line)["rig"], json.loads(line)["name"]) for line in out.stdout.splitlines())
+        assert [n for _, n in got] == sorted(names) and len({r for r, _ in got}) == 2
+        out = cli("runs", "--connect", endpoint, "--json")
+        assert sorted(r["name"] for r in json.loads(out.stdout)) == sorted(names)
+        assert all(r["archived_time"] for r in json.loads(out.stdout))
+    finally:
+        for d in daemons:
+            d.__exit__(None, None, None)
+        router.close()
