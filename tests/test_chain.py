@@ -18,6 +18,8 @@ from piezo_hil.stages.chain import (
     transfer_left,
     undo_block,
 )
+from piezo_hil.numerics.creep import CreepModel
+from piezo_hil.numerics.gpi import AsymmetricPIModel
 from piezo_hil.numerics.hysteresis import PIModel
 from piezo_hil.stages.reference import ReferenceGenerator
 from piezo_hil.stages.reference import sine_program
@@ -60,11 +62,24 @@ def fused_outputs(out, scratch, tracker):
     return [ref, shaped, scratch[1 + m:1 + m + N], volt, scratch[1 + m + N:1 + m + 2 * N], flags]
 
 
-@pytest.mark.parametrize("compensate", [True, False], ids=["pi_inverse", "gain"])
+ASYM = AsymmetricPIModel(MODEL, (0.0015, 1e-5), (-16.0, 16.0))
+CREEP = CreepModel(fractions=(0.02, 0.01), time_constants_s=(0.005, 0.1))
+LAG_S = 3.954801e-4
+
+
+def _full(x):
+    """The stages with the full chain's compensator and tracker in place of the paper's."""
+    return x[:2] + (Compensator(ASYM, FS, creep=CREEP, lag_s=LAG_S),) + x[3:4] + (
+        Tracker(MODEL, FS, asymmetric=ASYM, creep=CREEP, lag_s=LAG_S),)
+
+
+@pytest.mark.parametrize("compensate", ["pi_inverse", "gain", "full"])
 def test_compensate_block_equals_the_stages_one_after_the_other(compensate):
     a, b = stages(v_max=20.0, slew=25_000.0), stages(v_max=20.0, slew=25_000.0)  # clamps and slew limits act
-    if not compensate:
+    if compensate == "gain":
         a, b = (x[:2] + (Compensator(0.375, FS),) + x[3:] for x in (a, b))
+    elif compensate == "full":
+        a, b = _full(a), _full(b)
     scratch = chain_scratch(N, a[4])
     seen_flags = 0
     for k in range(40, 40 + 60 * N, N):
@@ -81,11 +96,12 @@ def test_compensate_block_equals_the_stages_one_after_the_other(compensate):
         assert seen_flags & bit, f"flag {T.FLAG_NAMES[bit]} was exercised"
 
 
-def test_numba_kernels_equal_their_python_functions():
+@pytest.mark.parametrize("full", [False, True], ids=["paper", "full"])
+def test_numba_kernels_equal_their_python_functions(full):
     results = []
     for chain, output in ((chain_kernel, output_kernel), (_chain_kernel_py, _output_kernel_py)):
-        ref_gen, shp, pi, lim, tracker = stages()
-        gain = Compensator(0.4, FS)
+        ref_gen, shp, pi, lim, tracker = _full(stages()) if full else stages()
+        gain = Compensator(0.4, FS, lag_s=LAG_S if full else None)
         scratch = chain_scratch(N, tracker)
         out = []
         for i, k in enumerate(range(40, 40 + 30 * N, N)):
@@ -98,7 +114,7 @@ def test_numba_kernels_equal_their_python_functions():
             output(vcmd2, *lim.kernel_args, *tracker.kernel_args, volt2, flags2, scratch)
             out.append(np.concatenate([ref, shaped, volt, flags, s1, volt2, flags2, scratch]))
         results.append(np.concatenate(out))
-    np.testing.assert_array_equal(results[0], results[1])
+    np.testing.assert_allclose(results[0], results[1], rtol=0, atol=1e-9)  # rounding: the reassociated PI sum
 
 
 def test_undo_puts_limiter_and_tracker_back_as_before_the_block():
