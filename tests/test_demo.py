@@ -94,7 +94,9 @@ def test_cli_json_and_plots(tmp_path, capsys, monkeypatch):
                         lambda fs, seed, out: run_experiments(fs, seed, out, harmonic_points=4))
     assert main(["demo", "--json", "--out", str(tmp_path)]) == 0
     data = json.loads(capsys.readouterr().out)
-    assert set(data) >= {"steps", "hysteresis"}
+    assert set(data) >= {"steps", "hysteresis", "identification", "tracking", "harmonic", "accuracy", "creep"}
+    assert {r["model"] for r in data["accuracy"]} == {"paper", "full"}
+    assert set(data["creep"]) == {"hold_s", "drift_percent_uncompensated", "drift_percent_compensated"}
     assert set(data["hysteresis"]) >= {"before_percent", "after_percent"}
     for s in data["steps"]:
         assert set(s) >= {"shaper", "impulses", "overshoot_percent", "settling_time_ms", "final_um",
@@ -103,7 +105,7 @@ def test_cli_json_and_plots(tmp_path, capsys, monkeypatch):
         for label in ("uncompensated", "compensated"):
             assert set(row[label]) >= {"hysteresis_percent", "tracking_rms_um", "tracking_peak_um",
                                        "tracking_rms_percent", "tracking_peak_percent"}
-    for name in ("fig09_hysteresis.png", "fig11_steps.png", "fig12_harmonic.png", "model.json"):
+    for name in ("fig09_hysteresis.png", "fig11_steps.png", "fig12_harmonic.png", "model.json", "model_full.json"):
         assert (tmp_path / name).stat().st_size > 1000
 
 

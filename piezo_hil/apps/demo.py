@@ -212,7 +212,8 @@ def run_experiments(sample_rate_hz: float = 20_000.0, seed: int = 1, out_dir: Pa
         ``impulses``, ``overshoot_percent``, ``settling_time_ms``, ``final_um``, ``target_um``,
         ``final_error_um`` and ``final_error_percent``: the end of the hold against the target, %
         of the step), ``harmonic``. ``tracking`` rows carry ``tracking_rms_percent`` and
-        ``tracking_peak_percent``: the error against the reference, % of its range.
+        ``tracking_peak_percent``: the error against the reference, % of its range. ``accuracy``
+        and ``creep``: :func:`piezo_hil.apps.demo_accuracy.run_accuracy`.
     """
     fs = float(sample_rate_hz)
     rig = _SimCantilevers(fs, seed)
@@ -221,6 +222,10 @@ def run_experiments(sample_rate_hz: float = 20_000.0, seed: int = 1, out_dir: Pa
     steps = _steps(rig, model, fs)
     freqs = np.geomspace(20.0, 2000.0, harmonic_points)
     harmonic = _harmonic(rig, model, fs, freqs)
+    from piezo_hil.apps.demo_accuracy import identify_full, run_accuracy
+
+    full = identify_full(rig, fs, ident["u_sine"], ident["y_sine"])  # issue 11: asymmetric PI and creep
+    accuracy = run_accuracy(rig, model, full, fs)
     main = next(r for r in tracking if r["amplitude_um"] == 15.0 and r["frequency_hz"] == 1.0)
     result = {
         "sample_rate_hz": fs,
@@ -238,11 +243,13 @@ def run_experiments(sample_rate_hz: float = 20_000.0, seed: int = 1, out_dir: Pa
         "tracking": [{k: v for k, v in r.items() if k != "traces"} for r in tracking],
         "steps": [{k: v for k, v in r.items() if k != "trace"} for r in steps],
         "harmonic": harmonic,
+        **accuracy,
     }
     if out_dir is not None:
         out_dir = Path(out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
         save_model(model, out_dir / "model.json")
+        save_model(full, out_dir / "model_full.json")
         from piezo_hil.apps.demo_plots import write_plots
 
         result["plots"] = [str(p) for p in write_plots(out_dir, ident, tracking, steps, harmonic)]

@@ -1,23 +1,34 @@
 """Identify a complete :class:`~piezo_hil.modelfile.CompensationModel` from two recordings.
 
 The paper's procedure: a 40 V, 1 Hz sine gives the static hysteresis (PI model,
-15 operators), a voltage step gives the dynamics (omega_n, zeta). Used by the
-demo, by ``tools/make_sim_model.py`` and by ``piezo-hil calibrate``: the same
-code whether the recordings come from the simulator or from a rig.
+15 operators), a voltage step gives the dynamics (omega_n, zeta). Beyond the paper
+(issue 11): the same sine gives the asymmetric PI (``asymmetric=True``), and the same
+step, held long enough, gives the creep (``creep_hold``). Used by the demo, by
+``tools/make_sim_model.py`` and by ``piezo-hil calibrate``: the same code whether the
+recordings come from the simulator or from a rig.
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
+from piezo_hil.numerics.creep_identify import identify_creep
 from piezo_hil.numerics.dynamics import SecondOrder
 from piezo_hil.numerics.dynamics import identify_second_order
 from piezo_hil.errors import ModelError
+from piezo_hil.numerics.gpi import identify_asymmetric_pi
 from piezo_hil.numerics.hysteresis import hysteresis_percent
 from piezo_hil.numerics.hysteresis import identify_pi
 from piezo_hil.edges.modelfile import CompensationModel
 
-__all__ = ["sine_drive", "step_drive", "identify_model"]
+__all__ = ["sine_drive", "step_drive", "identify_model", "creep_settle_s", "amplifier_lagged",
+           "CREEP_HORIZON_S"]
+
+_ASYM_FIT_SAMPLES = 4000
+CREEP_HORIZON_S = 60.0
+"""The hold the creep model must predict (s): issue 11's drift target."""
 
 
 def sine_drive(amplitude_v: float, frequency_hz: float, cycles: float, sample_rate_hz: float,
@@ -42,8 +53,30 @@ def step_drive(step_v: float, duration_s: float, sample_rate_hz: float, pre_s: f
     return u
 
 
+def amplifier_lagged(u: np.ndarray, tau_s: float, dt_s: float) -> np.ndarray:
+    """``u`` through a first-order lag ``tau_s`` from rest, sampled as the actuator sees it.
+
+    Exact for a zero-order-hold input: ``v[k+1] = a v[k] + (1 - a) u[k]``, ``a = exp(-dt / tau)``,
+    ``v[0] = 0`` (sample ``k`` is the value at ``t_k``, before ``u[k]`` acts).
+    """
+    from scipy.signal import lfilter
+
+    u = np.asarray(u, dtype=float)
+    if not tau_s > 0:
+        return u.copy()
+    a = math.exp(-dt_s / tau_s)
+    return lfilter([0.0, 1.0 - a], [1.0, -a], u)
+
+
+def creep_settle_s(omega_n: float, zeta: float) -> float:
+    """When a step's oscillation has decayed (envelope ``exp(-8)``, 0.03 %), at least 50 ms (s)."""
+    return max(0.05, 8.0 / max(zeta * omega_n, 1e-9))
+
+
 def identify_model(u_sine: np.ndarray, y_sine: np.ndarray, t_step: np.ndarray, y_step: np.ndarray,
-                   *, n_operators: int = 15, provenance: dict | None = None) -> CompensationModel:
+                   *, n_operators: int = 15, provenance: dict | None = None, asymmetric: bool = False,
+                   degree: int = 3, creep_hold: tuple | None = None,
+                   creep_horizon_s: float = CREEP_HORIZON_S) -> CompensationModel:
     """Identify the PI model from a sine sweep and the dynamics from a step response.
 
     Parameters
@@ -56,25 +89,64 @@ def identify_model(u_sine: np.ndarray, y_sine: np.ndarray, t_step: np.ndarray, y
         Number of PI operators (the paper: 15).
     provenance : dict, optional
         Merged into the model's provenance record.
+    asymmetric : bool
+        Also fit the asymmetric PI ``y = P(Gamma[u])`` (output polynomial of ``degree``) on the
+        sine; the model's ``pi`` is then its ``Gamma``.
+    degree : int
+        Degree of ``P``.
+    creep_hold : (t, y, start_um), optional
+        The step held at least ``creep_horizon_s / 6`` (s from the step, deflection in um, the
+        deflection at rest before it): creep identified from the moment the identified dynamics
+        have settled (:func:`creep_settle_s`) on.
+    creep_horizon_s : float
+        The hold the creep model must predict (s).
 
     Returns
     -------
     CompensationModel
         Dynamics with unit DC gain (the static gain lives in the PI model) and the identified
-        amplifier lag.
+        amplifier lag; ``asymmetric`` and ``creep`` when asked for (``creep`` None when the hold
+        shows none).
+
+    Raises
+    ------
+    ModelError
+        A recording that supports no model (the identification's message).
     """
     u_sine = np.asarray(u_sine, dtype=float)
     y_sine = np.asarray(y_sine, dtype=float)
     ok = np.isfinite(y_sine)
     if ok.sum() < 0.9 * len(y_sine):
         raise ModelError(f"y_sine: {np.count_nonzero(~ok)} of {len(y_sine)} samples are not finite (bound: 10 %)")
-    pi = identify_pi(u_sine[ok], y_sine[ok], n_operators=n_operators)
-    fit = identify_second_order(np.asarray(t_step, float), np.asarray(y_step, float))
-    y_model = pi.run(u_sine)
+    t_step = np.asarray(t_step, float)
+    fit = identify_second_order(t_step, np.asarray(y_step, float))
+    asym = None
+    if asymmetric:
+        # the actuator sees the voltage through the amplifier's lag: 0.4 ms at 1 Hz / 40 V is 0.1 V
+        # of apparent loop width, which a static model fitted to u would add to its hysteresis
+        u_fit = amplifier_lagged(u_sine, float(fit.tau_s), float(t_step[1] - t_step[0]))
+        # every 10th sample of a 20 kHz sine is still a fine path for the play operators (they
+        # depend on the extrema) and makes the constrained fit ten times cheaper
+        keep = np.flatnonzero(ok)[::max(1, int(ok.sum()) // _ASYM_FIT_SAMPLES)]
+        asym = identify_asymmetric_pi(u_fit[keep], y_sine[keep], n_operators=n_operators, degree=degree)
+        pi = asym.pi
+    else:
+        u_fit = u_sine
+        pi = identify_pi(u_sine[ok], y_sine[ok], n_operators=n_operators)
+    y_model = pi.run(u_fit) if asym is None else asym.run(u_fit)
     residual = y_sine[ok] - y_model[ok]
+    creep = None
+    creep_record = None
+    if creep_hold is not None:
+        t_hold, y_hold, start_um = creep_hold
+        cfit = identify_creep(np.asarray(t_hold, float), np.asarray(y_hold, float),
+                              settle_s=creep_settle_s(float(fit.omega_n), float(fit.zeta)),
+                              start_um=float(start_um), horizon_s=float(creep_horizon_s))
+        creep, creep_record = cfit.model, cfit.record()
     record = {
         "tool": "piezo_hil.identify.identify_model",
         "n_operators": int(n_operators),
+        "hysteresis_model": "classical PI" if asym is None else f"asymmetric PI, output polynomial degree {degree}",
         "sine": {"amplitude_v": float(np.ptp(u_sine) / 2), "samples": int(len(u_sine))},
         "pi_fit_rms_um": float(np.sqrt(np.mean(residual**2))),
         "pi_fit_max_um": float(np.max(np.abs(residual))),
@@ -85,6 +157,8 @@ def identify_model(u_sine: np.ndarray, y_sine: np.ndarray, t_step: np.ndarray, y
                          "amplifier_lag_s": float(fit.tau_std_s)},
                  "residual_rms_um": float(fit.residual_rms)},
     }
+    if creep_record is not None:
+        record["creep"] = creep_record
     record.update(provenance or {})
     return CompensationModel(
         pi=pi,
@@ -94,4 +168,6 @@ def identify_model(u_sine: np.ndarray, y_sine: np.ndarray, t_step: np.ndarray, y
         gain_um_per_v=float(np.ptp(y_sine[ok]) / np.ptp(u_sine[ok])),
         provenance=record,
         amplifier_lag_s=float(fit.tau_s),
+        asymmetric=asym,
+        creep=creep,
     )

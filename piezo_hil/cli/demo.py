@@ -31,7 +31,10 @@ def run_demo(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(result))
     else:
+        from piezo_hil.apps.demo_accuracy import format_accuracy
+
         print(demo.format_table(result))
+        print("\n" + format_accuracy(result))
         if "plots" in result:
             print("\nplots: " + ", ".join(result["plots"]))
     return 0
