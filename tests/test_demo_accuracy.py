@@ -22,6 +22,35 @@ def measured():
     return classical, full, da.run_accuracy(rig, classical, full, fs)
 
 
+#: issue 11's rehearsal truth: 7x the asymmetry, 10x the creep, other dynamics and amplifier lag
+UNSEEN = {"hysteresis": {"quadratic_per_um": 0.0105},
+          "creep": {"fractions": [0.01, 0.01], "time_constants_s": [1.0, 20.0]},
+          "dynamics": {"omega_n_rad_s": 8000.0, "zeta": 0.05}, "amplifier": {"time_constant_s": 2.0e-4}}
+
+
+@pytest.fixture(scope="module")
+def unseen():
+    fs = 20_000.0
+    rig = demo._SimCantilevers(fs, 11, truth=UNSEEN)
+    classical, ident = demo._identify(rig, fs)
+    full = da.identify_full(rig, fs, ident["u_sine"], ident["y_sine"])
+    return classical, full, da.run_accuracy(rig, classical, full, fs)
+
+
+def test_on_a_truth_it_has_never_seen(unseen):
+    """< 0.5 % static error, < 0.2 % creep drift over 60 s, < 0.3 % max sine error (issue 11)."""
+    _, full, res = unseen
+    assert full.dynamics.omega_n == pytest.approx(8000.0, rel=0.01) and full.dynamics.zeta == pytest.approx(0.05, rel=0.05)
+    paper = [r for r in res["accuracy"] if r["model"] == "paper"]
+    best = [r for r in res["accuracy"] if r["model"] == "full"]
+    for r in best:
+        assert abs(r["error_um"]) < max(0.005 * abs(r["target_um"]), 0.01), r
+    assert max(abs(r["error_percent"]) for r in paper) > 10.0, paper  # the classical PI cannot fit 7x asymmetry
+    c = res["creep"]
+    assert c["drift_percent_uncompensated"] > 1.5 and abs(c["drift_percent_compensated"]) < 0.2, c
+    assert res["sine_accuracy"][1]["tracking_peak_percent"] < 0.3, res["sine_accuracy"]
+
+
 def test_staircase_targets_follow_the_identified_range():
     assert da.staircase_targets((-14.0, 15.0)) == pytest.approx([0.33 * 15, 0.66 * 15, 0.97 * 15, 0.33 * 15, -0.95 * 14])
 

@@ -59,12 +59,13 @@ class _SimCantilevers:
     sample_rate_hz: float
     seed: int
     block: int = 2000
+    truth: dict | None = None  # the sim driver's options over its shipped truth (a lab's own actuator)
 
     def _driver(self):
         from piezo_hil.edges.driver import load_driver  # the sim driver through the seam, as the daemon loads it
 
         self.seed += 1
-        drv = load_driver("sim", {"seed": self.seed})
+        drv = load_driver("sim", {**(self.truth or {}), "seed": self.seed})
         drv.open(self.sample_rate_hz, self.block)
         return drv
 

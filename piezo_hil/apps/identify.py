@@ -14,6 +14,7 @@ import math
 
 import numpy as np
 
+from piezo_hil.numerics.creep import creep_inverse_run
 from piezo_hil.numerics.creep_identify import identify_creep
 from piezo_hil.numerics.dynamics import SecondOrder
 from piezo_hil.numerics.dynamics import identify_second_order
@@ -68,6 +69,14 @@ def amplifier_lagged(u: np.ndarray, tau_s: float, dt_s: float) -> np.ndarray:
     return lfilter([0.0, 1.0 - a], [1.0, -a], u)
 
 
+def _filled(y: np.ndarray, ok: np.ndarray) -> np.ndarray:
+    """``y`` with its non-finite samples linearly interpolated (a recursive filter must not see NaN)."""
+    if ok.all():
+        return y
+    k = np.arange(y.shape[0])
+    return np.interp(k, k[ok], y[ok])
+
+
 def creep_settle_s(omega_n: float, zeta: float) -> float:
     """When a step's oscillation has decayed (envelope ``exp(-8)``, 0.03 %), at least 50 ms (s)."""
     return max(0.05, 8.0 / max(zeta * omega_n, 1e-9))
@@ -119,22 +128,8 @@ def identify_model(u_sine: np.ndarray, y_sine: np.ndarray, t_step: np.ndarray, y
     if ok.sum() < 0.9 * len(y_sine):
         raise ModelError(f"y_sine: {np.count_nonzero(~ok)} of {len(y_sine)} samples are not finite (bound: 10 %)")
     t_step = np.asarray(t_step, float)
+    dt = float(t_step[1] - t_step[0])
     fit = identify_second_order(t_step, np.asarray(y_step, float))
-    asym = None
-    if asymmetric:
-        # the actuator sees the voltage through the amplifier's lag: 0.4 ms at 1 Hz / 40 V is 0.1 V
-        # of apparent loop width, which a static model fitted to u would add to its hysteresis
-        u_fit = amplifier_lagged(u_sine, float(fit.tau_s), float(t_step[1] - t_step[0]))
-        # every 10th sample of a 20 kHz sine is still a fine path for the play operators (they
-        # depend on the extrema) and makes the constrained fit ten times cheaper
-        keep = np.flatnonzero(ok)[::max(1, int(ok.sum()) // _ASYM_FIT_SAMPLES)]
-        asym = identify_asymmetric_pi(u_fit[keep], y_sine[keep], n_operators=n_operators, degree=degree)
-        pi = asym.pi
-    else:
-        u_fit = u_sine
-        pi = identify_pi(u_sine[ok], y_sine[ok], n_operators=n_operators)
-    y_model = pi.run(u_fit) if asym is None else asym.run(u_fit)
-    residual = y_sine[ok] - y_model[ok]
     creep = None
     creep_record = None
     if creep_hold is not None:
@@ -143,6 +138,25 @@ def identify_model(u_sine: np.ndarray, y_sine: np.ndarray, t_step: np.ndarray, y
                               settle_s=creep_settle_s(float(fit.omega_n), float(fit.zeta)),
                               start_um=float(start_um), horizon_s=float(creep_horizon_s))
         creep, creep_record = cfit.model, cfit.record()
+    # the hysteresis is fitted to the static output: the sine's measurement with its creep removed
+    # (the exact inverse of the identified elements, from rest), or 1 % creep at 1 s looks like
+    # 0.15 % of extra loop width
+    y_static = y_sine if creep is None else creep_inverse_run(_filled(y_sine, ok), dt, creep)
+    asym = None
+    if asymmetric:
+        # the actuator sees the voltage through the amplifier's lag: 0.4 ms at 1 Hz / 40 V is 0.1 V
+        # of apparent loop width, which a static model fitted to u would add to its hysteresis
+        u_fit = amplifier_lagged(u_sine, float(fit.tau_s), dt)
+        # every 10th sample of a 20 kHz sine is still a fine path for the play operators (they
+        # depend on the extrema) and makes the constrained fit ten times cheaper
+        keep = np.flatnonzero(ok)[::max(1, int(ok.sum()) // _ASYM_FIT_SAMPLES)]
+        asym = identify_asymmetric_pi(u_fit[keep], y_static[keep], n_operators=n_operators, degree=degree)
+        pi = asym.pi
+    else:
+        u_fit = u_sine
+        pi = identify_pi(u_sine[ok], y_static[ok], n_operators=n_operators)
+    y_model = pi.run(u_fit) if asym is None else asym.run(u_fit)
+    residual = y_static[ok] - y_model[ok]
     record = {
         "tool": "piezo_hil.identify.identify_model",
         "n_operators": int(n_operators),
