@@ -36,7 +36,10 @@ def Daemon(runs: Path, port: int, rig: str, model_dir: Path) -> DaemonProcess:
     config = runs.parent / "daemon.toml"
     config.write_text(config_path("daemon_sim.toml").read_text().replace(
         'model = "model_sim.json"', f'model = {json.dumps(str(config_path("model_sim.json")))}').replace(
-        "[commands]\n", f"[commands]\nmodel_dir = {json.dumps(str(model_dir))}\n"))
+        "[commands]\n", f"[commands]\nmodel_dir = {json.dumps(str(model_dir))}\n").replace(
+        # a calibration runs about 40 s of loop time: on a loaded 2-core machine a single 0.1 to 0.4 s
+        # stall of the unpaced driver would fault it (the watchdog has its own tests)
+        "io_timeout_ms = 100.0", "io_timeout_ms = 2000.0"))
     return DaemonProcess(config, "--no-pace", rig=rig, runs=runs, listen=f"tcp/127.0.0.1:{port}")
 
 
@@ -70,7 +73,10 @@ def test_calibrate_on_a_fresh_daemon_writes_a_model_meeting_the_bounds(daemon, t
     shipped = str(config_path("model_sim.json"))
     assert before["model"]["path"] == shipped and before["state"] == "disarmed"
     out = tmp_path / "model.json"
-    rc, fig, err = calibrate_cli(daemon, capsys, "--out", str(out), "--report", str(tmp_path / "report"))
+    # the paper's model (classical PI) with the bound it meets (about 2 %); the default (asymmetric PI,
+    # creep, 0.5 %) is tested on a truth it has never seen below
+    rc, fig, err = calibrate_cli(daemon, capsys, "--out", str(out), "--report", str(tmp_path / "report"),
+                                 "--classical", "--max-static-error", "3")
     assert rc == 0, err
     assert fig["passed"] is True and fig["reasons"] == []
 
@@ -89,6 +95,18 @@ def test_calibrate_on_a_fresh_daemon_writes_a_model_meeting_the_bounds(daemon, t
     after_sine = fig["sines"][1]
     assert 0 < after_sine["tracking_rms_percent"] < after_sine["tracking_peak_percent"] < 10.0, after_sine
     assert fig["thresholds"]["static_error_percent"] == 3.0
+    # the staircase: 33, 66, 97, 33 and -95 % of the identified range, each hold's end against its target
+    lo, hi = fig["identification"]["output_range_um"]
+    stairs = fig["staircase"]
+    assert [h["target_um"] for h in stairs] == pytest.approx([0.33 * hi, 0.66 * hi, 0.97 * hi, 0.33 * hi, 0.95 * lo])
+    for h in stairs:
+        assert h["error_um"] == pytest.approx(h["hold_final_um"] - h["target_um"], abs=1e-12)
+        assert h["error_percent"] == pytest.approx(100 * h["error_um"] / abs(h["target_um"]), rel=1e-12)
+        assert abs(h["error_percent"]) < 3.0, h
+    # the creep, identified from the 40 V step held 20 s (the truth: 0.185 % from 0.09 s to 60 s)
+    creep = fig["identification"]["creep"]
+    assert creep["hold_s"] > 19.9 and creep["horizon_s"] == 60.0
+    assert abs(creep["drift_percent"] - 0.185) < 0.03 and creep["drift_std_percent"] < 0.03, creep
     # and the uncompensated figures are the actuator's own (18.6 % loop, ~51 % overshoot, tens of ms)
     before_step, before_sine = fig["steps"][0], fig["sines"][0]
     assert before_step["shaper"] == "none" and before_step["hysteresis_compensation"] is False
@@ -104,11 +122,12 @@ def test_calibrate_on_a_fresh_daemon_writes_a_model_meeting_the_bounds(daemon, t
 
     # the model file: what was verified, loaded by the daemon, provenance from the recording
     model = load_model(out)
-    assert model.pi.n_operators == 15
+    assert model.pi.n_operators == 15 and model.asymmetric is None and model.creep is not None
     assert math.isclose(model.dynamics.omega_n, ident["omega_n_rad_s"], rel_tol=1e-12)
     prov = model.provenance
     assert prov["tool"] == "piezo_hil.calibrate" and prov["run"] == Path(fig["runs"]["identification"]).name
     assert prov["verification"]["step"]["overshoot_percent"] == after_step["overshoot_percent"]
+    assert [h["error_um"] for h in prov["verification"]["staircase"]] == [h["error_um"] for h in stairs]
     assert prov["previous_model"] == shipped
     now = status(daemon)
     assert now["model"]["path"] == str(out.resolve()) == fig["daemon_model"]
@@ -145,6 +164,7 @@ def test_calibrate_on_a_fresh_daemon_writes_a_model_meeting_the_bounds(daemon, t
     report = (tmp_path / "report" / "calibration.md").read_text()
     assert "PASSED" in report and "calibration_steps.png" in report and "calibration_hysteresis.png" in report
     assert "step error at the end of the hold vs target (% of the step)" in report
+    assert "staircase step 5: error at the end of its hold vs target" in report and "Creep (" in report
     assert "sine max error vs reference (% of its range)" in report
     assert (tmp_path / "report" / "calibration_steps.png").stat().st_size > 1000
 
@@ -154,7 +174,7 @@ def test_a_model_failing_verification_is_not_written_and_the_previous_model_retu
     out = tmp_path / "never.json"
     # the 3-impulse shaper alone lasts one damped period (2.03 ms): 0.5 ms cannot be met
     rc, fig, err = calibrate_cli(daemon, capsys, "--out", str(out), "--max-settling-ms", "0.5",
-                                 "--max-overshoot", "0.001", "--sweep", "12")
+                                 "--max-overshoot", "0.001", "--sweep", "12", "--creep-hold-s", "0")
     assert rc == 1, err
     sweep = fig["identification"]["sweep"]  # a coarse grid (ratio 1.52): the peak within a grid step
     assert sweep["points"] == 12 and abs(math.log(sweep["peak_hz"] / sweep["resonance_hz_from_step"])) < 0.42, sweep
@@ -175,15 +195,20 @@ def test_a_model_failing_verification_is_not_written_and_the_previous_model_retu
 def test_a_static_error_above_its_bound_fails_the_calibration_and_keeps_the_old_model(daemon, tmp_path, capsys):
     before = status(daemon)
     out = tmp_path / "never.json"
-    # the classical PI leaves the shipped truth's 15 um ZVD step about 2 % off its target
-    rc, fig, err = calibrate_cli(daemon, capsys, "--out", str(out), "--max-static-error", "0.5")
+    # the classical PI leaves the shipped truth's 15 um ZVD step and the staircase 1 to 2 % off their targets
+    rc, fig, err = calibrate_cli(daemon, capsys, "--out", str(out), "--classical", "--creep-hold-s", "0")
     assert rc == 1, err
     step = fig["steps"][1]
     assert abs(step["final_error_percent"]) >= 0.5, step
     assert fig["passed"] is False and fig["model"] is None and not out.exists()
-    assert len(fig["reasons"]) == 1, fig["reasons"]  # the other bounds (defaults) pass
-    assert "static error" in fig["reasons"][0] and "not below 0.5 % (--max-static-error)" in fig["reasons"][0]
-    assert f"{step['final_error_percent']:+.3f} %" in fig["reasons"][0]
+    assert fig["thresholds"]["static_error_percent"] == 0.5 and fig["thresholds"]["static_error_floor_um"] == 0.01
+    assert all("static error" in r and "not below 0.5 % of the target or 0.01 um" in r and "; --max-static-error)" in r
+               for r in fig["reasons"]), fig["reasons"]  # the other bounds (defaults) pass
+    assert fig["reasons"][0].startswith("zvd step to 15.000 um: static error ")
+    assert f"{step['final_error_um']:+.4f} um ({100 * step['final_error_um'] / 15.0:+.3f} % of the target)" in \
+        fig["reasons"][0]
+    failed = [h for h in fig["staircase"] if abs(h["error_um"]) >= max(0.005 * abs(h["target_um"]), 0.01)]
+    assert len(fig["reasons"]) == 1 + len(failed) and len(failed) >= 3, fig["staircase"]
     assert "--max-static-error" in err
     now = status(daemon)
     assert now["model"]["path"] == before["model"]["path"] == fig["daemon_model"]
@@ -193,7 +218,8 @@ def test_a_model_that_cannot_be_written_is_not_left_loaded(daemon, tmp_path, cap
     before = status(daemon)
     (tmp_path / "file").write_text("not a folder")
     out = tmp_path / "file" / "model.json"
-    rc, fig, err = calibrate_cli(daemon, capsys, "--out", str(out))
+    rc, fig, err = calibrate_cli(daemon, capsys, "--out", str(out), "--classical", "--max-static-error", "3",
+                                 "--creep-hold-s", "0")
     assert rc == 1 and fig["passed"] is False
     assert f"the model passed verification but cannot be written to {out}" in fig["error"]
     now = status(daemon)
@@ -281,6 +307,11 @@ def test_plan_and_thresholds_validate():
         Thresholds(settling_ms=0.0)
     with pytest.raises(ModelError, match=r"thresholds.static_error_percent = -1 must be finite and > 0"):
         Thresholds(static_error_percent=-1)
+    with pytest.raises(ModelError, match=r"creep_hold_s = 5 must be 0 \(no creep model\) or in \[10, 600\] s"):
+        CalibrationPlan(creep_hold_s=5)
+    with pytest.raises(ModelError, match=r"staircase = \(0.5, 0\): each target"):
+        CalibrationPlan(staircase=(0.5, 0))
+    assert CalibrationPlan().identification_hold_s == 20.0 and CalibrationPlan(creep_hold_s=0).identification_hold_s == 0.12
     with pytest.raises(ModelError, match=r"cycles 1 >= 2"):
         demag_path(1.0, 20.0, 1)
 

@@ -25,7 +25,8 @@ EXIT_OK, EXIT_FAILED, EXIT_NO_DAEMON = 0, 1, 2
 
 def configure_calibrate(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``piezo-hil calibrate``."""
-    parser.description = ("Identify the PI model and the dynamics through a running daemon, verify the "
+    parser.description = ("Identify the hysteresis (asymmetric PI), the dynamics, the amplifier lag and the creep "
+                          "through a running daemon, verify the "
                           "compensation on the rig, and write the model only if it passes. Exit status: 0 "
                           "written, 1 verification failed or an experiment could not run, 2 no daemon.")
     d, t = CalibrationPlan(), Thresholds()
@@ -51,6 +52,11 @@ def configure_calibrate(parser: argparse.ArgumentParser) -> None:
                         help=f"verification step, um (default {d.verify_step_um:g})")
     parser.add_argument("--shaper", default=d.verify_shaper,
                         help=f"verification shaper (default {d.verify_shaper}: 3 impulses)")
+    parser.add_argument("--creep-hold-s", type=float, default=d.creep_hold_s, metavar="S",
+                        help=f"hold the identification step S s for the creep model, 0: none (default "
+                             f"{d.creep_hold_s:g}; >= 10: the model predicts a 60 s hold)")
+    parser.add_argument("--classical", action="store_true",
+                        help="identify the classical PI (the paper's model) instead of the asymmetric PI")
     parser.add_argument("--sweep", type=int, nargs="?", const=24, default=0, metavar="POINTS",
                         help="also run a sweep of uncompensated sines, 20 Hz to 2 kHz (default 24 points)")
     parser.add_argument("--max-hysteresis", type=float, default=t.hysteresis_percent, metavar="PERCENT",
@@ -60,8 +66,12 @@ def configure_calibrate(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-settling-ms", type=float, default=t.settling_ms, metavar="MS",
                         help=f"bound on the shaped step's 2 %% settling time (default {t.settling_ms:g} ms)")
     parser.add_argument("--max-static-error", type=float, default=t.static_error_percent, metavar="PERCENT",
-                        help="bound on the verification step's static error: the end of its hold against the "
-                             f"target, %% of the step (default {t.static_error_percent:g} %%)")
+                        help="bound on the static error of every verification hold (the shaped step and the "
+                             "staircase): the end of the hold against the target, %% of the target "
+                             f"(default {t.static_error_percent:g} %%)")
+    parser.add_argument("--static-error-floor-um", type=float, default=t.static_error_floor_um, metavar="UM",
+                        help="the static-error bound is never below this (the sensor's resolution; default "
+                             f"{t.static_error_floor_um:g} um)")
 
 
 def run_calibrate(args: argparse.Namespace) -> int:
@@ -77,9 +87,10 @@ def run_calibrate(args: argparse.Namespace) -> int:
     try:
         plan = CalibrationPlan(n_operators=args.operators, amplitude_v=args.amplitude_v, step_v=args.step_v,
                                verify_step_um=args.step_um, verify_shaper=args.shaper, sweep_points=args.sweep,
-                               verify_sine_um=args.step_um)
+                               verify_sine_um=args.step_um, creep_hold_s=args.creep_hold_s,
+                               asymmetric=not args.classical)
         thresholds = Thresholds(args.max_hysteresis, args.max_overshoot, args.max_settling_ms,
-                                args.max_static_error)
+                                args.max_static_error, args.static_error_floor_um)
         from piezo_hil.numerics.shaping import shaper_names
 
         if args.shaper not in shaper_names():
@@ -139,7 +150,12 @@ def _summary(fig: dict[str, Any]) -> str:
     if ident:
         lines.append(f"identified: omega_n {ident['omega_n_rad_s']:.1f} rad/s, zeta {ident['zeta']:.4f}, "
                      f"{ident['n_operators']} operators (fit rms {ident['pi_fit_rms_um']:.3f} um), "
-                     f"{ident['amplitude_um_at_40v']:.3f} um at 40 V")
+                     f"{ident['amplitude_um_at_40v']:.3f} um at 40 V; {ident.get('hysteresis_model')}")
+        creep = ident.get("creep")
+        if creep:
+            lines.append(f"creep: {len(creep['fractions'])} elements, {sum(creep['fractions']) * 100:.3f} % in all, "
+                         f"{creep['drift_percent']:.3f} +- {creep['drift_std_percent']:.3f} % predicted from "
+                         f"{creep['settle_s']:.3g} s to {creep['horizon_s']:g} s after a step")
     if hyst:
         lines.append(f"hysteresis: {_fmt(hyst['before_percent'], '.2f')} % before, "
                      f"{_fmt(hyst['after_percent'], '.2f')} % after")
@@ -149,6 +165,10 @@ def _summary(fig: dict[str, Any]) -> str:
                          f"end of hold {_fmt(s.get('hold_final_um'), '.3f')} um: error "
                          f"{_fmt(s.get('final_error_um'), '+.4f')} um ({_fmt(s.get('final_error_percent'), '+.3f')} % "
                          "of the step)")
+        for h in fig.get("staircase") or []:
+            lines.append(f"{h['what']}: target {h['target_um']:+.3f} um, end of hold {_fmt(h['hold_final_um'], '+.4f')} "
+                         f"um: error {_fmt(h['error_um'], '+.4f')} um ({_fmt(h['error_percent'], '+.3f')} % of the "
+                         "target)")
         for s in fig.get("sines") or []:
             lines.append(f"sine {s['role']}: {s['amplitude_um']:g} um {s['frequency_hz']:g} Hz, error against the "
                          f"reference max {_fmt(s.get('tracking_peak_percent'), '.3f')} %, rms "

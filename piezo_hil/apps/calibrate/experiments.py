@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from piezo_hil.apps.calibrate.plan import CalibrationPlan, demag_path
+from piezo_hil.apps.demo_accuracy import staircase_targets
 from piezo_hil.apps.calibrate.rig import _Rig
 from piezo_hil.errors import CommandError, RecordingError
 
@@ -36,7 +37,9 @@ def _identification_run(rig: _Rig, plan: CalibrationPlan, st: dict[str, Any]) ->
     sine = rig.motion({"type": "sine", "amplitude_um": um(plan.amplitude_v), "frequency_hz": plan.frequency_hz,
                        "offset_um": 0.0, "cycles": plan.cycles}, plan.rest_s, "identification sine")
     rig.motion(demag_cmd, plan.rest_s, "demagnetisation")
-    step = rig.motion({"type": "step", "target_um": um(plan.step_v)}, plan.step_hold_s, "identification step")
+    step = rig.motion({"type": "step", "target_um": um(plan.step_v)}, plan.identification_hold_s,
+                      "identification step" + (f" (held {plan.creep_hold_s:g} s for the creep)" if plan.creep_hold_s
+                                               else ""))
     rig.motion({"type": "step", "target_um": 0.0}, plan.step_hold_s, "step back to 0 V")
     sweep, sweep_run = [], None
     if plan.sweep_points:
@@ -63,10 +66,14 @@ def _record_settings(rig: _Rig, shaper: str, hysteresis: bool) -> None:
 
 def _verification_run(rig: _Rig, plan: CalibrationPlan, model) -> dict[str, Any]:
     lo, hi = (float(x) for x in model.output_range_um)
-    for name in ("verify_step_um", "verify_sine_um"):
-        v = getattr(plan, name)
-        if not (lo <= -v and v <= hi):
-            raise CommandError(f"{name} = {v:g} um leaves the identified output range [{lo:.3f}, {hi:.3f}] um")
+    if not plan.verify_step_um <= hi:
+        raise CommandError(f"verify_step_um = {plan.verify_step_um:g} um leaves the identified output range "
+                           f"[{lo:.3f}, {hi:.3f}] um")
+    # an asymmetric actuator reaches less on one side: the sine stays inside the range
+    sine_um = min(plan.verify_sine_um, 0.97 * min(hi, -lo))
+    if sine_um < plan.verify_sine_um:
+        rig.log(f"verification sine: {sine_um:.3f} um (97 % of the identified range's smaller half), not "
+                f"{plan.verify_sine_um:g} um")
     rig.send({"type": "shaper", "name": "none"})
     rig.send({"type": "hysteresis_compensation", "enabled": True})
     arm = rig.send({"type": "arm", "label": "calibrate-verify"})
@@ -81,10 +88,19 @@ def _verification_run(rig: _Rig, plan: CalibrationPlan, model) -> dict[str, Any]
     rig.motion({"type": "step", "target_um": 0.0}, plan.step_hold_s, "step back to 0 um")
     rig.send({"type": "shaper", "name": "none"})
     rig.motion(demag_cmd, plan.rest_s, "demagnetisation")
-    sine = rig.motion({"type": "sine", "amplitude_um": plan.verify_sine_um, "frequency_hz": plan.verify_sine_hz,
+    sine = rig.motion({"type": "sine", "amplitude_um": sine_um, "frequency_hz": plan.verify_sine_hz,
                        "offset_um": 0.0, "cycles": plan.verify_cycles}, plan.rest_s, "verification sine")
+    # the staircase (issue 11): static error against the target at the end of each hold
+    rig.motion(demag_cmd, plan.rest_s, "demagnetisation")
+    rig.send({"type": "shaper", "name": plan.verify_shaper})
+    stairs = []
+    for target in staircase_targets(model.output_range_um, plan.staircase):
+        reply = rig.motion({"type": "step", "target_um": target}, plan.staircase_hold_s,
+                           f"staircase step to {target:.3f} um")
+        stairs.append(int(reply["sample"]))
+    rig.motion({"type": "step", "target_um": 0.0}, plan.step_hold_s, "step back to 0 um")
     rig.send({"type": "disarm"})
-    return {"run": arm["run"], "step": int(step["sample"]), "sine": int(sine["sample"])}
+    return {"run": arm["run"], "step": int(step["sample"]), "sine": int(sine["sample"]), "staircase": stairs}
 
 
 def _segment(segments, kind: str, start: int, path: Path):
@@ -111,11 +127,15 @@ def _identify(path: Path, ident: dict[str, Any], plan: CalibrationPlan, st: dict
         raise RecordingError(f"{path}: the identification sine has {u_sine.shape[0]} of its {n} samples")
     seg_step = _segment(segments, "step", ident["step"], path)
     m = int(round(plan.step_record_s * fs))
+    m_hold = max(m, int(round(plan.creep_hold_s * fs)))
     data = segment_samples(path, seg_step)
-    y_step = np.asarray(data["deflection_um"][:m], dtype=np.float64)
-    if y_step.shape[0] != m:
-        raise RecordingError(f"{path}: the identification step has {y_step.shape[0]} of its {m} samples")
+    y_hold = np.asarray(data["deflection_um"][:m_hold], dtype=np.float64)
+    if y_hold.shape[0] != m_hold:
+        raise RecordingError(f"{path}: the identification step has {y_hold.shape[0]} of its {m_hold} samples")
+    y_step = y_hold[:m]
     t_step = np.arange(m) / fs
+    # the plant answers a command from the next sample on: the step's first sample is the rest
+    creep_hold = (np.arange(m_hold) / fs, y_hold, float(y_hold[0])) if plan.creep_hold_s else None
     from piezo_hil import __version__
 
     provenance = {
@@ -128,10 +148,11 @@ def _identify(path: Path, ident: dict[str, Any], plan: CalibrationPlan, st: dict
         "sample_rate_hz": fs,
         "run": path.name,
         "segments": {"sine": [seg.start_sample, seg.start_sample + n],
-                     "step": [seg_step.start_sample, seg_step.start_sample + m]},
+                     "step": [seg_step.start_sample, seg_step.start_sample + m_hold]},
         "previous_model": (st.get("model") or {}).get("path"),
     }
-    model = identify_model(u_sine, y_sine, t_step, y_step, n_operators=plan.n_operators, provenance=provenance)
+    model = identify_model(u_sine, y_sine, t_step, y_step, n_operators=plan.n_operators, provenance=provenance,
+                           asymmetric=plan.asymmetric, degree=plan.degree, creep_hold=creep_hold)
     last = slice(n // 2, None)
     extra = {"amplitude_um_at_40v": float(np.ptp(y_sine[last]) / 2), "sine_start_um": float(y_sine[0])}
     return model, extra

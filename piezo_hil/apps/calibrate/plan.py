@@ -25,8 +25,14 @@ class CalibrationPlan:
         Identification voltage step (V), from 0 V after a demagnetisation.
     step_hold_s, step_record_s : float
         How long each step is held (s) and how much of it the identification uses (s).
+    creep_hold_s : float
+        How long the identification step is held for the creep model (s; 0: no creep model).
+        The model must predict a 60 s hold: at least 10 s; 20 s (the default) leaves a
+        prediction error of a few hundredths of a percent of the step on the truths tested.
     n_operators : int
         PI operators.
+    asymmetric, degree : bool, int
+        Identify the asymmetric PI (output polynomial of ``degree``) rather than the classical PI.
     demag_frequency_hz, demag_cycles, demag_dt_s : float, int, float
         Demagnetisation: a flat first cycle then a linear decay to 0 over ``demag_cycles``
         periods, sent as a trajectory sampled every ``demag_dt_s`` (resampled linearly).
@@ -38,6 +44,9 @@ class CalibrationPlan:
         Verification sine (compensated, no shaper).
     sweep_points, sweep_v, sweep_min_hz, sweep_max_hz : int, float
         Optional sweep of uncompensated sines (0 points: none).
+    staircase, staircase_hold_s : tuple of float, float
+        Verification staircase: targets as fractions of the identified range (positive: of its
+        top, negative: of its bottom), each held ``staircase_hold_s`` (s), with ``verify_shaper``.
     """
 
     amplitude_v: float = 40.0
@@ -46,7 +55,10 @@ class CalibrationPlan:
     step_v: float = 40.0
     step_hold_s: float = 0.12
     step_record_s: float = 0.115
+    creep_hold_s: float = 20.0
     n_operators: int = 15
+    asymmetric: bool = True
+    degree: int = 3
     demag_frequency_hz: float = 20.0
     demag_cycles: int = 40
     demag_dt_s: float = 5e-4
@@ -60,6 +72,8 @@ class CalibrationPlan:
     sweep_v: float = 5.0
     sweep_min_hz: float = 20.0
     sweep_max_hz: float = 2000.0
+    staircase: tuple = (0.33, 0.66, 0.97, 0.33, -0.95)
+    staircase_hold_s: float = 2.0
 
     def __post_init__(self) -> None:
         for name in ("amplitude_v", "frequency_hz", "cycles", "step_v", "step_hold_s", "step_record_s",
@@ -78,25 +92,43 @@ class CalibrationPlan:
             raise ModelError(f"sweep_points = {self.sweep_points!r} must be 0 (no sweep) or an integer >= 3")
         if not self.rest_s >= 0:
             raise ModelError(f"rest_s = {self.rest_s!r} must be >= 0")
+        if not (isinstance(self.creep_hold_s, (int, float)) and (self.creep_hold_s == 0 or 10.0 <= self.creep_hold_s
+                                                                  <= 600.0)):
+            raise ModelError(f"creep_hold_s = {self.creep_hold_s!r} must be 0 (no creep model) or in [10, 600] s "
+                             "(the model predicts a 60 s hold from it)")
+        if not all(isinstance(f, (int, float)) and 0 < abs(f) <= 1 for f in self.staircase):
+            raise ModelError(f"staircase = {self.staircase!r}: each target must be a fraction of the range in "
+                             "[-1, 0) or (0, 1]")
+        if not (isinstance(self.staircase_hold_s, (int, float)) and 0.05 <= self.staircase_hold_s <= 600):
+            raise ModelError(f"staircase_hold_s = {self.staircase_hold_s!r} must be in [0.05, 600] s")
+
+    @property
+    def identification_hold_s(self) -> float:
+        """How long the identification step is held (s): for the dynamics and, if asked, the creep."""
+        return max(self.step_hold_s, self.creep_hold_s)
 
 
 @dataclass(frozen=True)
 class Thresholds:
     """Verification bounds (strict: a figure must be below its bound).
 
-    ``static_error_percent`` bounds ``|final_error_percent|`` of the verification step: the
-    mean deflection over the end of its hold against the commanded target, in % of the step.
-    The default (3 %) passes the classical PI on the shipped simulated truth (its 15 um ZVD
-    step ends about +2.1 % off); issue 11's target for the asymmetric model is < 0.2 %.
+    ``static_error_percent`` bounds the static error at the end of every hold of the
+    verification (the shaped step and each staircase step): the mean deflection over the last
+    20 ms of the hold against the commanded target, in % of the target, or
+    ``static_error_floor_um`` where that is larger (the sensor's 10 nm resolution). The default
+    0.5 % is issue 11's bound after calibration on a truth it has not seen (0.2 % on the shipped
+    one); the classical PI leaves about 2 % on the shipped simulated truth and fails it.
     """
 
     hysteresis_percent: float = 2.0
     overshoot_percent: float = 1.0
     settling_ms: float = 5.0
-    static_error_percent: float = 3.0
+    static_error_percent: float = 0.5
+    static_error_floor_um: float = 0.01
 
     def __post_init__(self) -> None:
-        for name in ("hysteresis_percent", "overshoot_percent", "settling_ms", "static_error_percent"):
+        for name in ("hysteresis_percent", "overshoot_percent", "settling_ms", "static_error_percent",
+                     "static_error_floor_um"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ModelError(f"thresholds.{name} = {v!r} must be finite and > 0")
@@ -201,7 +233,15 @@ def _pick(row: dict[str, Any], keys) -> dict[str, Any]:
     return {k: row.get(k) for k in keys}
 
 
-def _judge(after: dict[str, Any], thresholds: Thresholds) -> list[str]:
+def hold_error(row: dict[str, Any], what: str) -> dict[str, Any]:
+    """A step row's static error against its target: the end of its hold, um and % of the target."""
+    final, target = row.get("hold_final_um"), float(row["target_um"])
+    err = None if final is None else float(final) - target
+    return {"what": what, "start_sample": row["start_sample"], "target_um": target, "hold_final_um": final,
+            "error_um": err, "error_percent": None if err is None else 100.0 * err / abs(target)}
+
+
+def _judge(after: dict[str, Any], holds: list[dict[str, Any]], thresholds: Thresholds) -> list[str]:
     reasons = []
     h = after["hysteresis_percent"]
     if h is None or not h < thresholds.hysteresis_percent:
@@ -215,12 +255,14 @@ def _judge(after: dict[str, Any], thresholds: Thresholds) -> list[str]:
     if ts is None or not ts < thresholds.settling_ms:
         what = "did not settle within the record" if ts is None else f"settles (2 %) in {ts:.3f} ms"
         reasons.append(f"{after['shaper']} step {what}, not below {thresholds.settling_ms:g} ms (--max-settling-ms)")
-    err = after.get("final_error_percent")
-    if err is None or not abs(err) < thresholds.static_error_percent:
-        what = "n/a" if err is None else f"{err:+.3f} % ({after['final_error_um']:+.4f} um)"
-        reasons.append(f"{after['shaper']} step static error {what} of the step at the end of its hold "
-                       f"(target {after['target_um']:g} um) is not below {thresholds.static_error_percent:g} % "
-                       "(--max-static-error)")
+    for hold in holds:
+        err = hold.get("error_um")
+        bound = max(thresholds.static_error_percent * abs(hold["target_um"]) / 100.0, thresholds.static_error_floor_um)
+        if err is None or not abs(err) < bound:
+            what = "n/a" if err is None else f"{err:+.4f} um ({hold['error_percent']:+.3f} % of the target)"
+            reasons.append(f"{hold['what']} to {hold['target_um']:.3f} um: static error {what} at the end of its hold "
+                           f"is not below {thresholds.static_error_percent:g} % of the target or "
+                           f"{thresholds.static_error_floor_um:g} um ({bound:.4f} um; --max-static-error)")
     return reasons
 
 

@@ -11,7 +11,7 @@ from typing import Any, Callable
 
 from piezo_hil.apps.calibrate.experiments import _identification_run, _identify, _verification_run
 from piezo_hil.apps.calibrate.plan import Calibration, CalibrationPlan, Thresholds, default_model_path
-from piezo_hil.apps.calibrate.plan import _SINE_KEYS, _STEP_KEYS, _judge, _pick, _row
+from piezo_hil.apps.calibrate.plan import _SINE_KEYS, _STEP_KEYS, _judge, _pick, _row, hold_error
 from piezo_hil.apps.calibrate.rig import _local_run, _Rig
 from piezo_hil.errors import CommandError, ConfigError, PiezoHilError
 
@@ -112,6 +112,11 @@ def calibrate(client, plan: CalibrationPlan | None = None, thresholds: Threshold
             "output_range_um": list(model.output_range_um), "input_range_v": list(model.input_range_v),
             **extra,
             "shaper": {"name": design.name, "amplitudes": list(design.amplitudes), "times_s": list(design.times)},
+            "amplifier_lag_s": model.amplifier_lag_s,
+            "hysteresis_model": model.provenance.get("hysteresis_model"),
+            "asymmetric": None if model.asymmetric is None else {"poly": list(model.asymmetric.poly),
+                                                                 "q_range": list(model.asymmetric.q_range)},
+            "creep": model.provenance.get("creep"),
         }
         if ident["sweep_run"] is not None:
             sweep_path = _local_run(ident["sweep_run"], None if runs_dir is None else Path(runs_dir))
@@ -145,13 +150,19 @@ def calibrate(client, plan: CalibrationPlan | None = None, thresholds: Threshold
         fig["runs"] = {"identification": str(ident_path), "verification": str(ver_path)}
         if "sweep" in fig["identification"]:
             fig["runs"]["sweep"] = fig["identification"]["sweep"]["run"]
-        result.reasons = _judge(after, thresholds)
+        holds = [hold_error(after_step, f"{after_step['shaper']} step")]
+        stairs = [hold_error(_row(a_ver.steps, k), f"staircase step {i + 1}") for i, k in enumerate(ver["staircase"])]
+        fig["staircase"] = stairs
+        result.reasons = _judge(after, holds + stairs, thresholds)
         result.passed = not result.reasons
         if result.passed:
             verification = {"run": ver_path.name, "thresholds": dataclasses.asdict(thresholds),
                             "hysteresis_percent": after_sine["hysteresis_reference_percent"],
                             "step": {k: after_step[k] for k in ("shaper", "target_um", "overshoot_percent",
-                                                                "settling_time_ms", "final_error_percent")}}
+                                                                "settling_time_ms", "final_error_percent")},
+                            "staircase": [{k: h[k] for k in ("target_um", "error_um", "error_percent")}
+                                          for h in stairs],
+                            "sine_tracking_peak_percent": after_sine["tracking_peak_percent"]}
             final = dataclasses.replace(model, provenance={**model.provenance, "verification": verification})
             target = Path(out) if out is not None else default_model_path(str(st["rig"]), folder=model_dir)
             try:

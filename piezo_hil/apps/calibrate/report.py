@@ -49,6 +49,17 @@ def _report_lines(result: Calibration, out: Path) -> list[str]:
                   f"Shaper `{ident['shaper']['name']}`: amplitudes "
                   f"{', '.join(f'{a:.4f}' for a in ident['shaper']['amplitudes'])} at "
                   f"{', '.join(f'{1e3 * t:.4f}' for t in ident['shaper']['times_s'])} ms."]
+        lines += ["", f"Hysteresis model: {ident.get('hysteresis_model')}"
+                  + ("" if not ident.get("asymmetric") else
+                     f", output polynomial P(q) = q + {' + '.join(f'{a:.4g} q^{i + 2}' for i, a in enumerate(ident['asymmetric']['poly']))}")
+                  + f"; amplifier lag {_fmt(None if ident.get('amplifier_lag_s') is None else 1e3 * ident['amplifier_lag_s'], '.3f')} ms."]
+        creep = ident.get("creep")
+        if creep:
+            lines += ["", f"Creep ({creep['hold_s']:.1f} s hold): {len(creep['fractions'])} elements, "
+                          + ", ".join(f"{100 * f:.3f} % at {t:.3g} s" for f, t in zip(creep["fractions"],
+                                                                                  creep["time_constants_s"]))
+                          + f"; predicted drift from {creep['settle_s']:.3g} s to {creep['horizon_s']:g} s "
+                          f"{creep['drift_percent']:.3f} +- {creep['drift_std_percent']:.3f} % of the step."]
         if "sweep" in ident:
             s = ident["sweep"]
             lines += ["", f"Sweep ({s['points']} sines): resonance peak {s['peak_db']:.2f} dB at "
@@ -71,7 +82,11 @@ def _report_lines(result: Calibration, out: Path) -> list[str]:
                   f"| step final value (um) | {_fmt(b['final_um'], '.3f')} | {_fmt(a['final_um'], '.3f')} | | |",
                   f"| step error at the end of the hold vs target (% of the step) "
                   f"| {_fmt(b.get('final_error_percent'), '+.3f')} | {_fmt(a.get('final_error_percent'), '+.3f')} "
-                  f"| < {th['static_error_percent']:g} (abs) | |"]
+                  f"| < {th['static_error_percent']:g} % of the target (abs) | |"]
+        for h in fig.get("staircase") or []:
+            lines.append(f"| {h['what']}: error at the end of its hold vs target {h['target_um']:+.3f} um "
+                         f"(um / % of the target) | | {_fmt(h['error_um'], '+.4f')} / {_fmt(h['error_percent'], '+.3f')} "
+                         f"| < {th['static_error_percent']:g} % or {th['static_error_floor_um']:g} um | |")
         for key, what in (("tracking_peak_percent", "max"), ("tracking_rms_percent", "rms")):
             sb, sa = fig["sines"]
             lines.append(f"| sine {what} error vs reference (% of its range) | {_fmt(sb.get(key), '.3f')} "
