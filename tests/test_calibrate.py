@@ -30,16 +30,16 @@ from piezo_hil.paths import config_path
 from piezo_hil.testing import DaemonProcess, free_port
 
 
-def Daemon(runs: Path, port: int, rig: str, model_dir: Path) -> DaemonProcess:
+def Daemon(runs: Path, port: int, rig: str, model_dir: Path, truth: str = "") -> DaemonProcess:
     """``python -m piezo_hil.cli serve --no-pace`` on the shipped config, with a model folder holding the
-    tests' temporary files."""
+    tests' temporary files; ``truth``: TOML tables appended (``[driver.options.<section>]``)."""
     config = runs.parent / "daemon.toml"
     config.write_text(config_path("daemon_sim.toml").read_text().replace(
         'model = "model_sim.json"', f'model = {json.dumps(str(config_path("model_sim.json")))}').replace(
         "[commands]\n", f"[commands]\nmodel_dir = {json.dumps(str(model_dir))}\n").replace(
         # a calibration runs about 40 s of loop time: on a loaded 2-core machine a single 0.1 to 0.4 s
         # stall of the unpaced driver would fault it (the watchdog has its own tests)
-        "io_timeout_ms = 100.0", "io_timeout_ms = 2000.0"))
+        "io_timeout_ms = 100.0", "io_timeout_ms = 2000.0") + truth)
     return DaemonProcess(config, "--no-pace", rig=rig, runs=runs, listen=f"tcp/127.0.0.1:{port}")
 
 
@@ -167,6 +167,50 @@ def test_calibrate_on_a_fresh_daemon_writes_a_model_meeting_the_bounds(daemon, t
     assert "staircase step 5: error at the end of its hold vs target" in report and "Creep (" in report
     assert "sine max error vs reference (% of its range)" in report
     assert (tmp_path / "report" / "calibration_steps.png").stat().st_size > 1000
+
+
+#: issue 11's rehearsal of another actuator: 7x the asymmetry, 10x the creep, other dynamics and lag
+UNSEEN = """
+[driver.options.hysteresis]
+quadratic_per_um = 0.0105
+[driver.options.creep]
+fractions = [0.01, 0.01]
+time_constants_s = [1.0, 20.0]
+[driver.options.dynamics]
+omega_n_rad_s = 8000.0
+zeta = 0.05
+[driver.options.amplifier]
+time_constant_s = 2.0e-4
+"""
+
+
+def test_calibrate_identifies_everything_on_a_truth_it_has_never_seen(tmp_path, capsys):
+    """The defaults (asymmetric PI, lag, creep; the daemon's full chain) on the rehearsal truth, started
+    from the shipped model: < 0.5 % static error at the end of every hold, < 0.3 % max sine error."""
+    port = free_port()
+    d = Daemon(tmp_path / "runs", port, f"calnew{port}", tmp_path, truth=UNSEEN)
+    try:
+        d.wait_serving()
+        out = tmp_path / "model.json"
+        rc, fig, err = calibrate_cli(d, capsys, "--out", str(out), "--timeout", "20")
+        assert rc == 0, err
+        assert fig["passed"] is True and fig["thresholds"]["static_error_percent"] == 0.5
+        ident = fig["identification"]
+        assert abs(ident["omega_n_rad_s"] / 8000.0 - 1) < 0.01 and abs(ident["zeta"] / 0.05 - 1) < 0.05, ident
+        assert abs(ident["asymmetric"]["poly"][0] / 0.0105 - 1) < 0.05, ident["asymmetric"]
+        # the truth's creep from 0.05 s to 60 s: 1.90 % of the step
+        assert abs(ident["creep"]["drift_percent"] - 1.90) < 0.1, ident["creep"]
+        holds = [fig["steps"][1]] + fig["staircase"]
+        assert len(fig["staircase"]) == 5
+        for h in fig["staircase"]:
+            assert abs(h["error_um"]) < max(0.005 * abs(h["target_um"]), 0.01), fig["staircase"]
+        assert abs(holds[0]["final_error_um"]) < 0.005 * 15.0, holds[0]
+        assert fig["sines"][1]["tracking_peak_percent"] < 0.3, fig["sines"][1]
+        model = load_model(out)
+        assert model.asymmetric is not None and model.creep is not None and model.amplifier_lag_s > 0
+        assert status(d)["model"]["path"] == str(out.resolve())
+    finally:
+        assert d.stop() == 0, "".join(d.stderr)
 
 
 def test_a_model_failing_verification_is_not_written_and_the_previous_model_returns(daemon, tmp_path, capsys):
