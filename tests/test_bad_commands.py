@@ -127,7 +127,7 @@ _fields = st.sampled_from(["target_um", "amplitude_um", "frequency_hz", "offset_
                            "sample_rate_hz", "dt_s", "name", "enabled", "label", "path", "omega_n_rad_s", "zeta",
                            "speed", "", "type "])
 _numbers = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(-10**6, 10**6),
-                     st.sampled_from([1e308, -1e308, 5e-324, 15.0304, 15.031, -15.031, 10_000.0, 9_999.9]))
+                     st.sampled_from([1e308, -1e308, 5e-324, 15.3403, 15.341, -14.665, 10_000.0, 9_999.9]))
 _command_like = st.fixed_dictionaries(
     {"type": st.one_of(st.sampled_from(COMMAND_TYPES), st.text(max_size=12))},
     optional={"extra": st.dictionaries(_fields, st.one_of(_numbers, _json_values), max_size=4)},
@@ -195,7 +195,7 @@ NAMED = [
     (b'{"type": "step", "target_um": Infinity}', "Infinity is not a finite number"),
     (b'{"type": "step", "target_um": -Infinity}', "-Infinity is not a finite number"),
     (b'{"type": "step", "target_um": 1e999}', "target_um"),
-    (b'{"type": "step", "target_um": 15.1}', "outside the model's identified output range"),
+    (b'{"type": "step", "target_um": 15.5}', "outside the model's identified output range"),
     (b'{"type": "step", "target_um": -1e308}', "outside the model's identified output range"),
     (b'{"type": "sine", "amplitude_um": 10, "frequency_hz": 10, "offset_um": 10, "cycles": 1}', "leaves the model's"),
     (b'{"type": "sine", "amplitude_um": 1, "frequency_hz": 10000, "offset_um": 0, "cycles": 1}', "Nyquist"),

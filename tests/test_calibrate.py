@@ -368,14 +368,14 @@ def test_default_model_path_is_timestamped_in_configs():
 # ----------------------------------------------------------------------------- reload_model, as calibrate uses it
 
 
-def _loop(shaper_name: str, model_dir: Path):
+def _loop(shaper_name: str, model_dir: Path, model=None):
     from drivers.sim import create as create_sim
     from piezo_hil.edges.config import config_from_dict
     from piezo_hil.loop import ControlLoop
 
     cfg = config_from_dict({"pacing": {"enabled": False}, "compensation": {"shaper": shaper_name},
                             "commands": {"model_dir": str(model_dir)}})
-    return ControlLoop(cfg, create_sim({}), load_model(config_path("model_sim.json")))
+    return ControlLoop(cfg, create_sim({}), model or load_model(config_path("model_sim.json")))
 
 
 def _send(loop, obj) -> dict:
@@ -395,8 +395,8 @@ def _wait(loop, k: int) -> None:
 def running_loop(tmp_path):
     loops = []
 
-    def start(shaper_name: str = "zvd"):
-        loop = _loop(shaper_name, tmp_path)  # reload_model reads the test's files
+    def start(shaper_name: str = "zvd", model=None):
+        loop = _loop(shaper_name, tmp_path, model)  # reload_model reads the test's files
         thread = threading.Thread(target=loop.run, daemon=True)
         thread.start()
         loops.append((loop, thread))
@@ -425,7 +425,10 @@ def test_a_refused_reload_changes_nothing(running_loop, tmp_path):
 def test_reload_at_rest_keeps_the_tracked_remanence_and_the_next_arm_is_bumpless(running_loop, tmp_path):
     from piezo_hil.edges.modelfile import save_model
 
-    loop = running_loop()
+    # without the creep elements, which keep moving the tracked output at rest (they relax): this is
+    # about the play operators' state
+    shipped = dataclasses.replace(load_model(config_path("model_sim.json")), creep=None)
+    loop = running_loop(model=shipped)
     _send(loop, {"type": "arm"})
     step = _send(loop, {"type": "step", "target_um": 10.0})
     _wait(loop, step["sample"] + 2000)
@@ -435,7 +438,6 @@ def test_reload_at_rest_keeps_the_tracked_remanence_and_the_next_arm_is_bumpless
     remanence = loop._tracker.output()
     assert loop.status()["output_v"] == 0.0 and abs(remanence) > 0.5  # at 0 V, not at 0 um
     # the same thresholds (a recalibration over the same range): the state carries over exactly
-    shipped = load_model(config_path("model_sim.json"))
     path = save_model(dataclasses.replace(shipped, gain_um_per_v=0.38), tmp_path / "same_r.json")
     assert _send(loop, {"type": "reload_model", "path": str(path)})["ok"]
     np.testing.assert_array_equal(loop._tracker.state, z)

@@ -13,7 +13,7 @@ from piezo_hil.apps.calibrate.experiments import _identification_run, _identify,
 from piezo_hil.apps.calibrate.plan import Calibration, CalibrationPlan, Thresholds, default_model_path
 from piezo_hil.apps.calibrate.plan import _SINE_KEYS, _STEP_KEYS, _judge, _pick, _row, hold_error
 from piezo_hil.apps.calibrate.rig import _local_run, _Rig
-from piezo_hil.errors import CommandError, ConfigError, PiezoHilError
+from piezo_hil.errors import CommandError, ConfigError, ModelError, PiezoHilError
 
 
 def calibrate(client, plan: CalibrationPlan | None = None, thresholds: Thresholds | None = None, *,
@@ -62,6 +62,9 @@ def calibrate(client, plan: CalibrationPlan | None = None, thresholds: Threshold
     from piezo_hil.numerics.shaping import shaper as make_shaper
 
     plan = plan or CalibrationPlan()
+    if plan.sweep_points and plan.sweep_v > max(plan.amplitude_v, plan.step_v):
+        raise ModelError(f"sweep_v = {plan.sweep_v:g} V must not exceed the identification amplitude "
+                         f"{max(plan.amplitude_v, plan.step_v):g} V")
     thresholds = thresholds or Thresholds()
     log = log or (lambda line: None)
     rig = _Rig(client, timeout_s, log)
@@ -92,7 +95,14 @@ def calibrate(client, plan: CalibrationPlan | None = None, thresholds: Threshold
     loaded = None  # path of the model we loaded into the daemon, when it is not the saved one
     final_path: Path | None = None
     try:
-        ident = _identification_run(rig, plan, st)
+        # the identification runs uncompensated through a linear model of the loaded model's gain
+        # over the plan's whole voltage range: what the loop commands is exactly ref / gain, and
+        # the previous model's range (an asymmetric actuator's reaches less on one side, a model
+        # identified over less is smaller) no longer bounds the amplitude
+        boot = save_model(_identification_model(st, plan), workdir / "identification.json")
+        rig.send({"type": "reload_model", "path": str(boot)})
+        loaded = boot
+        ident = _identification_run(rig, plan, rig.status())
         rig.wait_rest("after the identification run")
         ident_path = _local_run(ident["run"], None if runs_dir is None else Path(runs_dir))
         model, extra = _identify(ident_path, ident, plan, st)
@@ -180,6 +190,21 @@ def calibrate(client, plan: CalibrationPlan | None = None, thresholds: Threshold
         fig["daemon_model"] = _restore(rig, saved, loaded, final_path, log)
         shutil.rmtree(workdir, ignore_errors=True)
     return result
+
+
+def _identification_model(st: dict[str, Any], plan: CalibrationPlan):
+    """A linear model (one operator, the loaded model's gain and dynamics) over 1.02 x the plan's voltages."""
+    from piezo_hil.edges.modelfile import CompensationModel
+    from piezo_hil.numerics.dynamics import SecondOrder
+    from piezo_hil.numerics.hysteresis import PIModel
+
+    gain = float(st["model"]["gain_um_per_v"])
+    v = 1.02 * max(plan.amplitude_v, plan.step_v)
+    return CompensationModel(pi=PIModel([0.0], [gain]),
+                             dynamics=SecondOrder(float(st["model"]["omega_n_rad_s"]), float(st["model"]["zeta"])),
+                             input_range_v=(-v, v), output_range_um=(-v * gain, v * gain), gain_um_per_v=gain,
+                             provenance={"tool": "piezo_hil.calibrate", "purpose": "the identification run: U = "
+                                         "reference / gain_um_per_v", "previous_model": st["model"].get("path")})
 
 
 def _restore(rig: _Rig, saved: dict[str, Any], loaded: Path | None, final_path: Path | None,
