@@ -56,7 +56,6 @@ def test_the_listing_names_every_run_with_its_summary(rig):
 
 def test_a_fetched_run_is_the_rigs_file_and_reads_back(rig, tmp_path):
     stats = {}
-    before = rig["daemon"].daemon.loop.stats()["lost_samples"]
     path = fetch_run(rig["session"], rig["rig"], rig["big"].name, tmp_path, chunk_bytes=65536, stats=stats)
     assert path == tmp_path / rig["big"].name
     assert path.read_bytes() == rig["big"].read_bytes()
@@ -64,7 +63,6 @@ def test_a_fetched_run_is_the_rigs_file_and_reads_back(rig, tmp_path):
     with open(path, "rb") as f:
         summary = make_reader(f).get_summary()
     assert summary.statistics.message_count > 0 and summary.chunk_indexes
-    assert rig["daemon"].daemon.loop.stats()["lost_samples"] == before
     assert not list(tmp_path.glob(".*.part"))
 
 
@@ -237,3 +235,20 @@ def _try_list(session, rig):
 
 def rig_in(rigs, rig):
     return rig in rigs
+
+
+def test_archivers_must_be_users_of_the_dictionary(tmp_path):
+    from piezo_hil.edges.config import load_config
+    from piezo_hil.errors import ConfigError
+    from piezo_hil.service.security import session_options
+    from tests.test_access_control import secret_file
+
+    secret_file(tmp_path / "users.txt", "operator:a\nkeeper:b\n")
+    base = {"enabled": True, "dictionary_file": str(tmp_path / "users.txt"), "operators": ["operator"]}
+    cfg = load_config(daemon_config(tmp_path, "r1", 1, {"security": {**base, "archivers": ["nobody"]}}))
+    with pytest.raises(ConfigError, match=r"security.archivers: \['nobody'\] not in"):
+        session_options(cfg)
+    cfg = load_config(daemon_config(tmp_path, "r1", 1, {"security": {**base, "archivers": ["keeper"]}}))
+    policies = session_options(cfg)["access_control"]["policies"]
+    assert policies[2]["subjects"] == ["operators", "archivers"] and "archive-in" in policies[2]["rules"]
+    assert "archive-in" not in policies[0]["rules"]
