@@ -110,3 +110,13 @@ def test_cli_json_and_plots(tmp_path, capsys, monkeypatch):
 def test_cli_rejects_bad_sample_rate(capsys):
     assert main(["demo", "--sample-rate", "500", "--no-plots"]) == 2
     assert "500" in capsys.readouterr().err
+
+
+def test_preview_tracking_rows_beside_the_papers(result):
+    rows = result["tracking_preview"]
+    assert [r["frequency_hz"] for r in rows] == [1.0, 10.0, 50.0, 100.0, 150.0]
+    for r in rows:
+        assert r["rms_error_percent"] < r["rms_error_percent_without_preview"] + 0.01, r
+    fifty = rows[2]
+    assert fifty["rms_error_percent"] < fifty["rms_error_percent_without_preview"] / 8, fifty
+    assert "rms err in time (% of range)" in format_table(result)

@@ -129,7 +129,8 @@ def test_pi_inverse_output_reproduces_the_shaped_reference_through_the_model():
     loop, sink = make_loop(model=model)
     with running(loop):
         send(loop, {"type": "arm"})
-        k0 = send(loop, {"type": "sine", "amplitude_um": 6.0, "frequency_hz": 50.0, "offset_um": 2.0, "cycles": 2})["sample"]
+        k0 = send(loop, {"type": "sine", "amplitude_um": 6.0, "frequency_hz": 50.0, "offset_um": 2.0, "cycles": 2,
+                         "preview": False})["sample"]
         sink.wait_for_sample(k0 + 1000)
     sig = sink.signals()
     j = np.arange(800)
@@ -168,7 +169,8 @@ def test_trajectory_is_followed_then_held():
     loop, sink = make_loop()
     with running(loop):
         send(loop, {"type": "arm"})
-        reply = send(loop, {"type": "trajectory", "points_um": [0.0, 5.0, -5.0, 1.0], "sample_rate_hz": 1000.0})
+        reply = send(loop, {"type": "trajectory", "points_um": [0.0, 5.0, -5.0, 1.0], "sample_rate_hz": 1000.0,
+                             "preview": False})
         assert reply["ok"] and reply["end_sample"] - reply["sample"] == 61
         sink.wait_for_sample(reply["end_sample"] + 100)
     sig = sink.signals()
@@ -823,7 +825,7 @@ def test_a_path_that_excites_the_resonance_faults_at_the_deflection_envelope():
     with running(loop):
         send(loop, {"type": "arm"})
         send(loop, {"type": "shaper", "name": "none"})
-        k0 = send(loop, {"type": "trajectory", "points_um": points, "dt_s": half})["sample"]
+        k0 = send(loop, {"type": "trajectory", "points_um": points, "dt_s": half, "preview": False})["sample"]
         deadline = time.monotonic() + 20
         while loop.state != "fault" and time.monotonic() < deadline:
             time.sleep(0.002)

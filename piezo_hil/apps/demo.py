@@ -22,6 +22,7 @@ import numpy as np
 from piezo_hil.analysis import step_metrics
 from piezo_hil.formatting import text_table
 from piezo_hil.numerics.hysteresis import hysteresis_percent
+from piezo_hil.apps.demo_tracking import tracking_preview, tracking_rows
 from piezo_hil.apps.identify import identify_model
 from piezo_hil.apps.identify import sine_drive
 from piezo_hil.apps.identify import step_drive
@@ -211,7 +212,8 @@ def run_experiments(sample_rate_hz: float = 20_000.0, seed: int = 1, out_dir: Pa
         ``after_percent``), ``tracking``, ``steps`` (list of ``shaper``,
         ``impulses``, ``overshoot_percent``, ``settling_time_ms``, ``final_um``, ``target_um``,
         ``final_error_um`` and ``final_error_percent``: the end of the hold against the target, %
-        of the step), ``harmonic``. ``tracking`` rows carry ``tracking_rms_percent`` and
+        of the step), ``harmonic``, ``tracking_preview`` (:func:`piezo_hil.apps.demo_tracking.tracking_preview`:
+        ``frequency_hz``, ``rms_error_percent`` with preview, ...). ``tracking`` rows carry ``tracking_rms_percent`` and
         ``tracking_peak_percent``: the error against the reference, % of its range.
     """
     fs = float(sample_rate_hz)
@@ -221,6 +223,7 @@ def run_experiments(sample_rate_hz: float = 20_000.0, seed: int = 1, out_dir: Pa
     steps = _steps(rig, model, fs)
     freqs = np.geomspace(20.0, 2000.0, harmonic_points)
     harmonic = _harmonic(rig, model, fs, freqs)
+    preview_rows = tracking_preview(model, fs, seed=rig.seed + 1)  # issue 12: preview beside the paper's chain
     main = next(r for r in tracking if r["amplitude_um"] == 15.0 and r["frequency_hz"] == 1.0)
     result = {
         "sample_rate_hz": fs,
@@ -238,6 +241,7 @@ def run_experiments(sample_rate_hz: float = 20_000.0, seed: int = 1, out_dir: Pa
         "tracking": [{k: v for k, v in r.items() if k != "traces"} for r in tracking],
         "steps": [{k: v for k, v in r.items() if k != "trace"} for r in steps],
         "harmonic": harmonic,
+        "tracking_preview": preview_rows,
     }
     if out_dir is not None:
         out_dir = Path(out_dir)
@@ -284,4 +288,5 @@ def format_table(result: dict) -> str:
                      f"{s['settling_time_ms']:.2f}", ""))
         rows.append((f"step 15 um, {s['shaper']} ({s['impulses']} imp): final error vs target (%)", "",
                      f"{s['final_error_percent']:+.2f}", f"{s['final_error_um']:+.3f} um at the end of the hold"))
+    rows += tracking_rows(result.get("tracking_preview", []))
     return text_table(rows[0], rows[1:], right_align=False)

@@ -244,13 +244,17 @@ class Step(_Command):
 
 
 class Sine(_Command):
-    """``offset_um + amplitude_um sin(2 pi frequency_hz t)`` for ``cycles`` periods, then hold."""
+    """``offset_um + amplitude_um sin(2 pi frequency_hz t)`` for ``cycles`` periods, then hold.
+
+    ``preview`` (default true): the deflection follows it in time (:mod:`piezo_hil.stages.reference`).
+    """
 
     type: Literal["sine"]
     amplitude_um: float = Field(ge=0)
     frequency_hz: float = Field(gt=0)
     offset_um: float = 0.0
     cycles: float = Field(gt=0)
+    preview: bool = True
 
     @model_validator(mode="after")
     def _bounds(self, info: ValidationInfo) -> Sine:
@@ -304,12 +308,14 @@ class Sine(_Command):
 
 class Trajectory(_Command):
     """A sampled path: ``points_um`` at ``sample_rate_hz`` (or every ``dt_s``), resampled
-    linearly to the loop rate, starting at the next block; the last point is held."""
+    linearly to the loop rate, starting at the next block; the last point is held.
+    ``preview`` (default true): followed in time after a lead-in (:mod:`piezo_hil.stages.reference`)."""
 
     type: Literal["trajectory"]
     points_um: list[float] = Field(min_length=2)
     sample_rate_hz: float | None = Field(None, gt=0)
     dt_s: float | None = Field(None, gt=0)
+    preview: bool = True
 
     @property
     def dt(self) -> float:

@@ -32,6 +32,7 @@ from piezo_hil.edges.modelfile import load_model
 from piezo_hil.stages.reference import hold_program
 from piezo_hil.stages.reference import sine_program
 from piezo_hil.stages.reference import trajectory_program
+from piezo_hil.numerics.preview import LinearChain
 from piezo_hil.stages import PIStage, ShaperStage
 from piezo_hil.stages.chain import start_transfer
 from piezo_hil.stages.pi import carry_play_state
@@ -87,16 +88,32 @@ def _prepare_step(loop: ControlLoop, cmd: Step):
     return hold_program(cmd.target_um)
 
 
+def _preview(loop: ControlLoop, on: bool) -> tuple[LinearChain | None, ShaperStage | None, tuple]:
+    """The linear chain a previewed program inverts: the active shaper's taps, the model's lag and mode."""
+    if not on:
+        return None, None, {}
+    stage, model = loop._comp.shaper_stage, loop._comp.model
+    chain = LinearChain(model.dynamics.omega_n, model.dynamics.zeta, model.amplifier_lag_s or 0.0, loop._fs,
+                        stage.delays, stage.weights)
+    return chain, stage, {"range_um": loop._comp.refgen.range_um}
+
+
 def _prepare_sine(loop: ControlLoop, cmd: Sine):
-    return sine_program(cmd.amplitude_um, cmd.frequency_hz, cmd.offset_um, cmd.cycles, loop._fs)
+    chain, stage, bounds = _preview(loop, cmd.preview)
+    return sine_program(cmd.amplitude_um, cmd.frequency_hz, cmd.offset_um, cmd.cycles, loop._fs,
+                        preview=chain, **bounds), stage
 
 
 def _prepare_trajectory(loop: ControlLoop, cmd: Trajectory):
-    return trajectory_program(cmd.points_um, cmd.dt, loop._fs)
+    chain, stage, bounds = _preview(loop, cmd.preview)
+    return trajectory_program(cmd.points_um, cmd.dt, loop._fs, preview=chain, **bounds), stage
 
 
-def _apply_reference(loop: ControlLoop, cmd: Any, program, k: int) -> dict[str, Any]:
+def _apply_reference(loop: ControlLoop, cmd: Any, prepared, k: int) -> dict[str, Any]:
     _refuse_unless_armed(loop)
+    program, stage = prepared if isinstance(prepared, tuple) else (prepared, None)
+    if stage is not None and stage is not loop._comp.shaper_stage:  # previewed for another shaper
+        raise CommandError("refused: the shaper changed while the preview was computed; send it again")
     loop._comp.refgen.start(program, k)
     return {"reference": program.description, "end_sample": k + program.n_samples}
 

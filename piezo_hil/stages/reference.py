@@ -217,8 +217,9 @@ def sine_program(amplitude_um: float, frequency_hz: float, offset_um: float, cyc
     ------
     CommandError
         For a non-finite value, a frequency outside ``(0, fs/2)`` or non-positive cycles; with
-        preview, a frequency above the preview band or an amplitude preview would take out of
-        ``range_um`` (naming the field, the value and the bound).
+        preview, an amplitude preview would take out of ``range_um`` (naming the field, the value
+        and the bound). A sine above the preview band runs unpreviewed, and its description's
+        ``preview`` says why.
     """
     a = _finite("amplitude_um", amplitude_um)
     f = _finite("frequency_hz", frequency_hz)
@@ -238,11 +239,12 @@ def sine_program(amplitude_um: float, frequency_hz: float, offset_um: float, cyc
                                 {**desc, "preview": {"enabled": False}})
     _same_rate(preview, fs)
     _, stop = preview_band(preview)
-    if f > stop:
-        raise CommandError(
-            f"frequency_hz = {f} Hz is above the preview band's edge {stop:.4g} Hz (at most "
-            f"{BAND_FRACTION_OF_MODE:g} of the model's mode, {preview.mode_hz:.4g} Hz, and where the shaper, lag and mode "
-            f"pass at least half the amplitude); send preview = false to run it without")
+    if f > stop:  # beyond the band preview would amplify the model's error: the sine runs as asked
+        why = (f"frequency_hz = {f} Hz is above the preview band's edge {stop:.4g} Hz (at most "
+               f"{BAND_FRACTION_OF_MODE:g} of the model's mode, {preview.mode_hz:.4g} Hz, and where the shaper, "
+               "lag and mode pass at least half the amplitude)")
+        return ReferenceProgram(KIND_SINE, np.array([o, a, w, float(n)]), _EMPTY, n, final,
+                                {**desc, "preview": {"enabled": False, "reason": why}})
     g = complex(preview.response(f)[0])
     gain, phase = 1.0 / abs(g), -math.atan2(g.imag, g.real)
     a_pre = a * gain
