@@ -269,11 +269,11 @@ def random_valid(rng: np.random.Generator, lo: float, hi: float) -> dict:
     if kind == "sine":
         f = float(rng.uniform(1, 2000))
         a = float(rng.uniform(0, (hi - lo) / 4)) / max(1.0, mode_gain(f, *LIMITS.dynamics))  # what the mode allows
-        return {"type": "sine", "amplitude_um": a, "frequency_hz": f,
-                "offset_um": float(rng.uniform(lo + a, hi - a)), "cycles": float(rng.uniform(0.5, 5))}
+        return {"type": "sine", "amplitude_um": a, "frequency_hz": f,  # preview may refuse what leaves the range
+                "offset_um": float(rng.uniform(lo + a, hi - a)), "cycles": float(rng.uniform(0.5, 5)), "preview": False}
     if kind == "trajectory":
         return {"type": "trajectory", "points_um": rng.uniform(lo, hi, int(rng.integers(2, 50))).tolist(),
-                "dt_s": float(rng.uniform(1e-4, 1e-2))}
+                "dt_s": float(rng.uniform(1e-4, 1e-2)), "preview": False}
     if kind == "shaper":
         return {"type": "shaper", "name": str(rng.choice(["none", "zv", "zvd", "zvdd", "ei"]))}
     if kind == "hysteresis_compensation":

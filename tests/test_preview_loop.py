@@ -1,0 +1,52 @@
+"""The preview option through the loop (edges/commands.py, loop/handlers.py): reply, status, telemetry."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from piezo_hil.numerics.preview import LinearChain
+from piezo_hil.stages.reference import sine_program
+from tests.test_loop import FS, make_loop, running, send
+
+
+def test_a_sine_is_previewed_by_default_and_not_when_asked():
+    loop, sink = make_loop()
+    with running(loop):
+        send(loop, {"type": "arm"})
+        stage, model = loop._comp.shaper_stage, loop.model
+        on = send(loop, {"type": "sine", "amplitude_um": 5.0, "frequency_hz": 50.0, "offset_um": 1.0, "cycles": 3})
+        assert on.get("ok"), on
+        status = send(loop, {"type": "status"})
+        sink.wait_for_sample(on["end_sample"] + 200)
+        off = send(loop, {"type": "sine", "amplitude_um": 5.0, "frequency_hz": 50.0, "offset_um": 1.0, "cycles": 3,
+                          "preview": False})
+        sink.wait_for_sample(off["end_sample"] + 200)
+    chain = LinearChain(model.dynamics.omega_n, model.dynamics.zeta, model.amplifier_lag_s or 0.0, FS,
+                        stage.delays, stage.weights)
+    g = chain.response(50.0)[0]
+    info = on["reference"]["preview"]
+    assert info["enabled"] and info["advance_ms"] == pytest.approx(-1e3 * np.angle(g) / (2 * np.pi * 50.0))
+    assert status["reference"]["preview"] == info
+    assert off["reference"]["preview"] == {"enabled": False}
+    assert on["end_sample"] - on["sample"] == off["end_sample"] - off["sample"] + info["ramp_samples"]
+    sig = sink.signals()
+    for reply, program in ((on, sine_program(5.0, 50.0, 1.0, 3, FS, preview=chain, range_um=model.output_range_um)),
+                           (off, sine_program(5.0, 50.0, 1.0, 3, FS))):
+        i0 = int(np.searchsorted(sig["sample"], reply["sample"]))
+        n = program.n_samples
+        want = np.array([program.value_at(j) for j in range(n)])
+        np.testing.assert_allclose(sig["reference_um"][i0:i0 + n], want, atol=1e-12)
+
+
+def test_a_trajectory_preview_out_of_range_is_refused_naming_the_path():
+    loop, _ = make_loop()
+    points = [15.0 * (-1) ** i for i in range(40)]
+    with running(loop):
+        send(loop, {"type": "arm"})
+        refused = send(loop, {"type": "trajectory", "points_um": points, "dt_s": 0.004})
+        plain = send(loop, {"type": "trajectory", "points_um": points, "dt_s": 0.004, "preview": False})
+        smooth = send(loop, {"type": "trajectory", "points_um": [0.0, 2.0, 2.0, -1.0, -1.0], "dt_s": 0.01})
+    assert not refused["ok"] and "points_um: with preview the pre-compensated reference reaches" in refused["error"]
+    assert plain["ok"] and plain["reference"]["preview"] == {"enabled": False}
+    assert smooth["ok"] and smooth["reference"]["preview"]["lead_samples"] > 0
