@@ -9,9 +9,11 @@ from piezo_hil.numerics.preview import LinearChain
 from piezo_hil.stages.reference import sine_program
 from tests.test_loop import FS, make_loop, running, send
 
+SLOW_OK = {"watchdog": {"io_timeout_ms": 60_000.0}}  # a loaded machine must not fault the first block
+
 
 def test_a_sine_is_previewed_by_default_and_not_when_asked():
-    loop, sink = make_loop()
+    loop, sink = make_loop(SLOW_OK)
     with running(loop):
         send(loop, {"type": "arm"})
         stage, model = loop._comp.shaper_stage, loop.model
@@ -40,7 +42,7 @@ def test_a_sine_is_previewed_by_default_and_not_when_asked():
 
 
 def test_a_trajectory_preview_out_of_range_is_refused_naming_the_path():
-    loop, _ = make_loop()
+    loop, _ = make_loop(SLOW_OK)
     points = [15.0 * (-1) ** i for i in range(40)]
     with running(loop):
         send(loop, {"type": "arm"})
@@ -50,3 +52,21 @@ def test_a_trajectory_preview_out_of_range_is_refused_naming_the_path():
     assert not refused["ok"] and "points_um: with preview the pre-compensated reference reaches" in refused["error"]
     assert plain["ok"] and plain["reference"]["preview"] == {"enabled": False}
     assert smooth["ok"] and smooth["reference"]["preview"]["lead_samples"] > 0
+
+
+def test_a_preview_prepared_for_a_shaper_that_changed_since_is_refused():
+    from piezo_hil.edges.commands import parse_command
+    from piezo_hil.loop.inbox import PendingCommand
+
+    loop, _ = make_loop(SLOW_OK)
+    with running(loop):
+        send(loop, {"type": "arm"})
+        cmd = parse_command(b'{"type": "sine", "amplitude_um": 2, "frequency_hz": 20, "cycles": 2}', loop.command_limits)
+        prepared = loop._prepare(cmd)  # as submit does, on this thread, against the shaper active now
+        assert send(loop, {"type": "shaper", "name": "zvdd"})["ok"]
+        pending = PendingCommand(cmd, prepared)
+        assert loop._inbox.put(pending)
+        reply = pending.wait(10)
+        again = send(loop, {"type": "sine", "amplitude_um": 2, "frequency_hz": 20, "cycles": 2})
+    assert not reply["ok"] and "the shaper changed while the preview was computed" in reply["error"]
+    assert again["ok"] and again["reference"]["preview"]["enabled"]
