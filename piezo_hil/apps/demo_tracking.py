@@ -1,9 +1,11 @@
 """``piezo-hil demo``'s preview tracking (issue 12): a 7.5 um sine followed in time, 1 to 150 Hz.
 
-Each frequency is run twice through the daemon's reference generator, shaper (ZVD, the daemon's
-default), PI inverse and the simulated cantilever: as the paper does (the reference as it is; the
-chain delays it by the shaper's duration and the amplifier's lag) and with preview (the
-generator emits the sine the chain maps onto the reference, :mod:`piezo_hil.numerics.preview`).
+Each frequency is run through the daemon's reference generator, shaper (ZVD, the daemon's
+default), compensator (:class:`piezo_hil.loop.models.Chains`: the paper's chain, shaper -> PI
+inverse, or the full one, lag model -> PI inverse -> lag inverse) and the simulated cantilever:
+as the paper does (the reference as it is, the paper's chain: it delays the reference by the
+shaper's duration and the amplifier's lag) and with preview on the daemon's default chain
+(the generator emits the sine the chain maps onto the reference, :mod:`piezo_hil.numerics.preview`).
 The error is the deflection against the reference *in time*, rms over the second half of the
 sine (after the start transient), in % of the reference's range (15 um).
 """
@@ -16,9 +18,10 @@ from typing import Any
 import numpy as np
 
 from piezo_hil.edges.modelfile import CompensationModel
+from piezo_hil.loop.models import Chains
 from piezo_hil.numerics.preview import LinearChain
 from piezo_hil.numerics.shaping import shaper as make_shaper
-from piezo_hil.stages import PIStage, ShaperStage
+from piezo_hil.stages import ShaperStage
 from piezo_hil.stages.reference import ReferenceGenerator
 from piezo_hil.stages.reference import sine_program
 
@@ -33,7 +36,7 @@ def _cycles(frequency_hz: float) -> float:
 
 
 def track_sine(model: CompensationModel, frequency_hz: float, *, preview: bool = True, shaper_name: str = "zvd",
-               amplitude_um: float = 7.5, sample_rate_hz: float = 20_000.0, sim_options: dict | None = None,
+               chain_name: str = "full", amplitude_um: float = 7.5, sample_rate_hz: float = 20_000.0, sim_options: dict | None = None,
                seed: int = 1, block: int = 2000) -> dict[str, Any]:
     """Follow ``amplitude_um sin(2 pi f t)`` on the simulated cantilever and measure the error in time.
 
@@ -47,6 +50,8 @@ def track_sine(model: CompensationModel, frequency_hz: float, *, preview: bool =
         Preview on (the pre-compensated sine) or off (the reference as it is).
     shaper_name : str
         The shaper, designed for the model's mode.
+    chain_name : {"full", "paper"}
+        The compensator (``compensation.chain``; default the daemon's, ``"full"``).
     amplitude_um : float
         About offset 0 (um).
     sample_rate_hz : float
@@ -85,7 +90,7 @@ def track_sine(model: CompensationModel, frequency_hz: float, *, preview: bool =
     gen.generate(0, ref, np.empty(total, np.uint8))
     shaped, volt = np.empty(total), np.empty(total)
     stage.process(ref, shaped)
-    PIStage.inverse_of(model.pi).process(shaped, volt)
+    Chains(model, fs).compensators[(chain_name, True)].process(shaped, volt)
     drv = load_driver("sim", {"seed": int(seed), **(sim_options or {})})
     drv.open(fs, block)
     y = np.empty(total)
@@ -107,8 +112,9 @@ def track_sine(model: CompensationModel, frequency_hz: float, *, preview: bool =
 
 def tracking_preview(model: CompensationModel, sample_rate_hz: float = 20_000.0, *, shaper_name: str = "zvd",
                      frequencies_hz=TRACKING_PREVIEW_HZ, sim_options: dict | None = None, seed: int = 1) -> list[dict]:
-    """The demo's ``tracking_preview`` rows: ``frequency_hz``, ``rms_error_percent`` (preview on), beside
-    ``rms_error_percent_without_preview``, ``advance_ms`` and ``peak_voltage_v``.
+    """The demo's ``tracking_preview`` rows: ``frequency_hz``, ``rms_error_percent`` (preview on the full
+    chain), beside ``rms_error_percent_without_preview`` (the paper's chain, no preview),
+    ``rms_error_percent_paper_chain`` (preview on the paper's chain), ``advance_ms`` and ``peak_voltage_v``.
 
     Parameters
     ----------
@@ -127,10 +133,13 @@ def tracking_preview(model: CompensationModel, sample_rate_hz: float = 20_000.0,
     for f in frequencies_hz:
         on = track_sine(model, f, preview=True, shaper_name=shaper_name, sample_rate_hz=sample_rate_hz,
                         sim_options=sim_options, seed=seed)
-        off = track_sine(model, f, preview=False, shaper_name=shaper_name, sample_rate_hz=sample_rate_hz,
-                         sim_options=sim_options, seed=seed)
+        off = track_sine(model, f, preview=False, shaper_name=shaper_name, chain_name="paper",
+                         sample_rate_hz=sample_rate_hz, sim_options=sim_options, seed=seed)
+        paper = track_sine(model, f, preview=True, shaper_name=shaper_name, chain_name="paper",
+                           sample_rate_hz=sample_rate_hz, sim_options=sim_options, seed=seed)
         rows.append({"frequency_hz": on["frequency_hz"], "rms_error_percent": on["rms_error_percent"],
                      "rms_error_percent_without_preview": off["rms_error_percent"],
+                     "rms_error_percent_paper_chain": paper["rms_error_percent"],
                      "advance_ms": float(on["preview"].get("advance_ms", 0.0)),
                      "peak_voltage_v": on["peak_voltage_v"]})
     return rows
@@ -141,6 +150,8 @@ def tracking_rows(rows: list[dict], shaper_name: str = "zvd") -> list[tuple[str,
     out = []
     for r in rows:
         out.append((f"tracking 7.5 um {r['frequency_hz']:g} Hz, {shaper_name}: rms err in time (% of range)", "",
-                    f"{r['rms_error_percent_without_preview']:.2f} -> {r['rms_error_percent']:.2f}",
-                    f"paper's chain -> preview (advanced {r['advance_ms']:.2f} ms; peak {r['peak_voltage_v']:.1f} V)"))
+                    f"{r['rms_error_percent_without_preview']:.2f} -> {r['rms_error_percent_paper_chain']:.2f} -> "
+                    f"{r['rms_error_percent']:.2f}",
+                    f"paper's chain -> + preview -> full chain + preview (advanced {r['advance_ms']:.2f} ms; "
+                    f"peak {r['peak_voltage_v']:.1f} V)"))
     return out
