@@ -51,3 +51,17 @@ def test_the_refit_finds_the_truths_lag_where_the_linear_fit_overestimates_it(ta
     assert fit.lag_s == pytest.approx(tau_s, rel=0.03), fit
     assert fit.omega_n_rad_s == pytest.approx(3092.0, rel=0.005) and fit.zeta == pytest.approx(0.029, rel=0.03)
     assert fit.residual_rms_um < 0.02
+
+
+def test_the_model_with_the_refitted_lag_keeps_the_linear_fit_in_its_provenance():
+    from piezo_hil.apps.identify_lag import with_refitted_lag
+
+    u_sine, u_step = sine_drive(40.0, 1.0, 2.0, FS), step_drive(40.0, 0.12, FS, pre_s=0.005)
+    y_sine, y_step = measure(u_sine, {}, 5), measure(u_step, {}, 6)
+    k0 = int(round(0.005 * FS))
+    model = identify_model(u_sine, y_sine, np.arange(u_step.size - k0) / FS, y_step[k0:])
+    refit = with_refitted_lag(model, u_step, y_step, FS)
+    assert refit.amplifier_lag_s == pytest.approx(3.954801e-4, rel=0.03)  # the shipped truth's lag
+    assert refit.provenance["step"]["amplifier_lag_s"] == model.amplifier_lag_s
+    assert refit.provenance["lag_refit"]["amplifier_lag_s"] == refit.amplifier_lag_s
+    assert refit.pi is model.pi and refit.dynamics.omega_n == refit.provenance["lag_refit"]["omega_n_rad_s"]

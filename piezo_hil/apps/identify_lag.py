@@ -15,15 +15,17 @@ Off the loop (identification time), numpy/scipy and the PI stage's numba kernel.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy import optimize, signal
 
+from piezo_hil.edges.modelfile import CompensationModel
 from piezo_hil.errors import ModelError
+from piezo_hil.numerics.dynamics import SecondOrder
 from piezo_hil.stages import PIStage
 
-__all__ = ["LagRefit", "refit_through_hysteresis", "step_through_hysteresis"]
+__all__ = ["LagRefit", "refit_through_hysteresis", "step_through_hysteresis", "with_refitted_lag"]
 
 
 @dataclass(frozen=True)
@@ -99,3 +101,19 @@ def refit_through_hysteresis(pi, u, y, sample_rate_hz: float, omega_n_rad_s: flo
         raise ModelError(f"the refit through the hysteresis did not converge: {fit.message}")
     wn, z, tau, g = (float(x) for x in fit.x)
     return LagRefit(wn, z, tau, g, float(np.sqrt(np.mean(fit.fun ** 2))))
+
+
+def with_refitted_lag(model: CompensationModel, u_step, y_step, sample_rate_hz: float) -> CompensationModel:
+    """``model`` with its mode and lag refitted to the step through its PI model (:func:`refit_through_hysteresis`).
+
+    ``u_step``, ``y_step``: the step's voltage and deflection from rest, sample for sample. The
+    linear fit's values stay in ``provenance["step"]``; the refit is in ``provenance["lag_refit"]``.
+    """
+    dyn = model.dynamics
+    fit = refit_through_hysteresis(model.pi, u_step, y_step, sample_rate_hz, float(dyn.omega_n), float(dyn.zeta),
+                                   float(model.amplifier_lag_s or 0.0))
+    record = {"omega_n_rad_s": fit.omega_n_rad_s, "zeta": fit.zeta, "amplifier_lag_s": fit.lag_s,
+              "gain": fit.gain, "residual_rms_um": fit.residual_rms_um,
+              "method": "least squares of voltage -> lag -> PI model -> D(s) to the step"}
+    return replace(model, dynamics=SecondOrder(fit.omega_n_rad_s, fit.zeta, 1.0), amplifier_lag_s=fit.lag_s,
+                   provenance={**model.provenance, "lag_refit": record})
