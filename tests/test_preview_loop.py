@@ -70,3 +70,26 @@ def test_a_preview_prepared_for_a_shaper_that_changed_since_is_refused():
         again = send(loop, {"type": "sine", "amplitude_um": 2, "frequency_hz": 20, "cycles": 2})
     assert not reply["ok"] and "the shaper changed while the preview was computed" in reply["error"]
     assert again["ok"] and again["reference"]["preview"]["enabled"]
+
+
+def test_through_the_daemons_loop_a_previewed_150_hz_sine_is_followed_in_time_on_the_sim():
+    import dataclasses
+
+    from piezo_hil.edges.modelfile import load_model
+    from tests.conftest import ROOT
+
+    # the shipped model with its lag refitted through the PI model (apps/identify_lag: 0.398 ms; file: 0.483)
+    model = dataclasses.replace(load_model(ROOT / "configs" / "model_sim.json"), amplifier_lag_s=3.98e-4)
+    loop, sink = make_loop(SLOW_OK, model=model)
+    with running(loop):
+        send(loop, {"type": "arm"})
+        reply = send(loop, {"type": "sine", "amplitude_um": 7.5, "frequency_hz": 150.0, "cycles": 9})
+        assert reply["ok"], reply
+        sink.wait_for_sample(reply["end_sample"] + 100)
+    sig = sink.signals()
+    i0 = int(np.searchsorted(sig["sample"], reply["sample"]))
+    n = int(round(9 * FS / 150.0))
+    j = np.arange(n // 2, n)
+    err = sig["deflection_um"][i0 + j] - 7.5 * np.sin(2 * np.pi * 150.0 * j / FS)
+    rms_percent = 100 * np.sqrt(np.mean(err ** 2)) / 15.0
+    assert rms_percent < 1.5, rms_percent  # issue 12's target (39 % without preview on the paper's chain)
