@@ -632,7 +632,7 @@ def test_switching_hysteresis_compensation_while_armed_is_bumpless(before, after
     loop, sink = make_loop({"compensation": {"hysteresis_compensation": before, "shaper": "zvd", "chain": "paper"}}, model=model)
     with running(loop):
         send(loop, {"type": "arm"})
-        sine = send(loop, {"type": "sine", "amplitude_um": 15.0, "frequency_hz": 5.0, "cycles": 1.25})
+        sine = send(loop, {"type": "sine", "amplitude_um": 15.0, "frequency_hz": 5.0, "cycles": 1.25, "preview": False})
         sink.wait_for_sample(sine["end_sample"] + 4000)
         hold = send(loop, {"type": "step", "target_um": 0.0})
         sink.wait_for_sample(hold["sample"] + 4000)
