@@ -156,7 +156,8 @@ def test_daemon_serves_drives_records_and_telemetry_agrees_with_the_run(served):
     refused = lambda s: s["loop"]["commands"]["invalid"] + s["loop"]["commands"]["refused"]  # noqa: E731
     assert refused(after) - refused(before) == len(bad)
 
-    sine = client.send({"type": "sine", "amplitude_um": 5.0, "frequency_hz": 20.0, "offset_um": 5.0, "cycles": 2})
+    sine = client.send({"type": "sine", "amplitude_um": 5.0, "frequency_hz": 20.0, "offset_um": 5.0, "cycles": 2,
+                        "preview": False})  # the program as asked: 2000 samples
     assert sine["ok"] and sine["end_sample"] - sine["sample"] == 2000
     assert client.send({"type": "shaper", "name": "zv"})["shaper"]["impulses"] == 2
     cut = client.send({"type": "run_start", "label": "second part"})
