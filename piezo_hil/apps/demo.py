@@ -22,7 +22,9 @@ import numpy as np
 from piezo_hil.analysis import step_metrics
 from piezo_hil.formatting import text_table
 from piezo_hil.numerics.hysteresis import hysteresis_percent
+from piezo_hil.apps.demo_tracking import tracking_preview, tracking_rows
 from piezo_hil.apps.identify import identify_model
+from piezo_hil.apps.identify_lag import with_refitted_lag
 from piezo_hil.apps.identify import sine_drive
 from piezo_hil.apps.identify import step_drive
 from piezo_hil.edges.modelfile import CompensationModel
@@ -124,6 +126,7 @@ def _identify(rig: _SimCantilevers, fs: float) -> tuple[CompensationModel, dict]
     model = identify_model(u_sine, y_sine, t_step, y_step[k0:],
                            provenance={"source": "piezo-hil demo, simulated cantilever",
                                        "sample_rate_hz": fs})
+    model = with_refitted_lag(model, u_step, y_step, fs)  # the linear fit takes the virgin curve for lag (+22 %)
     last = slice(len(u_sine) // 2, None)  # the second cycle: the major loop
     raw = {"u_sine": u_sine, "y_sine": y_sine, "t_step": t_step, "y_step": y_step[k0:],
            "hysteresis_before_percent": hysteresis_percent(u_sine[last], y_sine[last]),
@@ -212,7 +215,8 @@ def run_experiments(sample_rate_hz: float = 20_000.0, seed: int = 1, out_dir: Pa
         ``after_percent``), ``tracking``, ``steps`` (list of ``shaper``,
         ``impulses``, ``overshoot_percent``, ``settling_time_ms``, ``final_um``, ``target_um``,
         ``final_error_um`` and ``final_error_percent``: the end of the hold against the target, %
-        of the step), ``harmonic``. ``tracking`` rows carry ``tracking_rms_percent`` and
+        of the step), ``harmonic``, ``tracking_preview`` (:func:`piezo_hil.apps.demo_tracking.tracking_preview`:
+        ``frequency_hz``, ``rms_error_percent`` with preview, ...). ``tracking`` rows carry ``tracking_rms_percent`` and
         ``tracking_peak_percent``: the error against the reference, % of its range. ``accuracy``
         and ``creep``: :func:`piezo_hil.apps.demo_accuracy.run_accuracy`.
     """
@@ -227,6 +231,7 @@ def run_experiments(sample_rate_hz: float = 20_000.0, seed: int = 1, out_dir: Pa
 
     full = identify_full(rig, fs, ident["u_sine"], ident["y_sine"])  # issue 11: asymmetric PI and creep
     accuracy = run_accuracy(rig, model, full, fs)
+    preview_rows = tracking_preview(model, fs, seed=rig.seed + 1)  # issue 12: preview beside the paper's chain
     main = next(r for r in tracking if r["amplitude_um"] == 15.0 and r["frequency_hz"] == 1.0)
     result = {
         "sample_rate_hz": fs,
@@ -245,6 +250,7 @@ def run_experiments(sample_rate_hz: float = 20_000.0, seed: int = 1, out_dir: Pa
         "steps": [{k: v for k, v in r.items() if k != "trace"} for r in steps],
         "harmonic": harmonic,
         **accuracy,
+        "tracking_preview": preview_rows,
     }
     if out_dir is not None:
         out_dir = Path(out_dir)
@@ -292,4 +298,5 @@ def format_table(result: dict) -> str:
                      f"{s['settling_time_ms']:.2f}", ""))
         rows.append((f"step 15 um, {s['shaper']} ({s['impulses']} imp): final error vs target (%)", "",
                      f"{s['final_error_percent']:+.2f}", f"{s['final_error_um']:+.3f} um at the end of the hold"))
+    rows += tracking_rows(result.get("tracking_preview", []))
     return text_table(rows[0], rows[1:], right_align=False)
