@@ -28,7 +28,7 @@ import numpy as np
 from piezo_hil.errors import RecordingError
 from piezo_hil.loop.sink import NullSink
 
-__all__ = ["free_port", "DaemonProcess", "MemorySink", "make_model"]
+__all__ = ["free_port", "DaemonProcess", "RouterProcess", "MemorySink", "make_model"]
 
 
 def free_port() -> int:
@@ -63,10 +63,14 @@ class DaemonProcess:
         The lines read so far.
     """
 
+    command = "serve"
+    """The ``piezo-hil`` subcommand run."""
+
     def __init__(self, config: Path | None = None, *extra: str, rig: str | None = None, runs: Path | None = None,
                  listen: str | None = None, log_path: Path | None = None, cwd: Path | None = None,
-                 preexec_fn: Callable[[], None] | None = None, env: dict[str, str] | None = None) -> None:
-        cmd = [sys.executable, "-m", "piezo_hil.cli", "serve"]
+                 preexec_fn: Callable[[], None] | None = None, env: dict[str, str] | None = None,
+                 prefix: list[str] | None = None) -> None:
+        cmd = list(prefix or []) + [sys.executable, "-m", "piezo_hil.cli", self.command]
         for flag, value in (("--config", config), ("--rig", rig), ("--runs", runs), ("--listen", listen)):
             if value is not None:
                 cmd += [flag, str(value)]
@@ -201,6 +205,12 @@ class DaemonProcess:
 
     def __exit__(self, *exc: Any) -> None:
         self.stop(60.0, check=False)
+
+
+class RouterProcess(DaemonProcess):
+    """``python -m piezo_hil.cli router`` in a subprocess (``config``: ``--config``, ``listen``: ``--listen``)."""
+
+    command = "router"
 
 
 class MemorySink(NullSink):

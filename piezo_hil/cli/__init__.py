@@ -20,6 +20,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "send": ("piezo_hil.cli.client", "send one command to a daemon"),
     "status": ("piezo_hil.cli.client", "print a daemon's status"),
     "runs": ("piezo_hil.cli.client", "list recorded runs"),
+    "router": ("piezo_hil.cli.router", "run the lab's Zenoh router, with access control"),
+    "rigs": ("piezo_hil.cli.rigs", "list the daemons reachable through a router, with their state"),
     "plant": ("piezo_hil.cli.plant", "serve a simulated plant to a daemon's remote driver"),
     "analyze": ("piezo_hil.cli.analyze", "analyse recorded runs"),
     "calibrate": ("piezo_hil.cli.calibrate", "identify both compensators through a running daemon"),
@@ -59,7 +61,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 2
-    if getattr(args, "log_level", None) is not None:  # serve, plant: the only place logging is configured
+    if getattr(args, "log_level", None) is not None:  # serve, plant, router: the only place logging is configured
         from piezo_hil.logs import configure_logging
 
         configure_logging(args.log_level)

@@ -236,6 +236,13 @@ class Client:
         replies = self._session.liveliness().get(key(self.rig, "alive"), timeout=timeout)
         return any(r.ok is not None for r in replies)
 
+    def rigs(self, timeout: float = 2.0) -> list[dict[str, Any]]:
+        """Every daemon reachable through this session's router, with its last status
+        (:func:`piezo_hil.service.discovery.discover`)."""
+        from piezo_hil.service.discovery import discover
+
+        return discover(self._session, timeout)
+
     def wait_alive(self, timeout: float = 10.0) -> bool:
         """Poll :meth:`alive` until it is true or ``timeout`` (s) passes."""
         deadline = time.monotonic() + timeout

@@ -50,6 +50,7 @@ __all__ = [
     "read_dictionary",
     "read_password",
     "access_control",
+    "lab_access_control",
     "session_options",
     "client_options",
     "client_credentials",
@@ -166,6 +167,83 @@ def access_control(rig: str, operators: Sequence[str], observers_read: bool = Tr
         "policies": [{"rules": ["observe-in", "observe-out", "rig-claims"], "subjects": observers},
                      {"rules": ["command-in", "command-out"], "subjects": ["operators"]}],
     }
+
+
+def lab_access_control(operators: Sequence[str], daemons: Sequence[str],
+                       observers_read: bool = True) -> dict[str, Any]:
+    """Zenoh's ``access_control`` block of a lab router serving every rig (deny by default).
+
+    Parameters
+    ----------
+    operators : sequence of str
+        Users who may query ``piezo/*/cmd`` on every rig; they may also observe.
+    daemons : sequence of str
+        Users rig daemons log in as: user ``D`` may publish ``piezo/D/telemetry`` and
+        ``status``, hold the token ``piezo/D/alive``, and answer ``piezo/D/cmd`` and
+        ``piezo/D/runs/**`` (the archive's keys), for its own rig ``D`` only.
+    observers_read : bool
+        Every authenticated session may subscribe to telemetry and status, see the tokens
+        and query the runs (True), or only the operators (False). Nobody but a rig's daemon
+        may publish on its keys or declare its token.
+
+    Examples
+    --------
+    >>> rules = lab_access_control(["alice"], ["rig1"])
+    >>> [p["subjects"] for p in rules["policies"]]
+    [['authenticated'], ['operators'], ['daemons'], ['daemon-rig1']]
+    """
+    if not operators:
+        raise ConfigError("security.operators: at least one user must be allowed to send commands")
+    if not daemons:
+        raise ConfigError("security.daemons: at least one user rig daemons log in as")
+    observed = ["piezo/*/telemetry", "piezo/*/status", "piezo/*/alive"]
+    rules = [
+        {"id": "observe-in", "permission": "allow", "flows": ["ingress"], "messages": _OBSERVE_IN,
+         "key_exprs": observed},
+        {"id": "observe-out", "permission": "allow", "flows": ["egress"], "messages": _OBSERVE_OUT,
+         "key_exprs": observed},
+        {"id": "runs-in", "permission": "allow", "flows": ["ingress"], "messages": ["query"],
+         "key_exprs": ["piezo/*/runs/**"]},
+        {"id": "runs-out", "permission": "allow", "flows": ["egress"], "messages": ["reply"],
+         "key_exprs": ["piezo/*/runs/**"]},
+        {"id": "command-in", "permission": "allow", "flows": ["ingress"], "messages": ["query"],
+         "key_exprs": ["piezo/*/cmd"]},
+        {"id": "command-out", "permission": "allow", "flows": ["egress"], "messages": ["reply"],
+         "key_exprs": ["piezo/*/cmd"]},
+    ]
+    subjects = [{"id": "operators", "usernames": list(operators)}]
+    observers = ["operators"]
+    if observers_read:
+        subjects.insert(0, {"id": "authenticated"})  # usrpwd admits no one else
+        observers = ["authenticated"]
+    # what reaches every daemon: subscriptions (a daemon sends only what someone listens to)
+    # and the runs queries (a wildcard one lists every rig's runs); commands only by name below
+    rules.append({"id": "daemon-out", "permission": "allow", "flows": ["egress"], "messages": ["declare_subscriber"],
+                  "key_exprs": ["piezo/**"]})
+    rules.append({"id": "daemon-runs-out", "permission": "allow", "flows": ["egress"], "messages": ["query"],
+                  "key_exprs": ["piezo/*/runs/**"]})
+    subjects.append({"id": "daemons", "usernames": list(daemons)})
+    policies = [{"rules": ["observe-in", "observe-out", "runs-in", "runs-out"], "subjects": observers},
+                {"rules": ["command-in", "command-out"], "subjects": ["operators"]},
+                {"rules": ["daemon-out", "daemon-runs-out"], "subjects": ["daemons"]}]
+    for user in daemons:
+        p = f"piezo/{user}"
+        rules += [
+            {"id": f"serve-in-{user}", "permission": "allow", "flows": ["ingress"], "messages": ["put"],
+             "key_exprs": [f"{p}/telemetry", f"{p}/status"]},
+            {"id": f"answer-in-{user}", "permission": "allow", "flows": ["ingress"],
+             "messages": ["declare_queryable", "reply"], "key_exprs": [f"{p}/cmd", f"{p}/runs/**"]},
+            {"id": f"command-out-{user}", "permission": "allow", "flows": ["egress"], "messages": ["query"],
+             "key_exprs": [f"{p}/cmd"]},
+            # its token, its start-up query for another daemon of this rig, and another's claim
+            {"id": f"claims-{user}", "permission": "allow", "flows": ["ingress", "egress"], "messages": _CLAIMS,
+             "key_exprs": [f"{p}/alive"]},
+        ]
+        subjects.append({"id": f"daemon-{user}", "usernames": [user]})
+        policies.append({"rules": [f"serve-in-{user}", f"answer-in-{user}", f"command-out-{user}", f"claims-{user}"],
+                         "subjects": [f"daemon-{user}"]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
+            "policies": policies}
 
 
 def session_options(config) -> dict[str, Any]:
