@@ -9,7 +9,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-PARTS = ("stages", "loop", "throughput", "latency", "recording", "analysis", "startup")
+PARTS = ("stages", "loop", "throughput", "latency", "recording", "analysis", "startup", "lab")
 """Part names accepted by ``--only``, in the order they run."""
 
 TARGETS = {
@@ -22,8 +22,12 @@ TARGETS = {
     "analysis_s_per_hour": 30.0,
     "analysis_rss_growth": 0.10,
     "startup_s": 3.0,
+    "lab_command_p99_ms": 5.0,
+    "lab_completeness": 1.0,
+    "lab_restart_lost_samples": 0,
 }
-"""The targets of issue 5 (analysis memory: at most 10 % more for a run 3 times longer)."""
+"""The targets of issue 5 (analysis memory: at most 10 % more for a run 3 times longer) and of issue 14
+(``lab_*``: through the router)."""
 
 RAW_FLOAT32_BYTES_PER_SAMPLE = 4 * 4 + 1
 """Raw size of one sample: four float32 signals and one uint8 of flags (bytes)."""

@@ -10,6 +10,7 @@ from typing import Any, Callable, Iterable
 from piezo_hil.bench import harness, runs
 from piezo_hil.bench.common import PARTS, TARGETS, _log
 from piezo_hil.bench.kernels import bench_stages
+from piezo_hil.bench.lab import bench_lab
 from piezo_hil.bench.realtime import bench_latency, bench_loop, bench_startup
 from piezo_hil.bench.runs import bench_analysis, bench_recording, bench_throughput
 
@@ -52,6 +53,7 @@ def run_parts(parts: Iterable[str], *, seconds: float = 60.0, long_s: float = 54
         "recording": lambda: bench_recording(workdir, long_s),
         "analysis": lambda: bench_analysis(workdir, long_s),
         "startup": lambda: bench_startup(workdir),
+        "lab": lambda: bench_lab(workdir, commands=min(commands, 200)),
     }
     failed: list[str] = []
     try:

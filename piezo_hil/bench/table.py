@@ -111,6 +111,40 @@ def table_rows(r: dict[str, Any]) -> list[list[str]]:
                      f"python+zenoh token {_f(su['bare_zenoh_token_s'], '.2f')}; import numba "
                      f"{_f(su['import_numba_s'], '.2f')}", _f(_ratio(r["startup_s"], su["bare_zenoh_token_s"]), ".1f"),
                      _verdict(r["startup_s"] < T["startup_s"])])
+    rows += _lab_rows(r.get("lab"))
+    return rows
+
+
+def _lab_rows(lab: dict[str, Any] | None) -> list[list[str]]:
+    """Rows of the ``lab`` part: through the router, the baseline peer-to-peer in the same run."""
+    if not lab:
+        return []
+    T = TARGETS
+    rows = []
+    cm, pm = lab["command_ms"], lab["p2p_command_ms"]
+    for q in ("p50", "p99"):
+        ok = cm[q] < T["lab_command_p99_ms"] if q == "p99" and cm[q] is not None else None
+        rows.append([f"lab: command round trip {q} ms (router)", _f(cm[q], ".2f"),
+                     f"< {T['lab_command_p99_ms']:g}" if q == "p99" else "-", f"peer-to-peer {_f(pm[q], '.2f')}",
+                     _f(_ratio(cm[q], pm[q]), ".2f"), _verdict(ok)])
+    for w in lab["telemetry"]:
+        ok = w["completeness"] >= T["lab_completeness"] and w["lost_samples"] == 0
+        rows.append([f"lab: telemetry received, {w['rigs']} rigs at 20 kHz (router)", _f(w["completeness"], ".3%"),
+                     f">= {T['lab_completeness']:.0%}", f"peer-to-peer {_f(w['p2p_completeness'], '.3%')}",
+                     "-", _verdict(ok if w["rigs"] == 4 else None)])
+        rows.append([f"  same window: samples lost / late blocks by the {w['rigs']} daemons",
+                     f"{w['lost_samples']} / {w['late_blocks']}", "0 lost", "-", "-", "-"])
+        rows.append([f"  router CPU % of one core ({w['rigs']} rigs)", _f(w["router_cpu_percent"], ".1f"), "-", "-",
+                     "-", "-"])
+    rows.append(["lab: largest rig count received completely", str(lab["largest_complete_rigs"]), "4", "-", "-",
+                 _verdict(lab["largest_complete_rigs"] >= 4)])
+    lost = lab["restart_lost_samples"]
+    rows.append([f"lab: router restart, samples lost by {lab['restart_rigs']} rigs ({lab['restart_window_s']:g} s)",
+                 str(lost), str(T["lab_restart_lost_samples"]),
+                 f"no restart, same time {lab['restart_baseline_lost_samples']}", "-",
+                 _verdict(lost == T["lab_restart_lost_samples"])])
+    rows.append(["lab: router restart, serving -> telemetry of every rig s", _f(lab["reconnect_s"], ".2f"), "-",
+                 f"router launch -> telemetry {_f(lab['reconnect_from_spawn_s'], '.2f')}", "-", "-"])
     return rows
 
 

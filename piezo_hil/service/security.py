@@ -16,8 +16,8 @@ Zenoh does the enforcing; this module only writes its configuration:
 
 The access rules match the user name that *authenticated to the daemon*: they apply to
 sessions that connect to the daemon's ``listen`` endpoints. Behind a zenohd router the
-daemon sees only the router, so there the router's own configuration must hold the rules
-(:func:`access_control` builds the same block for it).
+daemon sees only the router, so there the router's own configuration must hold the rules:
+:func:`lab_access_control` builds them for every rig (``piezo-hil router``, :mod:`piezo_hil.service.router`).
 
 The daemon's own credentials (``security.user`` / ``password_file``), for a router or
 peer that requires them, are used with or without ``security.enabled``. Dictionary and
