@@ -36,7 +36,7 @@ from piezo_hil.service.zenoh_session import open_session
 from piezo_hil.testing import RouterProcess
 from tests.conftest import ROOT, DaemonProcess, daemon_config, free_port, wait_for
 
-USERS = {"operator": "op-pw", "viewer": "view-pw", "rig1": "rig1-pw", "rig2": "rig2-pw"}
+USERS = {"operator": "op-pw", "viewer": "view-pw", "archive": "arch-pw", "rig1": "rig1-pw", "rig2": "rig2-pw"}
 
 
 def secret_file(path: Path, text: str) -> Path:
@@ -48,7 +48,7 @@ def secret_file(path: Path, text: str) -> Path:
 def router_toml(tmp: Path, port: int, **security) -> Path:
     secret_file(tmp / "users.txt", "".join(f"{u}:{p}\n" for u, p in USERS.items()))
     sec = {"enabled": "true", "dictionary_file": '"users.txt"', "operators": '["operator"]',
-           "daemons": '["rig1", "rig2"]', **security}
+           "archivers": '["archive"]', "daemons": '["rig1", "rig2"]', **security}
     path = tmp / "router.toml"
     path.write_text(f'[zenoh]\nlisten = ["tcp/127.0.0.1:{port}"]\n\n[security]\n'
                     + "".join(f"{k} = {v}\n" for k, v in sec.items()))
@@ -154,6 +154,19 @@ def test_only_a_rigs_daemon_publishes_its_keys(lab):
         sub.close()
 
 
+def test_observers_list_runs_but_only_operators_and_archivers_confirm_them(lab):
+    """Confirming a run archived lets the rig delete it: the router drops a read-only user's confirmation."""
+    endpoint, _, _ = lab
+    key = "piezo/rig1/runs/20260101T000000.000Z_rig1_none.mcap/archived"
+    body = b'{"size": 1, "crc32": 0, "archive": "x"}'
+    for user, answered in (("viewer", False), ("operator", True), ("archive", True)):
+        with login(endpoint, user) as c:
+            listed = [r for r in c.session.get("piezo/rig1/runs", timeout=5.0)]
+            assert listed and listed[0].ok is not None, f"{user} lists the runs"
+            replies = list(c.session.get(key, payload=body, timeout=2.0))
+            assert bool(replies) == answered, (user, replies)
+
+
 def test_a_session_without_credentials_cannot_connect(lab):
     endpoint, _, _ = lab
     with pytest.raises(DaemonUnreachable, match="refused the Zenoh session"):
@@ -170,7 +183,7 @@ def test_a_router_config_is_checked_before_the_router_starts(tmp_path):
     config = load_router_config(path)
     assert config.security.dictionary_file == (tmp_path / "users.txt").resolve()
     assert router_options(config)["access_control"]["default_permission"] == "deny"
-    with pytest.raises(ConfigError, match=r"daemons and operators share \['rig1'\]"):
+    with pytest.raises(ConfigError, match=r"daemons and operators or archivers share \['rig1'\]"):
         router_config_from_dict({"security": {"operators": ["rig1"], "daemons": ["rig1"]}})
     with pytest.raises(ConfigError, match=r"security.daemons: rig 'rig/\*' is not a rig name"):
         router_config_from_dict({"security": {"operators": ["op"], "daemons": ["rig/*"]}})

@@ -59,6 +59,9 @@ class RouterSecurityConfig(_Section):
     observers_read : bool
         Every authenticated user may read telemetry, status, the tokens and the runs list
         (True), or only the operators.
+    archivers : list of str
+        Users besides the operators who may confirm a run archived (the archive's login:
+        ``piezo-hil archive``), which lets a rig's retention delete it.
     daemons : list of str
         The users rig daemons log in as (``[security] user`` in a daemon config); each may
         serve only the rig of its own name, so each is also a rig name.
@@ -68,9 +71,10 @@ class RouterSecurityConfig(_Section):
     dictionary_file: Path | None = Field(None, strict=False)
     operators: list[str] = Field(default_factory=list)
     observers_read: bool = True
+    archivers: list[str] = Field(default_factory=list)
     daemons: list[str] = Field(default_factory=list)
 
-    @field_validator("operators")
+    @field_validator("operators", "archivers")
     @classmethod
     def _users(cls, v: list[str]) -> list[str]:
         bad = [u for u in v if not u or ":" in u]
@@ -89,9 +93,10 @@ class RouterSecurityConfig(_Section):
 
     @model_validator(mode="after")
     def _complete(self) -> RouterSecurityConfig:
-        both = sorted(set(self.daemons) & set(self.operators))
+        both = sorted(set(self.daemons) & set(self.operators + self.archivers))
         if both:
-            raise ValueError(f"daemons and operators share {both}: a rig's account must not command rigs")
+            raise ValueError(f"daemons and operators or archivers share {both}: a rig's account must not command "
+                             "rigs or confirm runs")
         if self.enabled and (self.dictionary_file is None or not self.operators or not self.daemons):
             raise ValueError("enabled = true needs dictionary_file (the accepted user:password lines), at least "
                              "one of them in operators and one in daemons (the users rig daemons log in as)")

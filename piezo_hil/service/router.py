@@ -61,13 +61,13 @@ def router_options(config: RouterConfig) -> dict[str, Any]:
         if any(k == path or k.startswith(path + "/") for k in options):
             raise ConfigError(f"zenoh.options: {path} is set by [security]; remove it from zenoh.options")
     users = read_dictionary(sec.dictionary_file)
-    for what, names in (("operators", sec.operators), ("daemons", sec.daemons)):
+    for what, names in (("operators", sec.operators), ("archivers", sec.archivers), ("daemons", sec.daemons)):
         missing = [u for u in names if u not in users]
         if missing:
             raise ConfigError(f"security.{what}: {missing} not in security.dictionary_file {sec.dictionary_file} "
                               f"(users there: {sorted(users)})")
     options["transport/auth/usrpwd"] = {"dictionary_file": str(Path(sec.dictionary_file).resolve())}
-    options["access_control"] = lab_access_control(sec.operators, sec.daemons, sec.observers_read)
+    options["access_control"] = lab_access_control(sec.operators, sec.daemons, sec.observers_read, sec.archivers)
     return options
 
 
@@ -127,7 +127,7 @@ def _from_toml(path: Path | None, listen: list[str] | None):
     z = config.zenoh
     conf = session_config(z.listen, z.connect or None, "router", router_options(config) or None)
     sec = config.security
-    rules = (f"access control: operators {sec.operators}, daemons {sec.daemons}, "
+    rules = (f"access control: operators {sec.operators}, archivers {sec.archivers}, daemons {sec.daemons}, "
              f"{'every authenticated user' if sec.observers_read else 'only operators'} observes"
              if sec.enabled else "no access control (any session may connect and command)")
     return conf, z.listen, rules

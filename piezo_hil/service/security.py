@@ -195,7 +195,7 @@ def access_control(rig: str, operators: Sequence[str], observers_read: bool = Tr
 
 
 def lab_access_control(operators: Sequence[str], daemons: Sequence[str],
-                       observers_read: bool = True) -> dict[str, Any]:
+                       observers_read: bool = True, archivers: Sequence[str] = ()) -> dict[str, Any]:
     """Zenoh's ``access_control`` block of a lab router serving every rig (deny by default).
 
     Parameters
@@ -207,15 +207,19 @@ def lab_access_control(operators: Sequence[str], daemons: Sequence[str],
         ``status``, hold the token ``piezo/D/alive``, and answer ``piezo/D/cmd`` and
         ``piezo/D/runs/**`` (the archive's keys), for its own rig ``D`` only.
     observers_read : bool
-        Every authenticated session may subscribe to telemetry and status, see the tokens
-        and query the runs (True), or only the operators (False). Nobody but a rig's daemon
-        may publish on its keys or declare its token.
+        Every authenticated session may subscribe to telemetry and status, see the tokens,
+        list and fetch the runs (``piezo/*/runs``, ``piezo/*/runs/<name>``) (True), or only
+        the operators (False). Nobody but a rig's daemon may publish on its keys or declare
+        its token.
+    archivers : sequence of str
+        Users besides the operators who may confirm a run archived
+        (``piezo/*/runs/<name>/archived``, which lets the rig's retention delete it).
 
     Examples
     --------
     >>> rules = lab_access_control(["alice"], ["rig1"])
     >>> [p["subjects"] for p in rules["policies"]]
-    [['authenticated'], ['operators'], ['daemons'], ['daemon-rig1']]
+    [['authenticated'], ['operators'], ['operators'], ['daemons'], ['daemon-rig1']]
     """
     if not operators:
         raise ConfigError("security.operators: at least one user must be allowed to send commands")
@@ -228,9 +232,13 @@ def lab_access_control(operators: Sequence[str], daemons: Sequence[str],
         {"id": "observe-out", "permission": "allow", "flows": ["egress"], "messages": _OBSERVE_OUT,
          "key_exprs": observed},
         {"id": "runs-in", "permission": "allow", "flows": ["ingress"], "messages": ["query"],
-         "key_exprs": ["piezo/*/runs/**"]},
+         "key_exprs": ["piezo/*/runs", "piezo/*/runs/*"]},
         {"id": "runs-out", "permission": "allow", "flows": ["egress"], "messages": ["reply"],
-         "key_exprs": ["piezo/*/runs/**"]},
+         "key_exprs": ["piezo/*/runs", "piezo/*/runs/*"]},
+        {"id": "archive-in", "permission": "allow", "flows": ["ingress"], "messages": ["query"],
+         "key_exprs": ["piezo/*/runs/*/archived"]},
+        {"id": "archive-out", "permission": "allow", "flows": ["egress"], "messages": ["reply"],
+         "key_exprs": ["piezo/*/runs/*/archived"]},
         {"id": "command-in", "permission": "allow", "flows": ["ingress"], "messages": ["query"],
          "key_exprs": ["piezo/*/cmd"]},
         {"id": "command-out", "permission": "allow", "flows": ["egress"], "messages": ["reply"],
@@ -248,8 +256,14 @@ def lab_access_control(operators: Sequence[str], daemons: Sequence[str],
     rules.append({"id": "daemon-runs-out", "permission": "allow", "flows": ["egress"], "messages": ["query"],
                   "key_exprs": ["piezo/*/runs/**"]})
     subjects.append({"id": "daemons", "usernames": list(daemons)})
+    confirmers = ["operators"]
+    if archivers:
+        subjects.append({"id": "archivers", "usernames": list(archivers)})
+        confirmers.append("archivers")
     policies = [{"rules": ["observe-in", "observe-out", "runs-in", "runs-out"], "subjects": observers},
                 {"rules": ["command-in", "command-out"], "subjects": ["operators"]},
+                {"rules": ["archive-in", "archive-out", "observe-in", "observe-out", "runs-in", "runs-out"],
+                 "subjects": confirmers},
                 {"rules": ["daemon-out", "daemon-runs-out"], "subjects": ["daemons"]}]
     for user in daemons:
         p = f"piezo/{user}"
