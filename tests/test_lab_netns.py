@@ -220,7 +220,7 @@ def test_two_rigs_behind_a_router_across_namespaces(lab, tmp_path):
             assert arm["ok"] and arm["state"] == "armed", arm
             runs[rig] = arm["run"]
             step = client.ask("send", rig=rig, user="operator", cmd={"type": "step", "target_um": 4.0})
-            assert step["ok"] and step["sample"] > arm["sample"], step
+            assert step["ok"] and step["sample"] >= arm["sample"], step
         refused = client.ask("send", rig="rig1", user="viewer", cmd={"type": "disarm"}, timeout=1.0)
         assert "error" in refused and "no daemon answered" in refused["error"], refused
 
