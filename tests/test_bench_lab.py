@@ -32,7 +32,7 @@ def _lab(completeness_4: float, p99_ms: float) -> dict:
         "telemetry": [{**window, "rigs": 4, "completeness": completeness_4, "lost_samples": 0},
                       {**window, "rigs": 3, "completeness": 1.0, "lost_samples": 0}],
         "largest_complete_rigs": 4 if completeness_4 >= 1.0 else 3,
-        "restart_lost_samples": 0, "restart_baseline_lost_samples": 0, "restart_window_s": 5.0, "restart_rigs": 3,
+        "restart_lost_samples": 0, "restart_baseline_lost_samples": 0, "restart_window_s": 5.0, "restarts": 3, "restart_rigs": 3,
         "reconnect_s": 0.8, "reconnect_from_spawn_s": 2.1}}
 
 
@@ -40,7 +40,7 @@ def test_lab_rows_judge_the_router_against_its_targets():
     rows = table_rows(_lab(1.0, 3.0))
     names = [r[0] for r in rows]
     assert "lab: command round trip p99 ms (router)" in names
-    assert "lab: router restart, samples lost by 3 rigs (5 s)" in names
+    assert "lab: router restarts x3, samples lost by 3 rigs (5 s each)" in names
     assert [r[-1] for r in rows].count("FAIL") == 0
     verdicts = {r[0]: r[-1] for r in table_rows(_lab(0.97, 7.5))}
     assert verdicts["lab: command round trip p99 ms (router)"] == "FAIL"

@@ -1,7 +1,8 @@
 """Part ``lab``: rigs behind ``piezo-hil router`` against the same rigs peer-to-peer, in one run.
 
-Four daemons (real time, 20 kHz, armed, recording) connect to a router on loopback and
-also listen on their own port. Measured, each through the router and, as the baseline,
+Four daemons (real time, 20 kHz, armed, recording; the shipped config with
+``overrun.action = "resync"``, so a stall is counted as lost samples instead of a fault) connect
+to a router on loopback and also listen on their own port. Measured, each through the router and, as the baseline,
 straight to the daemon, interleaved or at the same time:
 
 - command round trip (``step`` commands, alternating router / direct);
@@ -10,8 +11,10 @@ straight to the daemon, interleaved or at the same time:
   when 4 rigs do not all arrive (or a daemon loses samples), the same with one rig fewer,
   down to the largest count that does;
 - the router's CPU (``/proc``, % of one core) over that window;
-- router restart (SIGKILL, started again): samples lost by the rigs (their counters, read
-  directly) and time from the new router's serving line to telemetry of every rig.
+- router restart (SIGKILL, started again), three times: samples lost by the rigs (their
+  counters, read directly) in the 5 s from the kill, against the 5 s just before each kill
+  (on a shared machine the loop loses samples without any restart too), and the longest time
+  from the new router's serving line (and from its launch) to telemetry of every rig.
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ from typing import Any
 
 from piezo_hil.bench.common import _log, _pct
 from piezo_hil.bench.harness import _arm, _command, _daemon
+from piezo_hil.paths import config_path
 from piezo_hil.testing import RouterProcess, free_port
 
 __all__ = ["bench_lab", "SampleSets"]
@@ -85,7 +89,8 @@ def _window(direct: dict, rigs: list[str], via: SampleSets, p2p: SampleSets, rou
     }
 
 
-def bench_lab(workdir: Path, rigs: int = 4, commands: int = 200, seconds: float = 10.0) -> dict[str, Any]:
+def bench_lab(workdir: Path, rigs: int = 4, commands: int = 200, seconds: float = 10.0,
+              restarts: int = 3) -> dict[str, Any]:
     """Router against peer-to-peer: round trip, completeness, router CPU, router restart."""
     from piezo_hil.service.client import Client
 
@@ -99,7 +104,14 @@ def bench_lab(workdir: Path, rigs: int = 4, commands: int = 200, seconds: float 
 
     _log(f"lab: a router and {rigs} real-time daemons behind it")
     routers = [start_router(0)]
-    daemons = {n: _daemon(workdir, n, connect=endpoint) for n in names}
+    # the shipped config, but a stall beyond overrun.buffer_ms is counted and resynchronised, not
+    # a fault: the part counts lost samples on a shared machine instead of stopping at the first
+    text = config_path("daemon_sim.toml").read_text()
+    assert 'action = "fault"' in text and 'model = "model_sim.json"' in text
+    config = workdir / "daemon_lab_bench.toml"
+    config.write_text(text.replace('action = "fault"', 'action = "resync"').replace(
+        'model = "model_sim.json"', f'model = "{config_path("model_sim.json")}"'))
+    daemons = {n: _daemon(workdir, n, connect=endpoint, config=config) for n in names}
     clients: list[Any] = []
     try:
         direct = {n: d.client() for n, d in daemons.items()}
@@ -135,27 +147,36 @@ def bench_lab(workdir: Path, rigs: int = 4, commands: int = 200, seconds: float 
             _command(direct[gone], {"type": "disarm"})
             daemons[gone].stop(30.0, check=False)
 
-        _log("lab: the router killed and started again, against the same time without a restart")
+        _log(f"lab: the router killed and started again ({restarts} times), each against the same time "
+             "without a restart")
         span_s = 5.0
-        lost0 = {n: direct[n].status()["loop"]["lost_samples"] for n in active}
-        time.sleep(span_s)
-        lost1 = {n: direct[n].status()["loop"]["lost_samples"] for n in active}
-        t_kill = time.monotonic()
-        routers[-1].kill()
-        time.sleep(1.0)
-        restarted = SampleSets()
-        t_spawn = time.monotonic()
-        routers.append(start_router(1))
-        t_serving = time.monotonic()
-        subs += [via[n].subscribe_telemetry(restarted.callback(n), raw=True) for n in active]
-        deadline = time.monotonic() + 30.0
-        while len(restarted.first_seen) < len(active) and time.monotonic() < deadline:
-            time.sleep(0.01)
-        back = [restarted.first_seen[n] for n in active if n in restarted.first_seen]
-        time.sleep(max(0.0, t_kill + span_s - time.monotonic()))
-        lost2 = {n: direct[n].status()["loop"]["lost_samples"] for n in active}
-        lost = sum(lost2[n] - lost1[n] for n in active)
-        baseline_lost = sum(lost1[n] - lost0[n] for n in active)
+        lost, baseline_lost, reconnect, from_spawn = 0, 0, [], []
+
+        def lost_now() -> int:
+            return sum(direct[n].status()["loop"]["lost_samples"] for n in active)
+
+        for i in range(restarts):
+            l0 = lost_now()
+            time.sleep(span_s)
+            l1 = lost_now()
+            t_kill = time.monotonic()
+            routers[-1].kill()
+            time.sleep(1.0)
+            restarted = SampleSets()
+            t_spawn = time.monotonic()
+            routers.append(start_router(len(routers)))
+            t_serving = time.monotonic()
+            subs += [via[n].subscribe_telemetry(restarted.callback(n), raw=True) for n in active]
+            deadline = time.monotonic() + 30.0
+            while len(restarted.first_seen) < len(active) and time.monotonic() < deadline:
+                time.sleep(0.01)
+            back = [restarted.first_seen[n] for n in active if n in restarted.first_seen]
+            if len(back) == len(active):
+                reconnect.append(max(back) - t_serving)
+                from_spawn.append(max(back) - t_spawn)
+            time.sleep(max(0.0, t_kill + span_s - time.monotonic()))
+            lost += lost_now() - l1
+            baseline_lost += l1 - l0
         for n in active:
             _command(direct[n], {"type": "disarm"})
         for s in subs:
@@ -176,7 +197,8 @@ def bench_lab(workdir: Path, rigs: int = 4, commands: int = 200, seconds: float 
         "restart_lost_samples": lost,
         "restart_baseline_lost_samples": baseline_lost,
         "restart_window_s": span_s,
+        "restarts": restarts,
         "restart_rigs": len(active),
-        "reconnect_s": max(back) - t_serving if len(back) == len(active) else None,
-        "reconnect_from_spawn_s": max(back) - t_spawn if len(back) == len(active) else None,
+        "reconnect_s": max(reconnect) if len(reconnect) == restarts else None,
+        "reconnect_from_spawn_s": max(from_spawn) if len(from_spawn) == restarts else None,
     }}

@@ -139,11 +139,12 @@ def _lab_rows(lab: dict[str, Any] | None) -> list[list[str]]:
     rows.append(["lab: largest rig count received completely", str(lab["largest_complete_rigs"]), "4", "-", "-",
                  _verdict(lab["largest_complete_rigs"] >= 4)])
     lost = lab["restart_lost_samples"]
-    rows.append([f"lab: router restart, samples lost by {lab['restart_rigs']} rigs ({lab['restart_window_s']:g} s)",
+    rows.append([f"lab: router restarts x{lab['restarts']}, samples lost by {lab['restart_rigs']} rigs "
+                 f"({lab['restart_window_s']:g} s each)",
                  str(lost), str(T["lab_restart_lost_samples"]),
-                 f"no restart, same time {lab['restart_baseline_lost_samples']}", "-",
+                 f"no restart, same times {lab['restart_baseline_lost_samples']}", "-",
                  _verdict(lost == T["lab_restart_lost_samples"])])
-    rows.append(["lab: router restart, serving -> telemetry of every rig s", _f(lab["reconnect_s"], ".2f"), "-",
+    rows.append(["lab: router restart, serving -> telemetry of every rig s (worst)", _f(lab["reconnect_s"], ".2f"), "-",
                  f"router launch -> telemetry {_f(lab['reconnect_from_spawn_s'], '.2f')}", "-", "-"])
     return rows
 
