@@ -33,7 +33,7 @@ def _lab(completeness_4: float, p99_ms: float) -> dict:
                       {**window, "rigs": 3, "completeness": 1.0, "lost_samples": 0}],
         "largest_complete_rigs": 4 if completeness_4 >= 1.0 else 3,
         "restart_lost_samples": 0, "restart_baseline_lost_samples": 0, "restart_window_s": 5.0, "restarts": 3, "restart_rigs": 3,
-        "reconnect_s": 0.8, "reconnect_from_spawn_s": 2.1}}
+        "reconnect_s": 2.1, "router_startup_s": 1.6, "load_average": 1.0}}
 
 
 def test_lab_rows_judge_the_router_against_its_targets():
@@ -45,5 +45,5 @@ def test_lab_rows_judge_the_router_against_its_targets():
     verdicts = {r[0]: r[-1] for r in table_rows(_lab(0.97, 7.5))}
     assert verdicts["lab: command round trip p99 ms (router)"] == "FAIL"
     assert verdicts["lab: telemetry received, 4 rigs at 20 kHz (router)"] == "FAIL"
-    assert verdicts["lab: largest rig count received completely"] == "FAIL"
+    assert verdicts["lab: largest rig count received completely, 0 lost"] == "FAIL"
     assert verdicts["lab: telemetry received, 3 rigs at 20 kHz (router)"] == "-"

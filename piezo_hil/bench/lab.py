@@ -14,7 +14,8 @@ straight to the daemon, interleaved or at the same time:
 - router restart (SIGKILL, started again), three times: samples lost by the rigs (their
   counters, read directly) in the 5 s from the kill, against the 5 s just before each kill
   (on a shared machine the loop loses samples without any restart too), and the longest time
-  from the new router's serving line (and from its launch) to telemetry of every rig.
+  from the new router's launch to telemetry of every rig, against the router's own start-up
+  (launch to its serving line).
 """
 
 from __future__ import annotations
@@ -103,6 +104,7 @@ def bench_lab(workdir: Path, rigs: int = 4, commands: int = 200, seconds: float 
         return r
 
     _log(f"lab: a router and {rigs} real-time daemons behind it")
+    load = os.getloadavg()[0]
     routers = [start_router(0)]
     # the shipped config, but a stall beyond overrun.buffer_ms is counted and resynchronised, not
     # a fault: the part counts lost samples on a shared machine instead of stopping at the first
@@ -150,7 +152,7 @@ def bench_lab(workdir: Path, rigs: int = 4, commands: int = 200, seconds: float 
         _log(f"lab: the router killed and started again ({restarts} times), each against the same time "
              "without a restart")
         span_s = 5.0
-        lost, baseline_lost, reconnect, from_spawn = 0, 0, [], []
+        lost, baseline_lost, startup, from_spawn = 0, 0, [], []
 
         def lost_now() -> int:
             return sum(direct[n].status()["loop"]["lost_samples"] for n in active)
@@ -171,8 +173,8 @@ def bench_lab(workdir: Path, rigs: int = 4, commands: int = 200, seconds: float 
             while len(restarted.first_seen) < len(active) and time.monotonic() < deadline:
                 time.sleep(0.01)
             back = [restarted.first_seen[n] for n in active if n in restarted.first_seen]
+            startup.append(t_serving - t_spawn)
             if len(back) == len(active):
-                reconnect.append(max(back) - t_serving)
                 from_spawn.append(max(back) - t_spawn)
             time.sleep(max(0.0, t_kill + span_s - time.monotonic()))
             lost += lost_now() - l1
@@ -199,6 +201,7 @@ def bench_lab(workdir: Path, rigs: int = 4, commands: int = 200, seconds: float 
         "restart_window_s": span_s,
         "restarts": restarts,
         "restart_rigs": len(active),
-        "reconnect_s": max(reconnect) if len(reconnect) == restarts else None,
-        "reconnect_from_spawn_s": max(from_spawn) if len(from_spawn) == restarts else None,
+        "reconnect_s": max(from_spawn) if len(from_spawn) == restarts else None,
+        "router_startup_s": max(startup),
+        "load_average": load,
     }}

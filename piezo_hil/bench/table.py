@@ -128,24 +128,26 @@ def _lab_rows(lab: dict[str, Any] | None) -> list[list[str]]:
                      f"< {T['lab_command_p99_ms']:g}" if q == "p99" else "-", f"peer-to-peer {_f(pm[q], '.2f')}",
                      _f(_ratio(cm[q], pm[q]), ".2f"), _verdict(ok)])
     for w in lab["telemetry"]:
-        ok = w["completeness"] >= T["lab_completeness"] and w["lost_samples"] == 0
+        four = w["rigs"] == 4
         rows.append([f"lab: telemetry received, {w['rigs']} rigs at 20 kHz (router)", _f(w["completeness"], ".3%"),
                      f">= {T['lab_completeness']:.0%}", f"peer-to-peer {_f(w['p2p_completeness'], '.3%')}",
-                     "-", _verdict(ok if w["rigs"] == 4 else None)])
+                     "-", _verdict(w["completeness"] >= T["lab_completeness"] if four else None)])
         rows.append([f"  same window: samples lost / late blocks by the {w['rigs']} daemons",
-                     f"{w['lost_samples']} / {w['late_blocks']}", "0 lost", "-", "-", "-"])
+                     f"{w['lost_samples']} / {w['late_blocks']}", "0 lost", "-", "-",
+                     _verdict(w["lost_samples"] == 0 if four else None)])
         rows.append([f"  router CPU % of one core ({w['rigs']} rigs)", _f(w["router_cpu_percent"], ".1f"), "-", "-",
                      "-", "-"])
-    rows.append(["lab: largest rig count received completely", str(lab["largest_complete_rigs"]), "4", "-", "-",
+    rows.append(["lab: largest rig count received completely, 0 lost", str(lab["largest_complete_rigs"]), "4",
+                 f"load average {_f(lab.get('load_average'), '.1f')} at start", "-",
                  _verdict(lab["largest_complete_rigs"] >= 4)])
     lost = lab["restart_lost_samples"]
     rows.append([f"lab: router restarts x{lab['restarts']}, samples lost by {lab['restart_rigs']} rigs "
-                 f"({lab['restart_window_s']:g} s each)",
-                 str(lost), str(T["lab_restart_lost_samples"]),
+                 f"({lab['restart_window_s']:g} s each)", str(lost), str(T["lab_restart_lost_samples"]),
                  f"no restart, same times {lab['restart_baseline_lost_samples']}", "-",
                  _verdict(lost == T["lab_restart_lost_samples"])])
-    rows.append(["lab: router restart, serving -> telemetry of every rig s (worst)", _f(lab["reconnect_s"], ".2f"), "-",
-                 f"router launch -> telemetry {_f(lab['reconnect_from_spawn_s'], '.2f')}", "-", "-"])
+    rows.append(["lab: router restart, launch -> telemetry of every rig s (worst)", _f(lab["reconnect_s"], ".2f"),
+                 "-", f"router start-up {_f(lab['router_startup_s'], '.2f')}",
+                 _f(_ratio(lab["reconnect_s"], lab["router_startup_s"]), ".2f"), "-"])
     return rows
 
 
