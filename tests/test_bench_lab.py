@@ -32,7 +32,8 @@ def _lab(completeness_4: float, p99_ms: float) -> dict:
         "telemetry": [{**window, "rigs": 4, "completeness": completeness_4, "lost_samples": 0},
                       {**window, "rigs": 3, "completeness": 1.0, "lost_samples": 0}],
         "largest_complete_rigs": 4 if completeness_4 >= 1.0 else 3,
-        "restart_lost_samples": 0, "restart_baseline_lost_samples": 0, "restart_window_s": 5.0, "restarts": 3, "restart_rigs": 3,
+        "restart_lost_samples": 0, "restart_baseline_lost_samples": 0, "restart_window_s": 5.0, "restarts": 3,
+        "restart_rigs": 3,
         "reconnect_s": 2.1, "router_startup_s": 1.6, "load_average": 1.0}}
 
 

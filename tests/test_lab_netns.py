@@ -177,7 +177,8 @@ def test_two_rigs_behind_a_router_across_namespaces(lab, tmp_path):
     endpoint = f"tcp/{lab.address['router']}:{PORT}"
     router_cfg = tmp_path / "router.toml"
     router_cfg.write_text(f'[zenoh]\nlisten = ["{endpoint}"]\n\n[security]\nenabled = true\n'
-                          f'dictionary_file = "{users}"\noperators = ["operator"]\ndaemons = {json.dumps(list(RIGS))}\n')
+                          f'dictionary_file = "{users}"\noperators = ["operator"]\n'
+                          f'daemons = {json.dumps(list(RIGS))}\n')
     logs = tmp_path / "logs"
     logs.mkdir()
     started: list[Any] = []
