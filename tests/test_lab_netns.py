@@ -53,7 +53,14 @@ def _netns_problem() -> str | None:
     made = _ip("netns", "add", probe, check=False)
     if made.returncode != 0:
         return f"`ip netns add` failed: {made.stderr.strip()}"
-    _ip("netns", "del", probe, check=False)
+    try:
+        for what, args in (("a bridge", ("link", "add", "br0", "type", "bridge")),
+                           ("a veth pair", ("link", "add", "v0", "type", "veth", "peer", "name", "v1"))):
+            out = _ip("-n", probe, *args, check=False)
+            if out.returncode != 0:
+                return f"cannot make {what} in a network namespace: {out.stderr.strip()}"
+    finally:
+        _ip("netns", "del", probe, check=False)
     return None
 
 

@@ -18,6 +18,7 @@ shipped ``configs/zenohd.json5`` says what ``configs/router.toml`` says.
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -221,7 +222,11 @@ def test_a_zenohd_json5_config_runs_as_it_is(tmp_path):
             assert list(session.info.routers_zid())
         finally:
             session.close()
+        empty = run_cli("rigs", "--connect", f"tcp/127.0.0.1:{port}", "--json", "--timeout", "0.5")
+        assert empty.returncode == 0 and json.loads(empty.stdout) == [], empty.stderr
     assert router.proc.returncode == 0
+    gone = run_cli("rigs", "--connect", f"tcp/127.0.0.1:{port}")
+    assert gone.returncode == 2 and "nothing listens there: is `piezo-hil router` running?" in gone.stderr
     path.write_text('{mode: "peer"}')
     peer = run_cli("router", "--config", str(path), "--check-config")
     assert peer.returncode == 1 and "mode = 'peer'; piezo-hil router runs a router" in peer.stderr

@@ -53,7 +53,10 @@ def run_rigs(args: argparse.Namespace) -> int:
         user, password = credentials_from_args(args)
         client = Client("sim", connect, user=user, password=password)
     except DaemonUnreachable as exc:
-        print(f"piezo-hil rigs: nothing reachable at {connect}: {exc}", file=sys.stderr)
+        from piezo_hil.service.zenoh_session import tcp_listeners
+
+        why = str(exc) if tcp_listeners(connect) else "nothing listens there: is `piezo-hil router` running?"
+        print(f"piezo-hil rigs: cannot reach {', '.join(connect)}: {why}", file=sys.stderr)
         return 2
     except (CommandError, PiezoHilError) as exc:
         print(f"piezo-hil rigs: {exc}", file=sys.stderr)
