@@ -250,6 +250,9 @@ def test_two_rigs_behind_a_router_across_namespaces(lab, tmp_path):
         seen = {r: before[r][-1][0] for r in RIGS}
         _wait(lambda: all(s[1] > seen[r] + 10_000 for r, s in client.ask("span").items()), 60,
               "telemetry of both rigs after the router's restart")
+        after = client.ask("blocks")
+        for rig in RIGS:  # the outage was real: the telemetry went through the router only
+            assert _gaps(after[rig]), f"{rig}: no telemetry was missed while the router was down"
         for rig in RIGS:
             status = client.ask("send", rig=rig, user="operator", cmd={"type": "status"})
             assert status["state"] == "armed" and status["fault"] is None, status
