@@ -78,7 +78,7 @@ def lab(tmp_path_factory):
         daemon = DaemonProcess(cfg)
         try:
             daemon.wait_serving()
-            yield endpoint, tmp, daemon
+            yield endpoint, tmp, daemon, router
         finally:
             assert daemon.stop() == 0, daemon.log_tail()
     finally:
@@ -90,9 +90,13 @@ def login(endpoint: str, user: str) -> Client:
 
 
 def test_the_operator_commands_a_rig_through_the_router(lab):
-    endpoint, _, _ = lab
+    endpoint, _, _, router = lab
     with login(endpoint, "operator") as op:
         assert op.wait_alive(30)
+        # the router logs the sessions that connect (to journald under systemd): mode, id, address
+        log = lambda: "".join(router.stderr)  # noqa: E731
+        wait_for(lambda: "session connected: peer" in log() and "session connected: client" in log(), 10,
+                 "the router's log of the daemon's and the operator's sessions")
         assert op.command({"type": "arm", "label": "via-router"})["ok"]
         assert op.command({"type": "step", "target_um": 3.0})["ok"]
         reply = op.command({"type": "disarm"})
@@ -100,7 +104,7 @@ def test_the_operator_commands_a_rig_through_the_router(lab):
 
 
 def test_a_read_only_user_observes_but_cannot_command(lab):
-    endpoint, tmp, _ = lab
+    endpoint, tmp, _, _ = lab
     with login(endpoint, "operator") as op, login(endpoint, "viewer") as viewer:
         before = op.status()
         statuses, blocks = [], []
@@ -124,7 +128,7 @@ def test_a_read_only_user_observes_but_cannot_command(lab):
 
 def test_only_a_rigs_daemon_publishes_its_keys(lab):
     """A viewer's forged token and telemetry, and rig1's user serving rig2, are dropped at the router."""
-    endpoint, _, _ = lab
+    endpoint, _, _, _ = lab
     with login(endpoint, "operator") as op:
         blocks: list[bytes] = []
         sub = op.subscribe_telemetry(blocks.append, raw=True)
@@ -157,7 +161,7 @@ def test_only_a_rigs_daemon_publishes_its_keys(lab):
 
 def test_observers_list_runs_but_only_operators_and_archivers_confirm_them(lab):
     """Confirming a run archived lets the rig delete it: the router drops a read-only user's confirmation."""
-    endpoint, _, _ = lab
+    endpoint, _, _, _ = lab
     key = "piezo/rig1/runs/20260101T000000.000Z_rig1_none.mcap/archived"
     body = b'{"size": 1, "crc32": 0, "archive": "x"}'
     for user, answered in (("viewer", False), ("operator", True), ("archive", True)):
@@ -169,7 +173,7 @@ def test_observers_list_runs_but_only_operators_and_archivers_confirm_them(lab):
 
 
 def test_a_session_without_credentials_cannot_connect(lab):
-    endpoint, _, _ = lab
+    endpoint, _, _, _ = lab
     with pytest.raises(DaemonUnreachable, match="refused the Zenoh session"):
         Client("rig1", endpoint)
     with pytest.raises(DaemonUnreachable, match="wrong user name or password"):

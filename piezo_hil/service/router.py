@@ -38,6 +38,9 @@ from piezo_hil.service.zenoh_session import RECONNECT_MAX_MS, check_endpoint, se
 
 __all__ = ["Router", "router_options", "zenohd_config", "zenohd_text", "load_router", "JSON5_SUFFIXES"]
 
+SESSIONS_POLL_S = 1.0
+"""How often (s) the router logs the sessions that connected or left (from its admin space)."""
+
 JSON5_SUFFIXES = (".json5", ".json")
 """``--config`` files read as zenohd configs; anything else is a piezo-hil router TOML."""
 
@@ -220,6 +223,35 @@ class Router:
         log.info("signal %s: stopping the router", signal.Signals(signum).name)
         self._stop.set()
 
+    @staticmethod
+    def _log_sessions(session, known: dict[str, str]) -> dict[str, str]:
+        """Log each session that connected or left since ``known`` (zid -> description); the new map.
+
+        From the router's admin space (``@/<zid>/session/transport/unicast/**``): the remote
+        session's id and mode, and its link's address.
+        """
+        found: dict[str, dict[str, Any]] = {}
+        try:
+            for reply in session.get(f"@/{session.zid()}/session/transport/unicast/**", timeout=1.0):
+                if reply.ok is None:
+                    continue
+                parts = str(reply.ok.key_expr).split("/")
+                info = json.loads(reply.ok.payload.to_bytes())
+                entry = found.setdefault(parts[5], {})
+                if len(parts) == 6:
+                    entry["whatami"] = info.get("whatami", "?")
+                else:
+                    entry["from"] = info.get("dst")
+        except Exception as exc:  # the admin space is a convenience: routing goes on without it
+            log.debug("router sessions not read: %s", exc)
+            return known
+        now = {zid: f"{e.get('whatami', '?')} {zid} from {e.get('from', '?')}" for zid, e in found.items()}
+        for zid in now.keys() - known.keys():
+            log.info("session connected: %s", now[zid])
+        for zid in known.keys() - now.keys():
+            log.info("session left: %s", known[zid])
+        return now
+
     def serve(self, install_signals: bool = True) -> int:
         """Open the router session and route until stopped; the exit status (0, or 1 if it cannot open)."""
         import zenoh
@@ -238,8 +270,9 @@ class Router:
             print(f"piezo-hil router: serving the lab on {', '.join(self.listen)}; {self.rules}; "
                   f"zenoh id {session.zid()}", flush=True)
             self.started.set()
-            while not self._stop.wait(0.2):
-                pass
+            known: dict[str, str] = {}
+            while not self._stop.wait(SESSIONS_POLL_S):
+                known = self._log_sessions(session, known)
         finally:
             for sig, handler in previous.items():
                 signal.signal(sig, handler)
