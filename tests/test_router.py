@@ -240,6 +240,9 @@ def test_a_zenohd_json5_config_runs_as_it_is(tmp_path):
     path.write_text('{listen: {endpoints: ["tcp/127.0.0.1:99999"]}}')
     refused = run_cli("router", "--config", str(path), "--check-config")
     assert refused.returncode == 1 and "port 99999 is beyond 65535" in refused.stderr, refused.stderr
+    path.write_text('{listen: ["tcp/127.0.0.1:7447"]}')
+    typed = run_cli("router", "--config", str(path), "--check-config")
+    assert typed.returncode == 1 and f"router config {path}:" in typed.stderr and "Traceback" not in typed.stderr
     path.write_text('{colour: "red"}')
     unknown = run_cli("router", "--config", str(path), "--check-config")
     assert unknown.returncode == 1 and "unknown field `colour`" in unknown.stderr, unknown.stderr

@@ -136,9 +136,17 @@ def _from_toml(path: Path | None, listen: list[str] | None):
     return conf, z.listen, rules
 
 
+def _zenoh_config(data: dict[str, Any], path: Path):
+    import zenoh
+
+    try:
+        return zenoh.Config.from_json5(json.dumps(data))
+    except Exception as exc:
+        raise ConfigError(f"router config {path}: {zenoh_message(exc)}") from None
+
+
 def _from_json5(path: Path, listen: list[str] | None):
     import json5
-    import zenoh
 
     try:
         data = json5.loads(path.read_text())
@@ -152,6 +160,7 @@ def _from_json5(path: Path, listen: list[str] | None):
     if mode != "router":
         raise ConfigError(f"router config {path}: mode = {mode!r}; piezo-hil router runs a router "
                           "(set mode to \"router\" or leave it out)")
+    _zenoh_config(data, path)  # zenoh's own check of every key and type first
     if listen:
         data["listen"] = {**(data.get("listen") or {}), "endpoints": list(listen)}
     data.setdefault("listen", {}).setdefault("endpoints", [DEFAULT_ROUTER_LISTEN])
@@ -164,10 +173,7 @@ def _from_json5(path: Path, listen: list[str] | None):
     usrpwd = ((data.get("transport") or {}).get("auth") or {}).get("usrpwd") or {}
     if isinstance(usrpwd, dict) and usrpwd.get("dictionary_file"):
         read_dictionary(usrpwd["dictionary_file"])  # mode 600 and the format, as for piezo-hil's own
-    try:
-        conf = zenoh.Config.from_json5(json.dumps(data))
-    except Exception as exc:
-        raise ConfigError(f"router config {path}: {zenoh_message(exc)}") from None
+    conf = _zenoh_config(data, path)
     acl = data.get("access_control") or {}
     rules = "access control from the file" if acl.get("enabled") else "no access control in the file"
     return conf, data["listen"]["endpoints"], rules
