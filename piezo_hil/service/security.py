@@ -17,8 +17,8 @@ Zenoh does the enforcing; this module only writes its configuration:
 
 The access rules match the user name that *authenticated to the daemon*: they apply to
 sessions that connect to the daemon's ``listen`` endpoints. Behind a zenohd router the
-daemon sees only the router, so there the router's own configuration must hold the rules
-(:func:`access_control` builds the same block for it).
+daemon sees only the router, so there the router's own configuration must hold the rules:
+:func:`lab_access_control` builds them for every rig (``piezo-hil router``, :mod:`piezo_hil.service.router`).
 
 The daemon's own credentials (``security.user`` / ``password_file``), for a router or
 peer that requires them, are used with or without ``security.enabled``. Dictionary and
@@ -51,6 +51,7 @@ __all__ = [
     "read_dictionary",
     "read_password",
     "access_control",
+    "lab_access_control",
     "session_options",
     "client_options",
     "client_credentials",
@@ -191,6 +192,97 @@ def access_control(rig: str, operators: Sequence[str], observers_read: bool = Tr
                                 "observe-out"],
                       "subjects": confirmers}],
     }
+
+
+def lab_access_control(operators: Sequence[str], daemons: Sequence[str],
+                       observers_read: bool = True, archivers: Sequence[str] = ()) -> dict[str, Any]:
+    """Zenoh's ``access_control`` block of a lab router serving every rig (deny by default).
+
+    Parameters
+    ----------
+    operators : sequence of str
+        Users who may query ``piezo/*/cmd`` on every rig; they may also observe.
+    daemons : sequence of str
+        Users rig daemons log in as: user ``D`` may publish ``piezo/D/telemetry`` and
+        ``status``, hold the token ``piezo/D/alive``, and answer ``piezo/D/cmd`` and
+        ``piezo/D/runs/**`` (the archive's keys), for its own rig ``D`` only.
+    observers_read : bool
+        Every authenticated session may subscribe to telemetry and status, see the tokens,
+        list and fetch the runs (``piezo/*/runs``, ``piezo/*/runs/<name>``) (True), or only
+        the operators (False). Nobody but a rig's daemon may publish on its keys or declare
+        its token.
+    archivers : sequence of str
+        Users besides the operators who may confirm a run archived
+        (``piezo/*/runs/<name>/archived``, which lets the rig's retention delete it).
+
+    Examples
+    --------
+    >>> rules = lab_access_control(["alice"], ["rig1"])
+    >>> [p["subjects"] for p in rules["policies"]]
+    [['authenticated'], ['operators'], ['operators'], ['daemons'], ['daemon-rig1']]
+    """
+    if not operators:
+        raise ConfigError("security.operators: at least one user must be allowed to send commands")
+    if not daemons:
+        raise ConfigError("security.daemons: at least one user rig daemons log in as")
+    observed = ["piezo/*/telemetry", "piezo/*/status", "piezo/*/alive"]
+    rules = [
+        {"id": "observe-in", "permission": "allow", "flows": ["ingress"], "messages": _OBSERVE_IN,
+         "key_exprs": observed},
+        {"id": "observe-out", "permission": "allow", "flows": ["egress"], "messages": _OBSERVE_OUT,
+         "key_exprs": observed},
+        {"id": "runs-in", "permission": "allow", "flows": ["ingress"], "messages": ["query"],
+         "key_exprs": ["piezo/*/runs", "piezo/*/runs/*"]},
+        {"id": "runs-out", "permission": "allow", "flows": ["egress"], "messages": ["reply"],
+         "key_exprs": ["piezo/*/runs", "piezo/*/runs/*"]},
+        {"id": "archive-in", "permission": "allow", "flows": ["ingress"], "messages": ["query"],
+         "key_exprs": ["piezo/*/runs/*/archived"]},
+        {"id": "archive-out", "permission": "allow", "flows": ["egress"], "messages": ["reply"],
+         "key_exprs": ["piezo/*/runs/*/archived"]},
+        {"id": "command-in", "permission": "allow", "flows": ["ingress"], "messages": ["query"],
+         "key_exprs": ["piezo/*/cmd"]},
+        {"id": "command-out", "permission": "allow", "flows": ["egress"], "messages": ["reply"],
+         "key_exprs": ["piezo/*/cmd"]},
+    ]
+    subjects = [{"id": "operators", "usernames": list(operators)}]
+    observers = ["operators"]
+    if observers_read:
+        subjects.insert(0, {"id": "authenticated"})  # usrpwd admits no one else
+        observers = ["authenticated"]
+    # what reaches every daemon: subscriptions (a daemon sends only what someone listens to)
+    # and the runs queries (a wildcard one lists every rig's runs); commands only by name below
+    rules.append({"id": "daemon-out", "permission": "allow", "flows": ["egress"], "messages": ["declare_subscriber"],
+                  "key_exprs": ["piezo/**"]})
+    rules.append({"id": "daemon-runs-out", "permission": "allow", "flows": ["egress"], "messages": ["query"],
+                  "key_exprs": ["piezo/*/runs/**"]})
+    subjects.append({"id": "daemons", "usernames": list(daemons)})
+    confirmers = ["operators"]
+    if archivers:
+        subjects.append({"id": "archivers", "usernames": list(archivers)})
+        confirmers.append("archivers")
+    policies = [{"rules": ["observe-in", "observe-out", "runs-in", "runs-out"], "subjects": observers},
+                {"rules": ["command-in", "command-out"], "subjects": ["operators"]},
+                {"rules": ["archive-in", "archive-out", "observe-in", "observe-out", "runs-in", "runs-out"],
+                 "subjects": confirmers},
+                {"rules": ["daemon-out", "daemon-runs-out"], "subjects": ["daemons"]}]
+    for user in daemons:
+        p = f"piezo/{user}"
+        rules += [
+            {"id": f"serve-in-{user}", "permission": "allow", "flows": ["ingress"], "messages": ["put"],
+             "key_exprs": [f"{p}/telemetry", f"{p}/status"]},
+            {"id": f"answer-in-{user}", "permission": "allow", "flows": ["ingress"],
+             "messages": ["declare_queryable", "reply"], "key_exprs": [f"{p}/cmd", f"{p}/runs/**"]},
+            {"id": f"command-out-{user}", "permission": "allow", "flows": ["egress"], "messages": ["query"],
+             "key_exprs": [f"{p}/cmd"]},
+            # its token, its start-up query for another daemon of this rig, and another's claim
+            {"id": f"claims-{user}", "permission": "allow", "flows": ["ingress", "egress"], "messages": _CLAIMS,
+             "key_exprs": [f"{p}/alive"]},
+        ]
+        subjects.append({"id": f"daemon-{user}", "usernames": [user]})
+        policies.append({"rules": [f"serve-in-{user}", f"answer-in-{user}", f"command-out-{user}", f"claims-{user}"],
+                         "subjects": [f"daemon-{user}"]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
+            "policies": policies}
 
 
 def session_options(config) -> dict[str, Any]:
