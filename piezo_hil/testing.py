@@ -28,7 +28,7 @@ import numpy as np
 from piezo_hil.errors import RecordingError
 from piezo_hil.loop.sink import NullSink
 
-__all__ = ["free_port", "DaemonProcess", "MemorySink", "make_model"]
+__all__ = ["free_port", "DaemonProcess", "ConsoleProcess", "MemorySink", "make_model"]
 
 
 def free_port() -> int:
@@ -63,10 +63,12 @@ class DaemonProcess:
         The lines read so far.
     """
 
+    SUBCOMMAND = "serve"
+
     def __init__(self, config: Path | None = None, *extra: str, rig: str | None = None, runs: Path | None = None,
                  listen: str | None = None, log_path: Path | None = None, cwd: Path | None = None,
                  preexec_fn: Callable[[], None] | None = None, env: dict[str, str] | None = None) -> None:
-        cmd = [sys.executable, "-m", "piezo_hil.cli", "serve"]
+        cmd = [sys.executable, "-m", "piezo_hil.cli", self.SUBCOMMAND]
         for flag, value in (("--config", config), ("--rig", rig), ("--runs", runs), ("--listen", listen)):
             if value is not None:
                 cmd += [flag, str(value)]
@@ -201,6 +203,20 @@ class DaemonProcess:
 
     def __exit__(self, *exc: Any) -> None:
         self.stop(60.0, check=False)
+
+
+class ConsoleProcess(DaemonProcess):
+    """``python -m piezo_hil.cli web --rig RIG --connect DAEMON --listen 127.0.0.1:PORT`` in a subprocess.
+
+    :meth:`wait_serving` waits for its ``serving http://...`` line; :attr:`url` is the page.
+    """
+
+    SUBCOMMAND = "web"
+
+    def __init__(self, rig: str, daemon_endpoint: str, port: int, *extra: str, **kw: Any) -> None:
+        super().__init__(None, "--connect", daemon_endpoint, "--listen", f"127.0.0.1:{port}", *extra, rig=rig, **kw)
+        self.port = port
+        self.url = f"http://127.0.0.1:{port}/rig/{rig}"
 
 
 class MemorySink(NullSink):
