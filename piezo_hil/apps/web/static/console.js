@@ -35,10 +35,16 @@ function makePlot() {
     axes: [{ label: "t (s, daemon sample clock)" }, { scale: "um", label: "um" },
            { scale: "V", label: "V", side: 1, grid: { show: false } }],
     cursor: { drag: { x: true, y: false, setScale: true } },
-    legend: { live: true },
+    legend: { show: false },
     hooks: { setScale: [(u, key) => { if (key === "x") onZoom(u); }] },
   };
   S.plot = new uPlot(opts, emptyData(), $("scope"));
+  $("legend").replaceChildren(...SIGNALS.map((name, i) => {
+    const span = document.createElement("span");
+    span.innerHTML = `<i style="background:${COLORS[i]}"></i>`;
+    span.append(name + (name === "voltage_v" ? " (right axis)" : ""));
+    return span;
+  }));
   $("scope").addEventListener("dblclick", () => { if (S.paused) { S.dirty = true; } });
 }
 
@@ -243,8 +249,10 @@ function showStatus(msg) {
   const dr = st.driver || {};
   $("driver").textContent = `${dr.name}: ${dr.ok ? "ok" : "NOT OK"}${dr.message ? " - " + dr.message : ""}`;
   const m = st.model || {};
+  const prov = m.provenance ? JSON.stringify(m.provenance) : "-";
   $("model").textContent = `${m.path || "-"} (${m.operators} operators, omega_n ${fmt(m.omega_n_rad_s, 0)} rad/s, ` +
-    `zeta ${fmt(m.zeta, 3)}); provenance: ${m.provenance ? JSON.stringify(m.provenance) : "-"}`;
+    `zeta ${fmt(m.zeta, 3)}); provenance: ${prov.length > 140 ? prov.slice(0, 140) + "..." : prov}`;
+  $("model").title = prov;
   const sh = st.shaper || {};
   $("shaper-state").textContent = `${sh.name} (${sh.impulses} impulses, ${fmt((sh.duration_s || 0) * 1e3, 2)} ms); ` +
     `hysteresis compensation ${st.hysteresis_compensation ? "on" : "off"}`;
