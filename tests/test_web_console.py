@@ -52,7 +52,7 @@ def rig(tmp_path_factory, browser):
                                  log_path=art / "console.log", cwd=ROOT)
         console.wait_serving(60)
         obs = Observer(port, name, telemetry=True)
-        yield SimpleNamespace(daemon=daemon, console=console, obs=obs, port=port, name=name, art=art)
+        yield SimpleNamespace(daemon=daemon, console=console, obs=obs, port=port, name=name, art=art, tmp=tmp)
     finally:
         if obs is not None:
             obs.close()
@@ -223,6 +223,33 @@ def test_trigger_mode_freezes_on_the_step_and_writes_its_metrics(rig, page):
     assert span[0] < step_sample < span[1], "the frozen trace holds the step"
     page.page.uncheck("[data-testid=trigger]")
     _rest(obs)
+    assert page.errors == [], page.errors
+
+
+def test_the_runs_panel_opens_a_runs_report_and_downloads_its_mcap(rig, page, tmp_path):
+    obs = rig.obs
+    arm = _arm(obs, "for-report")
+    obs.send({"type": "step", "target_um": 5.0})
+    time.sleep(0.4)
+    obs.send({"type": "step", "target_um": -3.0})
+    time.sleep(0.4)
+    _rest(obs)
+    name = arm["run"].rsplit("/", 1)[-1]
+    row = page.page.locator("#runs-body tr", has_text=name)
+    wait_for(lambda: (page.page.click("[data-testid=runs-refresh]"), row.count() == 1
+                      and row.locator("[data-testid=run-report]").count() == 1)[1], 20, f"{name} finished in the list")
+    assert "for-report" in row.inner_text()
+    row.locator("[data-testid=run-report]").click()
+    page.page.wait_for_selector("#report-body table", timeout=60_000)
+    body = page.page.inner_text("#report-body")
+    assert name in body and "Steps" in body and "overshoot" in body, body[:500]
+    page.page.wait_for_function("[...document.querySelectorAll('#report-body img')].some(i => i.complete && "
+                                "i.naturalWidth > 0)", timeout=30_000)
+    with page.page.expect_download(timeout=60_000) as dl:
+        row.locator("[data-testid=run-download]").click()
+    got = tmp_path / "download.mcap"
+    dl.value.save_as(got)
+    assert got.read_bytes() == (rig.tmp / "runs" / name).read_bytes(), "the MCAP came through whole"
     assert page.errors == [], page.errors
 
 

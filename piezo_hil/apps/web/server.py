@@ -8,6 +8,8 @@ Routes:
 - ``/api/login`` (POST ``{"user", "password"}``), ``/api/logout``;
 - ``/api/rigs`` the rigs in reach (their liveliness tokens with ``--all``);
 - ``/api/stats`` pages attached and the latest ``drawn`` reports (for ``piezo-hil bench``);
+- ``/api/runs/<rig>`` the rig's runs (``piezo/<rig>/runs``); ``/runs/<rig>/<name>`` its MCAP file,
+  ``/runs/<rig>/<name>/report`` its ``analyze`` report (markdown) and ``.../report/<figure>.png``;
 - ``/ws/<rig>`` the page's WebSocket (:mod:`piezo_hil.apps.web.page`), refused from other origins.
 """
 
@@ -17,6 +19,7 @@ import asyncio
 import collections
 import logging
 import os
+import re
 import time
 import weakref
 from concurrent.futures import ThreadPoolExecutor
@@ -27,7 +30,9 @@ from typing import Any
 from piezo_hil.apps.web.access import COOKIE, Identity, Logins, origin_allowed
 from piezo_hil.apps.web.link import discover_rigs
 from piezo_hil.apps.web.page import PageSession
+from piezo_hil.apps.web.runs import RunCache
 from piezo_hil.edges.rig import rig_problem
+from piezo_hil.errors import PiezoHilError
 from piezo_hil.service.client import Client, DaemonUnreachable
 
 __all__ = ["ConsoleOptions", "Console", "make_app", "serve_console", "STATIC"]
@@ -75,6 +80,7 @@ class Console:
         self.drawn: collections.deque[tuple[float, int]] = collections.deque(maxlen=8192)
         self.pages = 0
         self._discovery: dict[int, Client] = {}
+        self.runs = RunCache()
 
     def probe(self, ident: Identity) -> None:
         """Open ``ident``'s session (a rig's link, or the discovery session with ``--all``); raises if refused."""
@@ -120,6 +126,7 @@ class Console:
         self._discovery.clear()
         self.shared.close()
         self.logins.close()
+        self.runs.close()
         self.pool.shutdown(wait=False, cancel_futures=True)
         self.estop_pool.shutdown(wait=False, cancel_futures=True)
 
@@ -216,6 +223,56 @@ def make_app(console: Console):
         return web.json_response({"pages": console.pages, "pid": os.getpid(), "now": time.monotonic(),
                                   "drawn": list(console.drawn)[-int(request.query.get("last", "2048")):]})
 
+    async def rig_session(request):
+        rig = request.match_info["rig"]
+        check_rig(rig)
+        ident = console.identity(request)
+        if ident is None:
+            raise web.HTTPUnauthorized(text="log in first")
+        try:
+            link = await run_blocking(ident.link, rig)
+        except DaemonUnreachable as exc:
+            raise web.HTTPServiceUnavailable(text=str(exc))
+        return rig, link.client.session
+
+    async def runs_list(request):
+        rig, session = await rig_session(request)
+        try:
+            return web.json_response({"runs": await run_blocking(console.runs.listing, session, rig)})
+        except PiezoHilError as exc:
+            return web.json_response({"runs": [], "error": str(exc)})
+
+    async def run_download(request):
+        rig, session = await rig_session(request)
+        name = request.match_info["name"]
+        try:
+            path = await run_blocking(console.runs.run_file, session, rig, name)
+        except PiezoHilError as exc:
+            raise web.HTTPNotFound(text=str(exc))
+        return web.FileResponse(path, headers={"Content-Disposition": f'attachment; filename="{name}"',
+                                               "Content-Type": "application/octet-stream"})
+
+    async def run_report(request):
+        rig, session = await rig_session(request)
+        try:
+            folder = await run_blocking(console.runs.report, session, rig, request.match_info["name"])
+        except PiezoHilError as exc:
+            return web.json_response({"ok": False, "error": str(exc)}, status=404)
+        return web.json_response({"ok": True, "markdown": (folder / "report.md").read_text()})
+
+    async def run_figure(request):
+        rig, session = await rig_session(request)
+        figure = request.match_info["figure"]
+        if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*\.png", figure):
+            raise web.HTTPNotFound(text="not a figure of the report")
+        try:
+            folder = await run_blocking(console.runs.report, session, rig, request.match_info["name"])
+        except PiezoHilError as exc:
+            raise web.HTTPNotFound(text=str(exc))
+        if not (folder / figure).is_file():
+            raise web.HTTPNotFound(text=f"the report has no figure {figure}")
+        return web.FileResponse(folder / figure)
+
     async def websocket(request):
         rig = request.match_info["rig"]
         check_rig(rig)
@@ -259,6 +316,10 @@ def make_app(console: Console):
     app.router.add_get("/api/rigs", rigs)
     app.router.add_get("/api/stats", stats)
     app.router.add_get("/ws/{rig}", websocket)
+    app.router.add_get("/api/runs/{rig}", runs_list)
+    app.router.add_get("/runs/{rig}/{name}/report", run_report)
+    app.router.add_get("/runs/{rig}/{name}/report/{figure}", run_figure)
+    app.router.add_get("/runs/{rig}/{name}", run_download)
     app.router.add_static("/static/", STATIC, show_index=False)
     return app
 

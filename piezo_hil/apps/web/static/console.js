@@ -361,6 +361,8 @@ function wireControls() {
   $("hyst").addEventListener("change", () => command({ type: "hysteresis_compensation", enabled: $("hyst").checked }));
   $("run-start").addEventListener("click", () => command({ type: "run_start", label: $("run-label").value.trim() || "run" }));
   $("run-stop").addEventListener("click", () => command({ type: "run_stop" }));
+  $("runs-refresh").addEventListener("click", loadRuns);
+  $("report-close").addEventListener("click", () => { $("report").hidden = true; });
   $("window").addEventListener("change", () => { S.frozen = false; sendView(); });
   $("pause").addEventListener("click", () => {
     S.paused = !S.paused;
@@ -373,6 +375,76 @@ function wireControls() {
     send({ type: "trigger", enabled: S.trigger });
   });
   window.addEventListener("resize", () => { if (S.plot) { S.plot.setSize({ width: plotWidth(), height: 380 }); sendView(); } });
+}
+
+// ------------------------------------------------------------------ runs
+
+const runURL = (name) => `/runs/${encodeURIComponent(S.rig)}/${encodeURIComponent(name)}`;
+
+async function loadRuns() {
+  $("runs-note").textContent = "asking the daemon...";
+  let j;
+  try { j = await (await fetch(`/api/runs/${encodeURIComponent(S.rig)}`)).json(); }
+  catch (e) { $("runs-note").textContent = `runs: ${e}`; return; }
+  const rows = j.runs.map((r) => {
+    const tr = document.createElement("tr");
+    const cell = (text) => { const td = document.createElement("td"); td.textContent = text; tr.append(td); return td; };
+    cell(r.name); cell(r.label || "-"); cell(((r.bytes || 0) / 1e6).toFixed(2));
+    const links = cell("");
+    if (r.finished) {
+      const rep = document.createElement("a");
+      rep.href = "#"; rep.textContent = "report"; rep.dataset.testid = "run-report";
+      rep.onclick = (ev) => { ev.preventDefault(); openReport(r.name); };
+      const dl = document.createElement("a");
+      dl.href = runURL(r.name); dl.textContent = "MCAP"; dl.download = r.name; dl.dataset.testid = "run-download";
+      links.append(rep, " ", dl);
+    } else {
+      links.textContent = "recording";
+    }
+    return tr;
+  });
+  $("runs-body").replaceChildren(...rows);
+  $("runs-note").textContent = j.error ? j.error : (rows.length ? "" : "no runs recorded yet");
+}
+
+function renderMarkdown(md, figureBase) {
+  // the analyze report's own markdown: headings, pipe tables, images, paragraphs (text only, no HTML)
+  const out = [];
+  let table = null;
+  for (const line of md.split("\n")) {
+    if (line.startsWith("|")) {
+      const cells = line.slice(1, line.endsWith("|") ? -1 : undefined).split("|").map((c) => c.trim());
+      if (cells.every((c) => /^:?-+:?$/.test(c))) continue;
+      if (!table) { table = document.createElement("table"); out.push(table); }
+      const tr = table.insertRow();
+      cells.forEach((c) => { const td = document.createElement(table.rows.length === 1 ? "th" : "td"); td.textContent = c.replace(/`/g, ""); tr.append(td); });
+      continue;
+    }
+    table = null;
+    const img = line.match(/^!\[([^\]]*)\]\(([^)]+)\)/);
+    const h = line.match(/^(#{1,4})\s+(.*)$/);
+    if (img) {
+      const el = document.createElement("img");
+      el.alt = img[1]; el.src = `${figureBase}/${encodeURIComponent(img[2].split("/").pop())}`;
+      out.push(el);
+    } else if (h) {
+      const el = document.createElement(`h${h[1].length + 1}`); el.textContent = h[2]; out.push(el);
+    } else if (line.trim()) {
+      const el = document.createElement("p"); el.textContent = line.replace(/[`*]/g, ""); out.push(el);
+    }
+  }
+  return out;
+}
+
+async function openReport(name) {
+  $("report").hidden = false;
+  $("report-title").textContent = `analyze report of ${name}`;
+  $("report-body").replaceChildren(document.createTextNode("fetching the run through Zenoh and analysing it..."));
+  const r = await fetch(`${runURL(name)}/report`);
+  const j = await r.json();
+  if (!j.ok) { $("report-body").replaceChildren(document.createTextNode(`report: ${j.error}`)); return; }
+  $("report-body").replaceChildren(...renderMarkdown(j.markdown, `${runURL(name)}/report`));
+  $("report").scrollIntoView();
 }
 
 // ------------------------------------------------------------------ pages
@@ -418,6 +490,7 @@ async function start() {
   wireControls();
   connect();
   requestAnimationFrame(draw);
+  loadRuns();
 }
 
 // for tests and scripts: what the scope holds now
