@@ -58,3 +58,33 @@ def test_a_gap_longer_than_the_ring_leaves_only_nan_and_the_new_block():
     assert got["first_sample"] == 970
     assert np.all(np.isnan(got["reference_um"][:30]))
     np.testing.assert_array_equal(got["reference_um"][30:], np.arange(1000, 1020, dtype=np.float32))
+
+
+def _payload(first: int, n: int = 20) -> bytes:
+    k = np.arange(first, first + n, dtype=np.float64)
+    return encode_block(first, 20_000.0, k, k + 0.5, -k, k * 2, np.zeros(n, np.uint8))
+
+
+def test_pushed_payloads_decode_in_a_batch_like_blocks_one_by_one():
+    batched, single = SampleRing(500), SampleRing(500)
+    firsts = [0, 20, 40, 100, 120, 80, 140]  # a gap (60..99), then a late block from the past
+    for k in firsts:
+        batched.push(_payload(k))
+        single.add(decode_block(_payload(k)))
+    batched.push(_payload(160, 7))  # another block size
+    single.add(decode_block(_payload(160, 7)))
+    batched.push(b"\x00\x01\x00\x00garbage")
+    assert batched.bounds() == single.bounds() == (0, 167)
+    assert (batched.gaps, batched.lost_samples, batched.bad_payloads) == (single.gaps, single.lost_samples, 1)
+    a, b = batched.read(0, 167), single.read(0, 167)
+    for name in SIGNALS:
+        np.testing.assert_array_equal(a[name], b[name])
+    np.testing.assert_array_equal(a["voltage_v"][120:167], -np.arange(120, 167, dtype=np.float32))
+
+
+def test_a_ring_nobody_reads_decodes_on_the_zenoh_thread_instead_of_piling_up():
+    ring = SampleRing(100_000)
+    for i in range(2500):
+        ring.push(_payload(20 * i))
+    assert len(ring._pending) < 1000
+    assert ring.bounds() == (0, 50_000)

@@ -23,6 +23,9 @@ Parts (``--only NAME``):
   subprocess each), against a pass that only reads and decodes the samples.
 - ``startup``: ``piezo-hil serve`` launch to its liveliness token (warm numba cache),
   against a bare Python + Zenoh process declaring a token, and ``import numba``.
+- ``console``: ``piezo-hil web`` with one headless Chromium page at 20 kHz: its CPU use,
+  sample-to-screen latency, frames a second, and the loop's lateness with and without it
+  (three daemons in turn: without, with, without; :mod:`.console`).
 
 Every daemon runs with its own free loopback port, rig name and temporary runs folder,
 and is stopped with SIGTERM at the end.
@@ -46,6 +49,7 @@ from __future__ import annotations
 
 
 from piezo_hil.bench.common import PARTS, RAW_FLOAT32_BYTES_PER_SAMPLE, TARGETS
+from piezo_hil.bench.console import bench_console
 from piezo_hil.bench.kernels import C_SOURCE, bench_stages, c_chain, python_chain
 from piezo_hil.bench.realtime import bare_loop, bench_latency, bench_loop, bench_startup, binned_lateness_us
 from piezo_hil.bench.runs import bench_analysis, bench_recording, bench_throughput, child_measure
@@ -69,6 +73,7 @@ __all__ = [
     "bench_recording",
     "bench_analysis",
     "bench_startup",
+    "bench_console",
     "child_measure",
     "format_table",
     "table_rows",

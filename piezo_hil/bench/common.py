@@ -9,7 +9,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-PARTS = ("stages", "loop", "throughput", "latency", "recording", "analysis", "startup")
+PARTS = ("stages", "loop", "throughput", "latency", "recording", "analysis", "startup", "console")
 """Part names accepted by ``--only``, in the order they run."""
 
 TARGETS = {
@@ -22,8 +22,12 @@ TARGETS = {
     "analysis_s_per_hour": 30.0,
     "analysis_rss_growth": 0.10,
     "startup_s": 3.0,
+    "console_cpu_percent": 15.0,
+    "console_latency_p99_ms": 150.0,
+    "console_frames_per_s": 20.0,
 }
-"""The targets of issue 5 (analysis memory: at most 10 % more for a run 3 times longer)."""
+"""The targets of issue 5 (analysis memory: at most 10 % more for a run 3 times longer) and of issue 13
+(the console: CPU % of one core, sample-to-screen p99, frames a second)."""
 
 RAW_FLOAT32_BYTES_PER_SAMPLE = 4 * 4 + 1
 """Raw size of one sample: four float32 signals and one uint8 of flags (bytes)."""

@@ -9,6 +9,7 @@ from typing import Any, Callable, Iterable
 
 from piezo_hil.bench import harness, runs
 from piezo_hil.bench.common import PARTS, TARGETS, _log
+from piezo_hil.bench.console import bench_console
 from piezo_hil.bench.kernels import bench_stages
 from piezo_hil.bench.realtime import bench_latency, bench_loop, bench_startup
 from piezo_hil.bench.runs import bench_analysis, bench_recording, bench_throughput
@@ -25,7 +26,8 @@ def run_parts(parts: Iterable[str], *, seconds: float = 60.0, long_s: float = 54
     parts : iterable of str
         The parts to run.
     seconds : float
-        Length of the loop part's real-time run (s).
+        Length of the loop part's real-time run (s); the console part runs three daemons of a
+        quarter of it each (5 to 30 s).
     long_s : float
         Length of the long generated run of the recording and analysis parts (s of samples).
     commands : int
@@ -52,6 +54,7 @@ def run_parts(parts: Iterable[str], *, seconds: float = 60.0, long_s: float = 54
         "recording": lambda: bench_recording(workdir, long_s),
         "analysis": lambda: bench_analysis(workdir, long_s),
         "startup": lambda: bench_startup(workdir),
+        "console": lambda: bench_console(workdir, seconds),
     }
     failed: list[str] = []
     try:

@@ -111,6 +111,36 @@ def table_rows(r: dict[str, Any]) -> list[list[str]]:
                      f"python+zenoh token {_f(su['bare_zenoh_token_s'], '.2f')}; import numba "
                      f"{_f(su['import_numba_s'], '.2f')}", _f(_ratio(r["startup_s"], su["bare_zenoh_token_s"]), ".1f"),
                      _verdict(r["startup_s"] < T["startup_s"])])
+    rows += _console_rows(r.get("console"))
+    return rows
+
+
+def _console_rows(co: dict[str, Any] | None) -> list[list[str]]:
+    """Rows of the console part: CPU, latency, frames, and the loop's lateness with and without it."""
+    if not co:
+        return []
+    T, w, wo = TARGETS, co["with"], co["without"]
+    lat = w["latency_ms"]
+    rows = [["console CPU % of one core (1 browser, 20 kHz)", _f(w["cpu_percent"], ".1f"),
+             f"< {T['console_cpu_percent']:g}", "-", "-", _verdict(w["cpu_percent"] < T["console_cpu_percent"])],
+            ["console sample-to-screen p50 ms", _f(lat["p50"], ".1f"), "-", f"{w['latency_samples']} frames", "-", "-"],
+            ["console sample-to-screen p99 ms", _f(lat["p99"], ".1f"), f"< {T['console_latency_p99_ms']:g}", "-", "-",
+             _verdict(lat["p99"] is not None and lat["p99"] < T["console_latency_p99_ms"])],
+            ["console frames drawn per s", _f(w["frames_per_s"], ".1f"), f">= {T['console_frames_per_s']:g}", "-", "-",
+             _verdict(w["frames_per_s"] >= T["console_frames_per_s"])]]
+    for q in ("p50", "p99", "max"):
+        base = [x["lateness_us"][q] for x in wo]
+        ok, target = None, "-"
+        if q == "p99" and None not in base and w["lateness_us"][q] is not None:
+            noise = abs(base[0] - base[1]) + T["loop_p99_margin_us"]
+            ok = w["lateness_us"][q] <= max(base) + noise
+            target = f"<= without + {noise:.0f} (noise)"
+        rows.append([f"loop lateness {q} us with the console", _f(w["lateness_us"][q], ".0f"), target,
+                     f"without {_f(base[0], '.0f')} / {_f(base[1], '.0f')}",
+                     _f(_ratio(w["lateness_us"][q], max(b for b in base if b is not None) if any(base) else None), ".2f"),
+                     _verdict(ok)])
+    rows.append(["loop late blocks / lost samples with the console", f"{w['late_blocks']} / {w['lost_samples']}", "-",
+                 "without " + ", ".join(f"{x['late_blocks']} / {x['lost_samples']}" for x in wo), "-", "-"])
     return rows
 
 

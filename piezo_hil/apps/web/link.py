@@ -16,7 +16,6 @@ from collections.abc import Sequence
 from typing import Any
 
 from piezo_hil.apps.web.ring import SampleRing
-from piezo_hil.edges.telemetry import decode_block
 from piezo_hil.errors import CommandError
 from piezo_hil.service.client import Client, DaemonUnreachable
 
@@ -60,13 +59,9 @@ class RigLink:
         self.status_version = 0
         self.status_time = 0.0
         self.steps: list[tuple[int, float]] = []  # (sample, target_um) of each step seen, oldest first
-        self.block_times: dict[int, float] = {}
-        self._subs = [self.client.subscribe_telemetry(self._on_block),
+        self._subs = [self.client.subscribe_telemetry(self.ring.push, raw=True),
                       self.client.subscribe_status(self._on_status)]
         self.closed = False
-
-    def _on_block(self, block: dict[str, Any]) -> None:
-        self.ring.add(block)
 
     def _on_status(self, status: dict[str, Any]) -> None:
         ref = status.get("reference") or {}

@@ -31,10 +31,11 @@ __all__ = ["PageSession", "FRAME_HZ"]
 
 log = logging.getLogger("piezo_hil.service")
 
-FRAME_HZ = 25.0
+FRAME_HZ = 30.0
 """Live frames a second sent to each page."""
 
 _XY_EVERY = 5  # frames between XY frames
+_IN_FLIGHT = 3  # live frames sent and not yet drawn
 _STALE_S = 2.0  # no status for this long: the banner says so
 
 
@@ -67,6 +68,8 @@ class PageSession:
         self._pending: list[tuple[int, float]] = []
         self._status_version = -1
         self._closed = False
+        self._unacked = 0  # live frames sent since the page last reported a draw
+        self._acked_at = time.monotonic()
 
     async def run(self) -> None:
         """Talk to the page until it goes away."""
@@ -107,6 +110,7 @@ class PageSession:
                 await self._send_json({"type": "error", "error": f"view: {exc!r}; give window_s and width"})
         elif kind == "drawn" and isinstance(msg.get("sample"), (int, float)):
             self.drawn.append((time.monotonic(), int(msg["sample"])))
+            self._unacked, self._acked_at = 0, time.monotonic()
         elif kind == "trigger":
             self.trigger = bool(msg.get("enabled"))
             self._steps_seen, _ = self.link.steps_since(0)
@@ -145,9 +149,13 @@ class PageSession:
         loop = asyncio.get_running_loop()
         next_t = loop.time()
         while not self._closed and not self.ws.closed:
-            frame = self.scope.frame()
-            if frame is not None:
-                await self.ws.send_bytes(frame)
+            # at most _IN_FLIGHT frames the page has not drawn yet: a slow browser gets fewer, fuller
+            # frames (the next one carries every column since), never a queue of stale ones
+            if self._unacked < _IN_FLIGHT or time.monotonic() - self._acked_at > 1.0:
+                frame = self.scope.frame()
+                if frame is not None:
+                    await self.ws.send_bytes(frame)
+                    self._unacked += 1
             if tick % _XY_EVERY == 0:
                 xy = self.scope.xy()
                 if xy is not None:

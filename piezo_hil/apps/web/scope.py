@@ -126,7 +126,7 @@ class ScopeStream:
         """The XY frame: reference against deflection over the last min(window, 2 s)."""
         start, end = self.ring.bounds()
         n = min(self.window_samples(), int(_XY_MAX_S * self._fs()))
-        data = self.ring.read(end - n, end)
+        data = self.ring.read(end - n, end, ("reference_um", "deflection_um"))
         x, y = stride_points(data["reference_um"], data["deflection_um"], _XY_POINTS)
         if x.size == 0:
             return None

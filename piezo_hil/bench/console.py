@@ -1,0 +1,125 @@
+"""Part ``console``: ``piezo-hil web`` with one headless browser attached to a 20 kHz daemon.
+
+Three real-time daemons in turn, each armed and running the same sine for the same time:
+without the console, with the console and one headless Chromium page showing a 1 s window,
+and without again (the two runs without give the noise). Figures:
+
+- the console process's CPU use (% of one core, from ``/proc/<pid>/stat`` over the window);
+- sample-to-screen latency: from a telemetry block's arrival at a subscriber of this process
+  to the console's receipt of the page's ``drawn`` report naming a sample of that block
+  (the page reports after drawing; both times are ``CLOCK_MONOTONIC`` of this machine);
+- frames drawn a second by the page;
+- the daemon's loop lateness (p50, p99, max since its start, and late blocks in the window)
+  with and without the console.
+
+The browser is Debian's ``chromium`` driven by Playwright (as in the tests).
+"""
+
+from __future__ import annotations
+
+import bisect
+import json
+import math
+import os
+import time
+import urllib.request
+from pathlib import Path
+from typing import Any
+
+from piezo_hil.bench.common import _config, _log, _pct
+from piezo_hil.bench.harness import _arm, _client, _command, _daemon, _TelemetryCounter
+from piezo_hil.testing import ConsoleProcess, free_port
+
+__all__ = ["bench_console", "CHROMIUM"]
+
+CHROMIUM = Path("/usr/bin/chromium")
+"""The browser the part drives (Debian's ``chromium`` package)."""
+
+
+def _cpu_s(pid: int) -> float:
+    """User + system CPU seconds of a process so far."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _browser():
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError:
+        raise RuntimeError("the console part needs Playwright: pip install -e '.[test]'") from None
+    if not CHROMIUM.exists():
+        raise RuntimeError(f"the console part needs {CHROMIUM}: apt-get install -y chromium")
+    pw = sync_playwright().start()
+    return pw, pw.chromium.launch(executable_path=str(CHROMIUM), args=["--no-sandbox"])
+
+
+def _phase(workdir: Path, label: str, seconds: float, with_console: bool) -> dict[str, Any]:
+    rig = f"bench-console-{label}-{os.getpid()}"
+    _log(f"console: daemon {label}, real time, armed, {seconds:g} s" + (" with the console and a browser"
+                                                                          if with_console else ""))
+    out: dict[str, Any] = {}
+    with _daemon(workdir, rig) as d:
+        c = _client(d)
+        console = pw = browser = None
+        try:
+            counter = _TelemetryCounter(keep_times=True)
+            sub = c.subscribe_telemetry(counter, raw=True)
+            _arm(c, f"bench-console-{label}")
+            _command(c, {"type": "sine", "amplitude_um": 5.0, "frequency_hz": 10.0, "offset_um": 0.0,
+                         "cycles": max(1.0, math.ceil((seconds + 30.0) * 10.0))})
+            if with_console:
+                console = ConsoleProcess(rig, d.endpoint, free_port(), log_path=workdir / f"{rig}-console.log")
+                console.wait_serving(60)
+                pw, browser = _browser()
+                page = browser.new_page(viewport={"width": 1400, "height": 900})
+                page.goto(console.url)
+                deadline = time.monotonic() + 30.0
+                while page.evaluate("window.piezoConsole ? window.piezoConsole.drawnSample() : -1") <= 0:
+                    if time.monotonic() > deadline:
+                        raise RuntimeError("the console page drew nothing within 30 s")
+                    time.sleep(0.1)
+                page.select_option("[data-testid=window]", "1")
+                time.sleep(1.0)
+            time.sleep(0.5)
+            s1 = c.status()["loop"]
+            cpu0, t0 = (_cpu_s(console.pid) if console else 0.0), time.monotonic()
+            time.sleep(seconds)
+            cpu1, t1 = (_cpu_s(console.pid) if console else 0.0), time.monotonic()
+            s2 = c.status()["loop"]
+            if console:
+                with urllib.request.urlopen(f"http://127.0.0.1:{console.port}/api/stats?last=8192", timeout=10) as r:
+                    stats = json.load(r)
+                drawn = [(t, k) for t, k in stats["drawn"] if t0 <= t <= t1]
+                firsts = sorted((counter.times or {}).keys())
+                lat = []
+                for t, k in drawn:
+                    i = bisect.bisect_right(firsts, k) - 1
+                    if i >= 0:
+                        lat.append((t - counter.times[firsts[i]]) * 1e3)
+                out.update(cpu_percent=100.0 * (cpu1 - cpu0) / (t1 - t0), latency_ms=_pct(lat),
+                           latency_samples=len(lat), frames_per_s=len(drawn) / (t1 - t0))
+            _command(c, {"type": "disarm"})
+            sub.close()
+        finally:
+            if browser is not None:
+                browser.close()
+            if pw is not None:
+                pw.stop()
+            if console is not None:
+                console.stop()
+            c.close()
+    out.update(lateness_us={k: s2["lateness_us"].get(k) for k in ("p50", "p99", "max")},
+               late_blocks=int(s2["late_blocks"] - s1["late_blocks"]),
+               lost_samples=int(s2["lost_samples"] - s1["lost_samples"]), seconds=seconds)
+    return out
+
+
+def bench_console(workdir: Path, seconds: float = 60.0) -> dict[str, Any]:
+    """The console part: three daemons of ``seconds / 4`` (5 to 30 s) each, the middle one with the console."""
+    cfg = _config()
+    phase_s = min(30.0, max(5.0, seconds / 4.0))
+    before = _phase(workdir, "without-1", phase_s, False)
+    with_console = _phase(workdir, "with", phase_s, True)
+    after = _phase(workdir, "without-2", phase_s, False)
+    return {"console": {"sample_rate_hz": float(cfg.sample_rate_hz), "seconds": phase_s,
+                        "with": with_console, "without": [before, after]}}
