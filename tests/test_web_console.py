@@ -243,8 +243,8 @@ def test_the_runs_panel_opens_a_runs_report_and_downloads_its_mcap(rig, page, tm
     page.page.wait_for_selector("#report-body table", timeout=60_000)
     body = page.page.inner_text("#report-body")
     assert name in body and "Steps" in body and "overshoot" in body, body[:500]
-    page.page.wait_for_function("[...document.querySelectorAll('#report-body img')].some(i => i.complete && "
-                                "i.naturalWidth > 0)", timeout=30_000)
+    page.wait_js("[...document.querySelectorAll('#report-body img')].some(i => i.complete && i.naturalWidth > 0)",
+                 30, "a figure of the report loaded")
     with page.page.expect_download(timeout=60_000) as dl:
         row.locator("[data-testid=run-download]").click()
     got = tmp_path / "download.mcap"

@@ -77,7 +77,7 @@ def _login(browser, url: str, user: str, password: str) -> PageProbe:
 def test_a_wrong_password_is_refused_with_its_reason(secured, browser, request):
     probe = _login(browser, secured.console.url, "operator", "not-the-password")
     try:
-        probe.page.wait_for_function("document.getElementById('login-error').textContent.length > 0", timeout=15_000)
+        probe.wait_js("document.getElementById('login-error').textContent.length > 0", what="the login's error")
         error = probe.page.inner_text("#login-error")
         assert "authentication failed" in error and "'operator'" in error, error
         assert "not-the-password" not in probe.page.content()

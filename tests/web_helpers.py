@@ -78,6 +78,18 @@ class PageProbe:
                 raise AssertionError(f"timed out waiting for {what or testid}; it shows {t!r}")
             time.sleep(0.05)
 
+    def wait_js(self, expression: str, timeout_s: float = 15.0, what: str = "") -> object:
+        """Poll a JavaScript expression until truthy; its value. (Not ``wait_for_function``: it
+        evaluates a string with ``eval``, which the console's Content-Security-Policy forbids.)"""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            value = self.page.evaluate(expression)
+            if value:
+                return value
+            if time.monotonic() > deadline:
+                raise AssertionError(f"timed out waiting for {what or expression}")
+            time.sleep(0.05)
+
     def wait_reply(self, command: str, timeout_s: float = 15.0) -> str:
         """The reply element once it shows a reply to ``command``."""
         return self.wait_text("reply", lambda t: t.startswith(f"{command}: "), timeout_s, f"the reply to {command}")
