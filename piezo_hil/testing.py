@@ -208,15 +208,18 @@ class DaemonProcess:
 class ConsoleProcess(DaemonProcess):
     """``python -m piezo_hil.cli web --rig RIG --connect DAEMON --listen 127.0.0.1:PORT`` in a subprocess.
 
-    :meth:`wait_serving` waits for its ``serving http://...`` line; :attr:`url` is the page.
+    ``rig=None`` gives ``--all``. :meth:`wait_serving` waits for its ``serving http://...`` line;
+    :attr:`url` is the page (the rig list with ``--all``).
     """
 
     SUBCOMMAND = "web"
 
-    def __init__(self, rig: str, daemon_endpoint: str, port: int, *extra: str, **kw: Any) -> None:
-        super().__init__(None, "--connect", daemon_endpoint, "--listen", f"127.0.0.1:{port}", *extra, rig=rig, **kw)
+    def __init__(self, rig: str | None, daemon_endpoint: str, port: int, *extra: str, **kw: Any) -> None:
+        more = ("--all",) if rig is None else ()
+        super().__init__(None, *more, "--connect", daemon_endpoint, "--listen", f"127.0.0.1:{port}", *extra,
+                         rig=rig, **kw)
         self.port = port
-        self.url = f"http://127.0.0.1:{port}/rig/{rig}"
+        self.url = f"http://127.0.0.1:{port}/" + ("" if rig is None else f"rig/{rig}")
 
 
 class MemorySink(NullSink):
