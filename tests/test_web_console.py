@@ -176,6 +176,64 @@ def test_disarm_from_the_page_gets_through_a_flood(rig, page):
     assert page.errors == [], page.errors
 
 
+def test_every_control_reaches_the_daemon(rig, page, tmp_path):
+    obs = rig.obs
+    _arm(obs, "controls")
+    csv = tmp_path / "path.csv"
+    csv.write_text("time_s,position_um\n" + "".join(f"{i * 1e-3:.3f},{(i % 40) * 0.1:.1f}\n" for i in range(200)))
+    page.page.set_input_files("#traj-file", str(csv))
+    since = obs.mark()
+    page.page.click("[data-testid=traj-send]")
+    assert page.wait_reply("trajectory").startswith("trajectory: ok"), page.text("reply")
+    st = obs.wait_status(lambda s: s["reference"]["kind"] == "trajectory", what="the trajectory", since=since)
+    assert st["reference"]["samples"] >= 199 * 20, st["reference"]
+    for field, value in (("#sine-amp", "2"), ("#sine-freq", "25"), ("#sine-off", "1"), ("#sine-cycles", "4")):
+        page.page.fill(field, value)
+    page.page.click("[data-testid=sine-send]")
+    assert page.wait_reply("sine").startswith("sine: ok")
+    st = obs.wait_status(lambda s: s["reference"]["kind"] == "sine", what="the sine", since=since)
+    assert (st["reference"]["amplitude_um"], st["reference"]["frequency_hz"]) == (2.0, 25.0)
+    page.page.uncheck("[data-testid=hysteresis]")
+    assert page.wait_reply("hysteresis_compensation").startswith("hysteresis_compensation: ok")
+    obs.wait_status(lambda s: s["hysteresis_compensation"] is False, what="PI inverse off", since=since)
+    page.page.check("[data-testid=hysteresis]")
+    obs.wait_status(lambda s: s["hysteresis_compensation"] is True, what="PI inverse on again", since=since)
+    page.page.fill("#run-label", "cut-here")
+    page.page.click("[data-testid=run-start]")
+    assert page.wait_reply("run_start").startswith("run_start: ok")
+    obs.wait_status(lambda s: (s["run"] or {}).get("label") == "cut-here", what="the labelled run", since=since)
+    page.page.click("[data-testid=run-stop]")
+    assert page.wait_reply("run_stop").startswith("run_stop: ok")
+    obs.wait_status(lambda s: s["run"] and s["run"].get("label") != "cut-here", what="the run stopped", since=since)
+    bad = tmp_path / "bad.csv"
+    bad.write_text("0.000,1\n0.001,2\n0.003,3\n")
+    page.page.set_input_files("#traj-file", str(bad))
+    page.page.click("[data-testid=traj-send]")
+    assert "not evenly spaced" in page.wait_reply("trajectory")
+    _rest(obs)
+    assert page.errors == [], page.errors
+
+
+def test_pause_then_zoom_shows_the_zoomed_span_at_full_resolution(rig, page):
+    page.page.select_option("[data-testid=window]", "1")
+    page.wait_js("(d => d.spc > 10 && d.cols.length > 500)(window.piezoConsole.data())", what="a 1 s window")
+    page.page.click("[data-testid=pause]")
+    before = page.page.evaluate("window.piezoConsole.data()")
+    box = page.page.locator("#scope .u-over").bounding_box()
+    y = box["y"] + box["height"] / 2
+    page.page.mouse.move(box["x"] + 0.40 * box["width"], y)
+    page.page.mouse.down()
+    page.page.mouse.move(box["x"] + 0.45 * box["width"], y, steps=5)
+    page.page.mouse.up()
+    after = page.wait_js("(d => d.spc < 5 ? d : null)(window.piezoConsole.data())", what="the zoom frame")
+    span = (after["cols"][0] * after["spc"], (after["cols"][-1] + 1) * after["spc"])
+    held = (before["cols"][0] * before["spc"], (before["cols"][-1] + 1) * before["spc"])
+    assert held[0] <= span[0] < span[1] <= held[1] and span[1] - span[0] < 0.1 * (held[1] - held[0]), (span, held)
+    assert after["paused"]
+    page.page.click("[data-testid=pause]")
+    assert page.errors == [], page.errors
+
+
 def test_a_refused_command_shows_the_daemons_error(rig, page):
     obs = rig.obs
     _arm(obs, "refusals")

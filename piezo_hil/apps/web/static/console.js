@@ -10,7 +10,7 @@ const $ = (id) => document.getElementById(id);
 const S = {
   ws: null, rig: null, nextId: 1, pending: new Map(), paused: false, trigger: false, frozen: false,
   fs: 20000, spc: 1, cols: [], series: SIGNALS.map(() => ({ lo: [], hi: [] })), end: 0,
-  dirty: false, plot: null, frames: 0, drawnSample: -1, zooming: false, lastGaps: 0, status: null,
+  dirty: false, plot: null, frames: 0, drawnSample: -1, zooming: false, lastGaps: -1, status: null, gapUntil: 0,
   triggerFrame: null, xy: null,
 };
 
@@ -226,11 +226,12 @@ function showStatus(msg) {
   if (msg.stale) {
     banner(st ? `no status from the daemon for ${fmt(msg.status_age_s, 1)} s: is it still running?`
               : "waiting for the daemon's status", true);
-  } else if (tel.gaps > S.lastGaps) {
+  } else if (tel.gaps > S.lastGaps && S.lastGaps >= 0) {
     const g = tel.last_gap;
     banner(`telemetry gap: samples ${g[0]}..${g[1] - 1} did not reach the console (${tel.gaps} gaps, ` +
            `${tel.lost_samples} samples in all; the run file has every sample)`, false);
-  } else if (!$("banner").classList.contains("sticky")) {
+    S.gapUntil = performance.now() + 10000;  // keep it up 10 s after the latest gap
+  } else if (!(performance.now() < S.gapUntil)) {
     $("banner").hidden = true;
   }
   S.lastGaps = tel.gaps;
