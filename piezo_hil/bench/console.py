@@ -8,7 +8,8 @@ and without again (the two runs without give the noise). Figures:
 - sample-to-screen latency: from a telemetry block's arrival at a subscriber of this process
   to the console's receipt of the page's ``drawn`` report naming a sample of that block
   (the page reports after drawing; both times are ``CLOCK_MONOTONIC`` of this machine);
-- frames drawn a second by the page;
+- frames drawn a second by the page, and the browser's own CPU use (Playwright's driver and
+  Chromium, started at nice :data:`BROWSER_NICE`: in the lab the browser is on another machine);
 - the daemon's loop lateness (p50, p99, max since its start, and late blocks in the window)
   with and without the console.
 
@@ -30,10 +31,13 @@ from piezo_hil.bench.common import _config, _log, _pct
 from piezo_hil.bench.harness import _arm, _client, _command, _daemon, _TelemetryCounter
 from piezo_hil.testing import ConsoleProcess, free_port
 
-__all__ = ["bench_console", "CHROMIUM"]
+__all__ = ["bench_console", "CHROMIUM", "BROWSER_NICE"]
 
 CHROMIUM = Path("/usr/bin/chromium")
 """The browser the part drives (Debian's ``chromium`` package)."""
+BROWSER_NICE = 10
+"""Niceness of the browser here: in the lab it runs on another machine; on the daemon's machine it
+yields the CPU to the loop, as ``piezo-hil web`` itself does (:data:`piezo_hil.apps.web.server.NICE`)."""
 
 
 def _cpu_s(pid: int) -> float:
@@ -42,15 +46,53 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def _descendants(pid: int) -> set[int]:
+    """Every process below ``pid`` (from /proc's parent links)."""
+    children: dict[int, list[int]] = {}
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+            children.setdefault(ppid, []).append(int(d.name))
+    out, todo = set(), [pid]
+    while todo:
+        for c in children.get(todo.pop(), []):
+            if c not in out:
+                out.add(c)
+                todo.append(c)
+    return out
+
+
+def _cpu_total_s(pids) -> float:
+    total = 0.0
+    for p in pids:
+        try:
+            total += _cpu_s(p)
+        except (OSError, IndexError, ValueError):  # ended meanwhile
+            pass
+    return total
+
+
 def _browser():
+    """Playwright's driver and Chromium, started at the console's niceness (BROWSER_NICE)."""
     try:
         from playwright.sync_api import sync_playwright
     except ImportError:
         raise RuntimeError("the console part needs Playwright: pip install -e '.[test]'") from None
     if not CHROMIUM.exists():
         raise RuntimeError(f"the console part needs {CHROMIUM}: apt-get install -y chromium")
-    pw = sync_playwright().start()
-    return pw, pw.chromium.launch(executable_path=str(CHROMIUM), args=["--no-sandbox"])
+    old = os.getpriority(os.PRIO_PROCESS, 0)
+    os.setpriority(os.PRIO_PROCESS, 0, old + BROWSER_NICE)  # inherited by the driver and the browser
+    try:
+        pw = sync_playwright().start()
+        return pw, pw.chromium.launch(executable_path=str(CHROMIUM), args=["--no-sandbox"])
+    finally:
+        try:
+            os.setpriority(os.PRIO_PROCESS, 0, old)
+        except PermissionError:  # not root: this process stays niced, which only slows the bench
+            pass
 
 
 def _phase(workdir: Path, label: str, seconds: float, with_console: bool) -> dict[str, Any]:
@@ -82,9 +124,12 @@ def _phase(workdir: Path, label: str, seconds: float, with_console: bool) -> dic
                 time.sleep(1.0)
             time.sleep(0.5)
             s1 = c.status()["loop"]
+            browser_pids = _descendants(os.getpid()) - {d.pid} - ({console.pid} if console else set())
             cpu0, t0 = (_cpu_s(console.pid) if console else 0.0), time.monotonic()
+            bcpu0 = _cpu_total_s(browser_pids)
             time.sleep(seconds)
             cpu1, t1 = (_cpu_s(console.pid) if console else 0.0), time.monotonic()
+            bcpu1 = _cpu_total_s(browser_pids)
             s2 = c.status()["loop"]
             if console:
                 with urllib.request.urlopen(f"http://127.0.0.1:{console.port}/api/stats?last=8192", timeout=10) as r:
@@ -97,6 +142,7 @@ def _phase(workdir: Path, label: str, seconds: float, with_console: bool) -> dic
                     if i >= 0:
                         lat.append((t - counter.times[firsts[i]]) * 1e3)
                 out.update(cpu_percent=100.0 * (cpu1 - cpu0) / (t1 - t0), latency_ms=_pct(lat),
+                           browser_cpu_percent=100.0 * (bcpu1 - bcpu0) / (t1 - t0),
                            latency_samples=len(lat), frames_per_s=len(drawn) / (t1 - t0))
             _command(c, {"type": "disarm"})
             sub.close()
@@ -108,6 +154,7 @@ def _phase(workdir: Path, label: str, seconds: float, with_console: bool) -> dic
             if console is not None:
                 console.stop()
             c.close()
+    out["load_average"] = os.getloadavg()[0]
     out.update(lateness_us={k: s2["lateness_us"].get(k) for k in ("p50", "p99", "max")},
                late_blocks=int(s2["late_blocks"] - s1["late_blocks"]),
                lost_samples=int(s2["lost_samples"] - s1["lost_samples"]), seconds=seconds)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from typing import Any
 
 from piezo_hil.formatting import format_number, text_table
@@ -122,7 +123,8 @@ def _console_rows(co: dict[str, Any] | None) -> list[list[str]]:
     T, w, wo = TARGETS, co["with"], co["without"]
     lat = w["latency_ms"]
     rows = [["console CPU % of one core (1 browser, 20 kHz)", _f(w["cpu_percent"], ".1f"),
-             f"< {T['console_cpu_percent']:g}", "-", "-", _verdict(w["cpu_percent"] < T["console_cpu_percent"])],
+             f"< {T['console_cpu_percent']:g}", f"browser {_f(w.get('browser_cpu_percent'), '.0f')} %", "-",
+             _verdict(w["cpu_percent"] < T["console_cpu_percent"])],
             ["console sample-to-screen p50 ms", _f(lat["p50"], ".1f"), "-", f"{w['latency_samples']} frames", "-", "-"],
             ["console sample-to-screen p99 ms", _f(lat["p99"], ".1f"), f"< {T['console_latency_p99_ms']:g}", "-", "-",
              _verdict(lat["p99"] is not None and lat["p99"] < T["console_latency_p99_ms"])],
@@ -141,6 +143,10 @@ def _console_rows(co: dict[str, Any] | None) -> list[list[str]]:
                      _verdict(ok)])
     rows.append(["loop late blocks / lost samples with the console", f"{w['late_blocks']} / {w['lost_samples']}", "-",
                  "without " + ", ".join(f"{x['late_blocks']} / {x['lost_samples']}" for x in wo), "-", "-"])
+    if "load_average" in w:
+        rows.append(["machine load average (1 min) at the end of each run", _f(w["load_average"], ".1f"), "-",
+                     "without " + " / ".join(_f(x.get("load_average"), ".1f") for x in wo),
+                     f"{os.cpu_count()} CPUs", "-"])
     return rows
 
 

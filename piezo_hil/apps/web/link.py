@@ -66,10 +66,14 @@ class RigLink:
     def _on_status(self, status: dict[str, Any]) -> None:
         ref = status.get("reference") or {}
         with self._lock:
+            before = (self.status or {}).get("reference") or {}
             self.status = status
             self.status_version += 1
             self.status_time = time.monotonic()
-            if ref.get("kind") == "hold" and isinstance(ref.get("start_sample"), int):
+            # a step by any client: a new hold, armed, to another value than the reference had
+            if (ref.get("kind") == "hold" and isinstance(ref.get("start_sample"), int) and status.get("state") == "armed"
+                    and ref.get("start_sample") != before.get("start_sample")
+                    and ref.get("value_um") != before.get("value_um")):
                 self._note_step(int(ref["start_sample"]), float(ref.get("value_um", 0.0)))
 
     def _note_step(self, sample: int, target_um: float) -> None:

@@ -35,9 +35,12 @@ from piezo_hil.edges.rig import rig_problem
 from piezo_hil.errors import PiezoHilError
 from piezo_hil.service.client import Client, DaemonUnreachable
 
-__all__ = ["ConsoleOptions", "Console", "make_app", "serve_console", "STATIC"]
+__all__ = ["ConsoleOptions", "Console", "make_app", "serve_console", "STATIC", "NICE"]
 
 log = logging.getLogger("piezo_hil.service")
+
+NICE = 10
+"""``piezo-hil web`` lowers its own priority by this much: on the daemon's machine it yields the CPU to the loop."""
 
 SOCKETS = "piezo_hil.sockets"  # app key: the open WebSockets, closed on shutdown
 
@@ -330,6 +333,10 @@ def serve_console(options: ConsoleOptions) -> int:
 
     from aiohttp import web
 
+    try:
+        os.nice(NICE)
+    except OSError:  # not allowed here: run at the priority we have
+        pass
     console = Console(options)
     console.startup()
     app = make_app(console)
