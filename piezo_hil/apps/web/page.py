@@ -26,6 +26,7 @@ from typing import Any
 from piezo_hil.apps.web.link import RigLink
 from piezo_hil.apps.web.scope import ScopeStream, step_report
 from piezo_hil.edges import strictjson
+from piezo_hil.formatting import json_ready
 
 __all__ = ["PageSession", "FRAME_HZ"]
 
@@ -92,7 +93,7 @@ class PageSession:
 
     async def _send_json(self, obj: dict[str, Any]) -> None:
         if not self.ws.closed:
-            await self.ws.send_str(json.dumps(obj, allow_nan=False, default=_jsonable))
+            await self.ws.send_str(json.dumps(json_ready(obj), allow_nan=False))
 
     async def _handle(self, text: str) -> None:
         try:
@@ -202,10 +203,3 @@ class PageSession:
             await self.ws.send_bytes(frame)
             await self._send_json({"type": "trigger", **report})
 
-
-def _jsonable(obj: Any) -> Any:
-    if hasattr(obj, "tolist"):
-        return obj.tolist()
-    if isinstance(obj, tuple):
-        return list(obj)
-    return str(obj)

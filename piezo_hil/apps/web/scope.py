@@ -24,6 +24,7 @@ import numpy as np
 from piezo_hil.apps.web.decimate import envelope, samples_per_column, stride_points
 from piezo_hil.apps.web.ring import SampleRing
 from piezo_hil.edges.telemetry import SIGNALS
+from piezo_hil.formatting import json_ready
 
 __all__ = ["ScopeStream", "KINDS", "WINDOW_S", "step_report"]
 
@@ -156,11 +157,7 @@ def step_report(ring: SampleRing, sample: int, end: int, target_um: float) -> di
         m = step_metrics(t, y[1:], initial=float(y[0]))
     except (PiezoHilError, ValueError) as exc:
         return {**out, "error": f"no step to measure: {exc}"}
-    return {**out, "overshoot_percent": _finite(m.overshoot_percent), "settling_time_s": _finite(m.settling_time_s),
-            "rise_time_s": _finite(m.rise_time_s), "initial_um": m.initial, "final_um": m.final,
-            "record_s": float(t[-1])}
-
-
-def _finite(x: float) -> float | None:
-    """JSON has no inf or NaN: None (a settling time past the record, a rise never reaching 90 %)."""
-    return float(x) if np.isfinite(x) else None
+    # JSON has no inf or NaN: None (a settling time past the record, a rise never reaching 90 %)
+    return json_ready({**out, "overshoot_percent": m.overshoot_percent, "settling_time_s": m.settling_time_s,
+                       "rise_time_s": m.rise_time_s, "initial_um": m.initial, "final_um": m.final,
+                       "record_s": float(t[-1])})
