@@ -299,7 +299,10 @@ function connect() {
   ws.onclose = () => {
     $("conn").textContent = "disconnected"; $("conn").className = "badge bad";
     S.ws = null;
-    setTimeout(connect, 1000);
+    // the daemon may have turned out to need a login (it was down when the console started)
+    fetch("/api/session").then((r) => r.json()).then((j) => {
+      if (j.login_required) showLogin(); else setTimeout(connect, 1000);
+    }).catch(() => setTimeout(connect, 1000));
   };
 }
 
