@@ -57,7 +57,7 @@ def secured(tmp_path_factory, browser):
         console.wait_serving(60)
         op = Client(name, f"tcp/127.0.0.1:{port}", user="operator", password=USERS["operator"])
         try:
-            yield SimpleNamespace(daemon=daemon, console=console, op=op, name=name, art=art)
+            yield SimpleNamespace(daemon=daemon, console=console, op=op, name=name, art=art, port=port, tmp=tmp)
         finally:
             op.close()
     finally:
@@ -139,3 +139,26 @@ def test_an_operator_commands_and_no_secret_reaches_the_page_or_the_log(secured,
         assert not any(secret in f for f in frames), "a password in a WebSocket frame"
         assert secret not in log, "a password in the console's log"
         assert all(secret not in c["value"] for c in cookies)
+
+
+def test_a_console_started_with_credentials_acts_as_that_user_without_a_login(secured, browser, request):
+    pw = _secret_file(secured.tmp / "viewer.pw", USERS["viewer"] + "\n")
+    console = ConsoleProcess(secured.name, f"tcp/127.0.0.1:{secured.port}", free_port(), "--user", "viewer",
+                             "--password-file", str(pw), log_path=secured.art / "console-viewer.log", cwd=ROOT)
+    try:
+        console.wait_serving(60)
+        probe = PageProbe(browser, console.url)
+        try:
+            probe.wait_text("state", lambda t: t.startswith("disarmed"), what="the status, with no login")
+            assert probe.page.locator("#login").is_hidden()
+            assert "as viewer" in probe.page.inner_text("#who")
+            probe.page.click("[data-testid=arm]")
+            assert "security.operators" in probe.wait_reply("arm")
+            assert probe.errors == [], probe.errors
+        finally:
+            probe.shot(secured.art / f"{request.node.name}.png")
+            probe.close()
+    finally:
+        assert console.stop() == 0
+    assert secured.op.status()["state"] == "disarmed"
+    assert USERS["viewer"] not in (secured.art / "console-viewer.log").read_text()
