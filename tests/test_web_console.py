@@ -111,6 +111,7 @@ def test_the_scope_shows_the_telemetry_samples(rig, page, window):
     page.page.click("[data-testid=pause]")
     time.sleep(0.3)  # the paused scope no longer changes
     d = page.page.evaluate("window.piezoConsole.data()")
+    xy = page.page.evaluate("window.piezoConsole.xy()")
     spc, cols = d["spc"], np.asarray(d["cols"], dtype=np.int64)
     tel = telemetry_arrays(list(obs.telemetry))
     assert spc == samples_per_column(int(w), width) == (1 if window == "0.01" else spc)
@@ -128,6 +129,11 @@ def test_the_scope_shows_the_telemetry_samples(rig, page, window):
         np.testing.assert_array_equal(got_hi, hi.astype(np.float64), err_msg=f"{name} maxima")
         checked += x.size
     assert np.ptp(tel["reference_um"][first - k0:last - k0]) > 0.5, "the sine moved the reference on the scope"
+    # the XY plot: (reference, deflection) pairs of samples of its span, ending with the newest
+    i0, i1 = (int(np.searchsorted(tel["sample"], k)) for k in (xy["first"], xy["end"]))
+    pairs = set(zip(tel["reference_um"][i0:i1].astype(float).tolist(), tel["deflection_um"][i0:i1].astype(float).tolist()))
+    assert len(xy["x"]) > 100 and all(p in pairs for p in zip(xy["x"], xy["y"])), "XY points are telemetry samples"
+    assert (xy["x"][-1], xy["y"][-1]) == (float(tel["reference_um"][i1 - 1]), float(tel["deflection_um"][i1 - 1]))
     print(f"\n{checked} samples on the scope ({window} s window, {spc} samples/column) equal the telemetry")
     page.page.click("[data-testid=pause]")
     _rest(obs)

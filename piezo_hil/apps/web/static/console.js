@@ -502,6 +502,7 @@ window.piezoConsole = {
   data: () => ({ cols: S.cols.slice(), spc: S.spc, fs: S.fs, end: S.end, paused: S.paused, frozen: S.frozen,
                  series: Object.fromEntries(SIGNALS.map((n, i) => [n, { lo: S.series[i].lo.slice(), hi: S.series[i].hi.slice() }])) }),
   frames: () => S.frames,
+  xy: () => (S.xy ? { first: S.xy.firstSample, end: S.xy.end, x: Array.from(S.xy.x), y: Array.from(S.xy.y) } : null),
   drawnSample: () => S.drawnSample,
   status: () => S.status,
 };
