@@ -105,9 +105,11 @@ def test_the_scope_shows_the_telemetry_samples(rig, page, window):
     assert sine["ok"], sine
     page.page.select_option("[data-testid=window]", window)
     w = float(window) * 20_000
-    span = "(d => d.cols.length * d.spc)(window.piezoConsole.data())"
-    wait_for(lambda: 0.9 * w <= page.page.evaluate(span) <= 1.1 * w + 3, 10, "the window's samples on the scope")
     width = page.page.evaluate("Math.max(300, document.getElementById('scope-wrap').clientWidth - 2)")
+    want = samples_per_column(int(w), width)  # until the new view's frames come, the old columns are trimmed
+    span = "(d => [d.cols.length * d.spc, d.spc])(window.piezoConsole.data())"
+    wait_for(lambda: (lambda n, spc: spc == want and 0.9 * w <= n <= 1.1 * w + 3)(*page.page.evaluate(span)), 10,
+             "the window's samples on the scope")
     page.page.click("[data-testid=pause]")
     time.sleep(0.3)  # the paused scope no longer changes
     d = page.page.evaluate("window.piezoConsole.data()")
