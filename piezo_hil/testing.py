@@ -28,7 +28,7 @@ import numpy as np
 from piezo_hil.errors import RecordingError
 from piezo_hil.loop.sink import NullSink
 
-__all__ = ["free_port", "DaemonProcess", "RouterProcess", "MemorySink", "make_model"]
+__all__ = ["free_port", "DaemonProcess", "RouterProcess", "ConsoleProcess", "MemorySink", "make_model"]
 
 
 def free_port() -> int:
@@ -211,6 +211,23 @@ class RouterProcess(DaemonProcess):
     """``python -m piezo_hil.cli router`` in a subprocess (``config``: ``--config``, ``listen``: ``--listen``)."""
 
     command = "router"
+
+
+class ConsoleProcess(DaemonProcess):
+    """``python -m piezo_hil.cli web --rig RIG --connect DAEMON --listen 127.0.0.1:PORT`` in a subprocess.
+
+    ``rig=None`` gives ``--all``. :meth:`wait_serving` waits for its ``serving http://...`` line;
+    :attr:`url` is the page (the rig list with ``--all``).
+    """
+
+    command = "web"
+
+    def __init__(self, rig: str | None, daemon_endpoint: str, port: int, *extra: str, **kw: Any) -> None:
+        more = ("--all",) if rig is None else ()
+        super().__init__(None, *more, "--connect", daemon_endpoint, "--listen", f"127.0.0.1:{port}", *extra,
+                         rig=rig, **kw)
+        self.port = port
+        self.url = f"http://127.0.0.1:{port}/" + ("" if rig is None else f"rig/{rig}")
 
 
 class MemorySink(NullSink):

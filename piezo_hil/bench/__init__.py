@@ -26,6 +26,9 @@ Parts (``--only NAME``):
 - ``lab``: four real-time daemons behind ``piezo-hil router``: command round trip,
   telemetry completeness and router CPU through the router against peer-to-peer in the
   same run, and a router restart (samples lost, time to telemetry again) (:mod:`.lab`).
+- ``console``: ``piezo-hil web`` with one headless Chromium page at 20 kHz: its CPU use,
+  sample-to-screen latency, frames a second, and the loop's lateness with and without it
+  (three daemons in turn: without, with, without; :mod:`.console`).
 
 Every daemon runs with its own free loopback port, rig name and temporary runs folder,
 and is stopped with SIGTERM at the end.
@@ -49,6 +52,7 @@ from __future__ import annotations
 
 
 from piezo_hil.bench.common import PARTS, RAW_FLOAT32_BYTES_PER_SAMPLE, TARGETS
+from piezo_hil.bench.console import bench_console
 from piezo_hil.bench.kernels import C_SOURCE, bench_stages, c_chain, python_chain
 from piezo_hil.bench.lab import bench_lab
 from piezo_hil.bench.realtime import bare_loop, bench_latency, bench_loop, bench_startup, binned_lateness_us
@@ -74,6 +78,7 @@ __all__ = [
     "bench_analysis",
     "bench_startup",
     "bench_lab",
+    "bench_console",
     "child_measure",
     "format_table",
     "table_rows",
