@@ -21,8 +21,9 @@ from piezo_hil.stages.chain import (
 from piezo_hil.numerics.creep import CreepModel
 from piezo_hil.numerics.gpi import AsymmetricPIModel
 from piezo_hil.numerics.hysteresis import PIModel
+from piezo_hil.numerics.preview import LinearChain
 from piezo_hil.stages.reference import ReferenceGenerator
-from piezo_hil.stages.reference import sine_program
+from piezo_hil.stages.reference import sine_program, trajectory_program
 from piezo_hil.numerics.shaping import shaper
 from piezo_hil.stages import LimiterStage, ShaperStage
 from piezo_hil.stages.compensator import Compensator
@@ -45,7 +46,7 @@ def separate(ref_gen, shp, comp, lim, tracker, k, base, out):
     """The loop's old per-stage calls."""
     ref, shaped, vcmd, volt, track, flags = out
     ref_gen.generate(k, ref, flags, base)
-    shp.process(ref, shaped)
+    shp.process(ref_gen.shaper_input, shaped)  # r_pre with preview, else the reference
     comp.process(shaped, vcmd)
     lim.process(vcmd, volt, flags)
     tracker.process(volt, track)
@@ -191,3 +192,56 @@ def test_compensate_block_returns_the_first_non_finite_index():
     gain.kernel_args[0][1] = np.nan  # 1 / gain
     assert compensate_block(ref_gen, shp, gain, lim, tracker, 40 + N, T.FLAG_ARMED, *out, scratch) == 0
     assert np.all(np.isfinite(out[2]))
+
+
+def _previewed(kind: str, shp: ShaperStage):
+    chain = LinearChain(3092.0, 0.029, LAG_S, FS, shp.delays, shp.weights)
+    if kind == "sine":
+        return sine_program(5.0, 150.0, 1.0, 2.0, FS, preview=chain, range_um=(-15.0, 12.0))
+    return trajectory_program([0.0, 3.0, -2.0, 1.0], 0.004, FS, preview=chain, range_um=(-15.0, 12.0))
+
+
+@pytest.mark.parametrize("chain", [chain_kernel, _chain_kernel_py], ids=["numba", "python"])
+@pytest.mark.parametrize("kind", ["sine", "trajectory"])
+def test_a_previewed_program_writes_its_target_and_shapes_its_pre_compensated_reference(chain, kind):
+    """The telemetry's reference is the target; the shaper gets r_pre; in blocks as sample by sample."""
+    runs = []
+    for n in (N, 1):
+        ref_gen, shp, pi, lim, tracker = stages()
+        program = _previewed(kind, shp)
+        ref_gen.start(program, 40)
+        scratch = chain_scratch(n, tracker)
+        v0 = 1 + tracker.save_size
+        total = (program.n_samples // N + 2) * N
+        ref, pre, shaped, volt = (np.zeros(total) for _ in range(4))
+        for k in range(0, total, n):
+            r, sh, v, fl = np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n, np.uint8)
+            assert chain(*ref_gen.kernel_args, k, T.FLAG_ARMED, *shp.kernel_args, *pi.kernel_args,
+                         *lim.kernel_args, *tracker.kernel_args, r, sh, v, fl, scratch) == -1
+            ref[k:k + n], shaped[k:k + n], volt[k:k + n] = r, sh, v
+            pre[k:k + n] = scratch[v0 + 2 * n:v0 + 3 * n]
+        runs.append((ref, pre, shaped, volt))
+    (ref, pre, shaped, volt), one = runs
+    for x, y in zip((ref, pre, shaped, volt), one):
+        np.testing.assert_allclose(x, y, rtol=0, atol=1e-12)
+    j = np.arange(ref.size)
+    np.testing.assert_allclose(ref, [program.value_at(i) for i in j], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(pre, [program.shaper_input_at(i) for i in j], rtol=0, atol=1e-12)
+    assert np.max(np.abs(pre - ref)) > 0.05  # they differ: the shaper's input is not the reference
+    expect = np.zeros(ref.size)
+    ShaperStage(shaper("zvd", 3092.0, 0.029), FS).process(pre, expect)
+    np.testing.assert_allclose(shaped, expect, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("kernel", [chain_kernel, _chain_kernel_py], ids=["numba", "python"])
+@pytest.mark.parametrize("which", ["target", "shaper_input"])
+def test_a_non_finite_target_or_shaper_input_is_reported(kernel, which):
+    ref_gen, shp, pi, lim, tracker = stages()
+    program = _previewed("sine", shp)
+    program.params[7 if which == "target" else 1] = np.nan  # the target's amplitude, or r_pre's
+    ref_gen.start(program, 0)
+    scratch = chain_scratch(N, tracker)
+    ref, shaped, volt, flags = np.zeros(N), np.zeros(N), np.zeros(N), np.zeros(N, np.uint8)
+    bad = kernel(*ref_gen.kernel_args, 200, T.FLAG_ARMED, *shp.kernel_args, *pi.kernel_args, *lim.kernel_args,
+                 *tracker.kernel_args, ref, shaped, volt, flags, scratch)
+    assert bad == 0 and np.isnan(ref[0]) == (which == "target")

@@ -93,14 +93,17 @@ def test_output_is_clipped_to_the_range_with_a_flag():
 @pytest.mark.parametrize("kernel", [reference_kernel, _reference_kernel_py], ids=["numba", "python"])
 def test_kernel_numba_equals_python_and_blocks_equal_one_call(kernel):
     prog = sine_program(3.0, 333.0, 1.0, 3.5, FS)
-    whole = np.empty(700)
+    whole, pre = np.empty(700), np.empty(700)
     fl = np.empty(700, np.uint8)
-    kernel(prog.kind, 0, prog.params, prog.table, -2.0, 3.0, 1, 8, whole, fl)
-    parts = np.empty(700)
+    kernel(prog.kind, 0, prog.params, prog.table, -2.0, 3.0, 1, 8, whole, pre, fl)
+    np.testing.assert_array_equal(pre, whole)  # without preview the shaper's input is the reference
+    parts, pp = np.empty(700), np.empty(700)
     fp = np.empty(700, np.uint8)
     for k in range(0, 700, 20):
-        reference_kernel(prog.kind, k, prog.params, prog.table, -2.0, 3.0, 1, 8, parts[k:k + 20], fp[k:k + 20])
+        reference_kernel(prog.kind, k, prog.params, prog.table, -2.0, 3.0, 1, 8, parts[k:k + 20], pp[k:k + 20],
+                         fp[k:k + 20])
     np.testing.assert_allclose(parts, whole, rtol=0, atol=1e-13)
+    np.testing.assert_array_equal(pp, parts)
     np.testing.assert_array_equal(fp, fl)
 
 

@@ -96,8 +96,9 @@ def _chain_kernel_py(ref_kind, ref_params, ref_table, ref_lo, ref_hi, ref_flag, 
     Parameters
     ----------
     ref_kind, ref_params, ref_table, ref_lo, ref_hi, ref_flag, j0, base_flags
-        :func:`~piezo_hil.reference.reference_kernel`'s arguments (``j0``: program-relative
-        index of the block's first sample); it writes ``ref`` and sets ``flags``.
+        :func:`~piezo_hil.stages.reference.reference_kernel`'s arguments (``j0``: program-relative
+        index of the block's first sample); it writes the target into ``ref``, the shaper's input
+        (``r_pre`` with preview, else the target) into the scratch, and sets ``flags``.
     shaper_ints, shaper_floats : ndarray
         :class:`~piezo_hil.stages.ShaperStage` ``kernel_args``: ``[pos, delays...]`` and
         ``[weights..., ring...]`` of :func:`~piezo_hil.stages.shaper.shaper_kernel`; it writes ``shaped``.
@@ -106,25 +107,27 @@ def _chain_kernel_py(ref_kind, ref_params, ref_table, ref_lo, ref_hi, ref_flag, 
     limiter_params, clamped_flag, slew_flag, tp, trhz
         As in :func:`output_kernel`.
     ref, shaped, volt : ndarray, float64, shape (N,)
-        Reference (um), shaped reference (um), limited voltage (V).
+        Target reference (um), shaped reference (um: the shaper's output of its input), limited
+        voltage (V).
     flags : ndarray, uint8, shape (N,)
         Set to ``base_flags`` plus every stage's bits.
     scratch : ndarray
-        From :func:`chain_scratch`, as in :func:`output_kernel`; its last three values are the
-        bumpless transfer in progress (:func:`start_transfer`), added to ``shaped``.
+        From :func:`chain_scratch`, as in :func:`output_kernel`, then the shaper's input; its last
+        three values are the bumpless transfer in progress (:func:`start_transfer`), added to ``shaped``.
 
     Returns
     -------
     int
-        The index of the block's first sample whose shaped reference, commanded voltage or
-        limited voltage is not finite, or -1 if every sample is finite.
+        The index of the block's first sample whose target, shaper input, shaped reference,
+        commanded voltage or limited voltage is not finite, or -1 if every sample is finite.
     """
     n = ref.shape[0]
     taps = shaper_ints.shape[0] - 1
     v0 = 1 + tp.shape[0] + trhz.shape[1]
     vcmd = scratch[v0:v0 + n]
-    reference_kernel(ref_kind, j0, ref_params, ref_table, ref_lo, ref_hi, base_flags, ref_flag, ref, flags)
-    shaper_kernel(ref, shaper_ints[1:], shaper_floats[:taps], shaper_floats[taps:], shaper_ints[:1], shaped)
+    pre = scratch[v0 + 2 * n:v0 + 3 * n]  # after the commanded voltage and the tracker's output
+    reference_kernel(ref_kind, j0, ref_params, ref_table, ref_lo, ref_hi, base_flags, ref_flag, ref, pre, flags)
+    shaper_kernel(pre, shaper_ints[1:], shaper_floats[:taps], shaper_floats[taps:], shaper_ints[:1], shaped)
     t = scratch.shape[0] - 3
     if scratch[t + 1] < scratch[t + 2]:  # a bumpless transfer: the offset fades out as a raised cosine
         offset, done, total = scratch[t], scratch[t + 1], scratch[t + 2]
@@ -136,7 +139,8 @@ def _chain_kernel_py(ref_kind, ref_params, ref_table, ref_lo, ref_hi, ref_flag, 
     compensator_kernel(shaped, cp, crhz, vcmd)
     output_kernel(vcmd, limiter_params, clamped_flag, slew_flag, tp, trhz, volt, flags, scratch)
     for i in range(n):  # a stage gone wrong must not go unnoticed: the caller faults
-        if not (math.isfinite(shaped[i]) and math.isfinite(vcmd[i]) and math.isfinite(volt[i])):
+        if not (math.isfinite(ref[i]) and math.isfinite(pre[i]) and math.isfinite(shaped[i])
+                and math.isfinite(vcmd[i]) and math.isfinite(volt[i])):
             return i
     return -1
 
@@ -148,10 +152,10 @@ def chain_scratch(block_size: int, tracker: Tracker) -> np.ndarray:
     """The kernels' scratch for blocks of up to ``block_size`` samples and this tracker.
 
     Layout: the limiter's and the tracker's state from before the last block
-    (``1 + tracker.save_size``), the commanded voltage, the tracker's output (``block_size``
-    each), the bumpless transfer (3: offset, samples done, samples in all; none at first).
+    (``1 + tracker.save_size``), the commanded voltage, the tracker's output, the shaper's input
+    (``block_size`` each), the bumpless transfer (3: offset, samples done, samples in all; none at first).
     """
-    return np.zeros(1 + tracker.save_size + 2 * int(block_size) + _TRANSFER)
+    return np.zeros(1 + tracker.save_size + 3 * int(block_size) + _TRANSFER)
 
 
 def vcmd_offset(tracker: Tracker) -> int:
@@ -198,7 +202,9 @@ def compensate_block(reference: ReferenceGenerator, shaper: ShaperStage, compens
     base_flags : int
         Flag bits of every sample of the block.
     ref, shaped, volt : ndarray, float64, C-contiguous, shape (N,)
-        Reference (um), shaped reference (um) and limited voltage (V); distinct arrays.
+        Target reference (um: the telemetry's ``reference_um``), shaped reference (um: the
+        shaper's output of the program's shaper input, ``r_pre`` with preview) and limited
+        voltage (V); distinct arrays.
     flags : ndarray, uint8, shape (N,)
         The block's flags (overwritten).
     scratch : ndarray
@@ -207,7 +213,7 @@ def compensate_block(reference: ReferenceGenerator, shaper: ShaperStage, compens
     Returns
     -------
     int
-        -1 if every shaped, commanded and limited sample is finite, else the first index that
+        -1 if every target, shaper input, shaped, commanded and limited sample is finite, else the first index that
         is not (the caller faults; :func:`chain_kernel`). The commanded voltage is in
         ``scratch[vcmd_offset(tracker):][:N]``.
     """

@@ -14,16 +14,23 @@ Programs, as a function of ``j = sample - start_sample``:
 - trajectory: the path resampled at the loop rate, ``table[j]``, then its last point.
 
 With preview (a :class:`~piezo_hil.numerics.preview.LinearChain`: the active shaper, the
-model's lag and mode), the program emits instead the reference the chain maps onto the one
-asked for, in time (:mod:`piezo_hil.numerics.preview`; the telemetry's ``reference_um`` is
-that pre-compensated reference, the reply's ``reference.preview`` says so):
+model's lag and mode), a program has two outputs: the *target* (what the deflection follows,
+in time: the telemetry's ``reference_um``) and the pre-compensated reference ``r_pre`` that
+the chain maps onto it (:mod:`piezo_hil.numerics.preview`), which enters the shaper in its
+place (so ``shaped_um`` is ``S r_pre``, the compensator's input); without preview both are the
+reference:
 
-- sine: ``offset + e(j) (amplitude / |G|) sin(2 pi f j / fs - angle G)``, faded in over the
-  first ``ramp`` samples (a quintic smoothstep ``e``, a few resonance periods: no kick; the
-  start transient) and, after the sine's ``n`` samples, out to its final value over ``ramp``
-  more (``KIND_PREVIEW_SINE``, ``n + ramp`` samples): followed in time from ``ramp`` to ``n``;
-- trajectory: the path held ``margin`` samples before and after and inverted within the
-  preview band (a table); the path is followed from program sample ``margin`` on.
+- sine: ``r_pre = offset + e(j) (amplitude / |G|) sin(2 pi f j / fs - angle G)``, faded in over
+  the first ``ramp`` samples (a quintic smoothstep ``e``, a few resonance periods: no kick)
+  and, after the sine's ``n`` samples, out to its final value over ``ramp`` more
+  (``KIND_PREVIEW_SINE``). The chain delays that envelope by its group delay at ``f``,
+  ``d`` samples (``description["preview"]["fade_delay_samples"]``), so the target is the sine
+  as asked with that fade: ``offset + e(j - d) amplitude sin(2 pi f j / fs)``, faded out the
+  same way ``d`` samples after ``r_pre`` (the program lasts ``n + ramp + ceil(d)`` samples);
+  from ``ramp + d`` to ``n + d`` it is the sine as asked;
+- trajectory: ``r_pre`` is the path held ``margin`` samples before and after and inverted
+  within the preview band; the target is the path as asked, held the same ``margin`` samples
+  before and after (``KIND_PREVIEW_TABLE``: one table, the target then ``r_pre``).
 
 Steps are never previewed: they keep the shaper's minimum-time shaping.
 """
@@ -57,10 +64,11 @@ __all__ = [
     "KIND_SINE",
     "KIND_TABLE",
     "KIND_PREVIEW_SINE",
+    "KIND_PREVIEW_TABLE",
     "PREVIEW_RAMP_PERIODS",
 ]
 
-KIND_HOLD, KIND_SINE, KIND_TABLE, KIND_PREVIEW_SINE = 0, 1, 2, 3
+KIND_HOLD, KIND_SINE, KIND_TABLE, KIND_PREVIEW_SINE, KIND_PREVIEW_TABLE = 0, 1, 2, 3, 4
 _EMPTY = np.zeros(1)
 
 PREVIEW_RAMP_PERIODS = 4.0
@@ -81,28 +89,33 @@ def _smooth_py(x):
 _smooth = njit(cache=True)(_smooth_py)  # callable from the Python kernel too
 
 
-def _reference_kernel_py(kind, j0, params, table, lo, hi, base_flags, limited_flag, out, flags):
-    """Evaluate a reference program over one block.
+def _reference_kernel_py(kind, j0, params, table, lo, hi, base_flags, limited_flag, out, pre, flags):
+    """Evaluate a reference program over one block: the target and the shaper's input.
 
     Parameters
     ----------
     kind : int
-        ``KIND_HOLD``, ``KIND_SINE`` or ``KIND_TABLE``.
+        ``KIND_HOLD``, ``KIND_SINE``, ``KIND_TABLE``, ``KIND_PREVIEW_SINE`` or ``KIND_PREVIEW_TABLE``.
     j0 : int
         Program-relative index of the block's first sample (``sample - start_sample``, >= 0).
-    params : ndarray, float64, shape (4,) or (8,)
+    params : ndarray, float64, shape (4,) or (10,)
         hold: ``[value, -, -, -]``; sine: ``[offset, amplitude, omega per sample (rad), n]``;
-        previewed sine: ``[offset, amplitude, omega, n, phase (rad), ramp (samples), final, -]``.
+        trajectory: unused; previewed sine: ``[offset, r_pre's amplitude, omega, m (r_pre's end),
+        phase (rad), ramp (samples), final, amplitude, d (the target's delay, samples), -]``;
+        previewed trajectory: ``[L, -, -, -]``.
     table : ndarray, float64, shape (m,)
-        Trajectory samples at the loop rate (``KIND_TABLE``).
+        Trajectory samples at the loop rate (``KIND_TABLE``); the target then ``r_pre``, ``L``
+        each (``KIND_PREVIEW_TABLE``).
     lo, hi : float
         Output range (um); values outside are clipped.
     base_flags : int
         Written to every ``flags[i]``.
     limited_flag : int
-        OR-ed into ``flags[i]`` where the value was clipped.
+        OR-ed into ``flags[i]`` where the target or the shaper's input was clipped.
     out : ndarray, float64, shape (N,)
-        Receives the reference (um).
+        Receives the target reference (um): what the deflection should follow.
+    pre : ndarray, float64, shape (N,)
+        Receives the shaper's input (um): ``r_pre`` with preview, else equal to ``out``.
     flags : ndarray, uint8, shape (N,)
         Receives the flags.
     """
@@ -115,20 +128,34 @@ def _reference_kernel_py(kind, j0, params, table, lo, hi, base_flags, limited_fl
                 v = params[0] + params[1] * math.sin(params[2] * j)
             else:
                 v = params[0] + params[1] * math.sin(params[2] * m)
+            u = v
         elif kind == 2:
             last = table.shape[0] - 1
             v = table[j] if j < last else table[last]
+            u = v
         elif kind == 3:
             m = params[3]
             final = params[6]
+            ramp = params[5]
             if j < m:
-                ramp = params[5]
                 s = params[0] + _smooth(j / ramp) * params[1] * math.sin(params[2] * j + params[4])
-                v = final + _smooth((m - j) / ramp) * (s - final)
+                u = final + _smooth((m - j) / ramp) * (s - final)
+            else:
+                u = final
+            d = params[8]
+            if j < m + d:
+                s = params[0] + _smooth((j - d) / ramp) * params[7] * math.sin(params[2] * j)
+                v = final + _smooth((m + d - j) / ramp) * (s - final)
             else:
                 v = final
+        elif kind == 4:
+            size = int(params[0])
+            k = j if j < size - 1 else size - 1
+            v = table[k]
+            u = table[size + k]
         else:
             v = params[0]
+            u = v
         f = base_flags
         if v < lo:
             v = lo
@@ -136,7 +163,14 @@ def _reference_kernel_py(kind, j0, params, table, lo, hi, base_flags, limited_fl
         elif v > hi:
             v = hi
             f |= limited_flag
+        if u < lo:
+            u = lo
+            f |= limited_flag
+        elif u > hi:
+            u = hi
+            f |= limited_flag
         out[i] = v
+        pre[i] = u
         flags[i] = f
 
 
@@ -150,11 +184,12 @@ class ReferenceProgram:
     Attributes
     ----------
     kind : int
-        ``KIND_HOLD``, ``KIND_SINE`` or ``KIND_TABLE``.
-    params : ndarray, shape (4,)
+        ``KIND_HOLD``, ``KIND_SINE``, ``KIND_TABLE``, ``KIND_PREVIEW_SINE`` or ``KIND_PREVIEW_TABLE``.
+    params : ndarray, shape (4,) or (10,)
         Kernel parameters (see :func:`reference_kernel`).
     table : ndarray
-        Resampled trajectory (``KIND_TABLE``), else one unused zero.
+        Resampled trajectory (``KIND_TABLE``; ``KIND_PREVIEW_TABLE``: the target then ``r_pre``),
+        else one unused zero.
     n_samples : int
         Samples until the program holds its final value (0 for a hold).
     final_um : float
@@ -171,11 +206,18 @@ class ReferenceProgram:
     description: dict[str, Any] = field(default_factory=dict)
 
     def value_at(self, j: int) -> float:
-        """Unclipped value at program-relative sample ``j`` (for tests and tools)."""
-        out = np.empty(1)
+        """Unclipped target at program-relative sample ``j`` (for tests and tools)."""
+        return self._at(j)[0]
+
+    def shaper_input_at(self, j: int) -> float:
+        """Unclipped shaper input at program-relative sample ``j``: ``r_pre`` with preview, else the target."""
+        return self._at(j)[1]
+
+    def _at(self, j: int) -> tuple[float, float]:
+        out, pre = np.empty(1), np.empty(1)
         flags = np.empty(1, np.uint8)
-        _reference_kernel_py(self.kind, int(j), self.params, self.table, -math.inf, math.inf, 0, 0, out, flags)
-        return float(out[0])
+        _reference_kernel_py(self.kind, int(j), self.params, self.table, -math.inf, math.inf, 0, 0, out, pre, flags)
+        return float(out[0]), float(pre[0])
 
 
 def _finite(name: str, value: float) -> float:
@@ -208,8 +250,9 @@ def sine_program(amplitude_um: float, frequency_hz: float, offset_um: float, cyc
     sample_rate_hz : float
         Loop rate.
     preview : LinearChain, optional
-        The chain's linear path: emit the pre-compensated sine it maps onto this one in time
-        (module docstring), within :func:`~piezo_hil.numerics.preview.preview_band`.
+        The chain's linear path: feed the shaper the pre-compensated sine it maps onto this one
+        in time, the target being the sine with its fade (module docstring), within
+        :func:`~piezo_hil.numerics.preview.preview_band`.
     range_um : (float, float)
         With preview: the pre-compensated sine and the shaper's output of it must stay inside.
 
@@ -259,10 +302,20 @@ def sine_program(amplitude_um: float, frequency_hz: float, offset_um: float, cyc
                 f"{max(room, 0.0) * a / amp:.4g} um with preview at this frequency (or send preview = false)")
     ramp = int(max(1, min(round(PREVIEW_RAMP_PERIODS * fs / preview.mode_hz), n)))
     m = n + ramp  # the fade-out follows the sine's end: the whole sine is followed in time
-    params = np.array([o, a_pre, w, float(m), phase, float(ramp), final, 0.0])
+    d = _group_delay_samples(preview, f)
+    total = m + int(math.ceil(d))  # the target's fade-out ends d samples after r_pre's
+    params = np.array([o, a_pre, w, float(m), phase, float(ramp), final, a, d, 0.0])
     info = {"enabled": True, "advance_ms": 1e3 * phase / (2.0 * math.pi * f), "gain": gain,
-            "phase_deg": math.degrees(phase), "amplitude_um": a_pre, "ramp_samples": ramp}
-    return ReferenceProgram(KIND_PREVIEW_SINE, params, _EMPTY, m, final, {**desc, "samples": m, "preview": info})
+            "phase_deg": math.degrees(phase), "amplitude_um": a_pre, "ramp_samples": ramp, "fade_delay_samples": d}
+    return ReferenceProgram(KIND_PREVIEW_SINE, params, _EMPTY, total, final,
+                            {**desc, "samples": total, "preview": info})
+
+
+def _group_delay_samples(chain: LinearChain, f: float) -> float:
+    """The chain's group delay at ``f`` (samples, >= 0): how late it passes a slow envelope of a sine at ``f``."""
+    df = 1e-3 * f
+    ph = np.unwrap(np.angle(chain.response([f - df, f + df])))
+    return max(0.0, float(-(ph[1] - ph[0]) / (2.0 * math.pi * 2.0 * df)) * chain.sample_rate_hz)
 
 
 def _same_rate(chain: LinearChain, fs: float) -> None:
@@ -299,9 +352,10 @@ def trajectory_program(points_um, dt_s: float, sample_rate_hz: float, *, preview
                        range_um: tuple[float, float] = (-math.inf, math.inf)) -> ReferenceProgram:
     """A sampled path resampled to the loop rate (:func:`resample_path`), then hold its last point.
 
-    With ``preview`` (module docstring) the program is the path inverted within the preview
-    band, with ``margin`` samples of lead-in and of settling: the path is followed from
-    program sample ``margin`` (``description["preview"]["lead_samples"]``) on.
+    With ``preview`` (module docstring) the shaper receives the path inverted within the
+    preview band, with ``margin`` samples of lead-in and of settling, and the target is the
+    path held over the same: it is followed from program sample ``margin``
+    (``description["preview"]["lead_samples"]``) on.
 
     Raises
     ------
@@ -330,11 +384,13 @@ def trajectory_program(points_um, dt_s: float, sample_rate_hz: float, *, preview
                 f"points_um: with preview {what} reaches {x[i]:.4g} um at {(i - margin) / fs:.6g} s into the path, "
                 f"outside the model's identified output range [{lo}, {hi}] um (the path is too fast or too "
                 "close to the range's edge there); send preview = false to run it without")
-    table = np.ascontiguousarray(r_pre)
+    size = r_pre.shape[0]
+    target = np.concatenate([np.full(margin, table[0]), table, np.full(size - margin - table.shape[0], table[-1])])
     info = {"enabled": True, "advance_ms": 1e3 * preview.delay_s(), "lead_samples": margin,
             "band_hz": [band[0], band[1]]}
-    return ReferenceProgram(KIND_TABLE, np.zeros(4), table, int(table.shape[0]), float(table[-1]),
-                            {**desc, "samples": int(table.shape[0]), "preview": info})
+    return ReferenceProgram(KIND_PREVIEW_TABLE, np.array([float(size), 0.0, 0.0, 0.0]),
+                            np.ascontiguousarray(np.concatenate([target, r_pre])), size, float(r_pre[-1]),
+                            {**desc, "samples": size, "preview": info})
 
 
 class ReferenceGenerator:
@@ -360,7 +416,7 @@ class ReferenceGenerator:
     """
 
     __slots__ = ("_fs", "_lo", "_hi", "_flag", "_program", "_kind", "_params", "_table", "_start", "last_um",
-                 "kernel_args")
+                 "kernel_args", "_pre")
 
     def __init__(self, sample_rate_hz: float, range_um: tuple[float, float], limited_flag: int = FLAG_REFERENCE_LIMITED) -> None:
         lo, hi = float(range_um[0]), float(range_um[1])
@@ -372,6 +428,7 @@ class ReferenceGenerator:
         self._lo, self._hi = lo, hi
         self._flag = int(limited_flag)
         self.last_um = min(max(0.0, lo), hi)
+        self._pre = np.empty(0)
         self.start(hold_program(self.last_um), 0)
 
     @property
@@ -399,15 +456,28 @@ class ReferenceGenerator:
         # for a caller fusing kernels (piezo_hil.chain): reference_kernel's arguments but j0 and base_flags
         self.kernel_args = (self._kind, self._params, self._table, self._lo, self._hi, self._flag)
 
+    @property
+    def shaper_input(self) -> np.ndarray:
+        """The shaper's input of the last :meth:`generate` without ``shaper_input`` (um)."""
+        return self._pre
+
     def finished(self, sample: int) -> bool:
         """True once the active program holds its final value at ``sample``."""
         return sample - self._start >= self._program.n_samples
 
-    def generate(self, first_sample: int, out: np.ndarray, flags: np.ndarray, base_flags: int = 0) -> None:
-        """Fill one block: ``out`` (um) and ``flags`` (``base_flags``, plus the clip bit).
+    def generate(self, first_sample: int, out: np.ndarray, flags: np.ndarray, base_flags: int = 0,
+                 shaper_input: np.ndarray | None = None) -> None:
+        """Fill one block: ``out`` (the target, um), ``flags`` (``base_flags``, plus the clip bit)
+        and ``shaper_input`` (um; ``r_pre`` with preview, else ``out``'s values; default: an
+        internal buffer, :attr:`shaper_input`).
 
         ``first_sample`` must be at or after the program's start.
         """
+        pre = shaper_input
+        if pre is None:
+            if self._pre.shape[0] != out.shape[0]:  # allocates only when the block size changes
+                self._pre = np.empty(out.shape[0])
+            pre = self._pre
         reference_kernel(self._kind, first_sample - self._start, self._params, self._table,
-                         self._lo, self._hi, base_flags, self._flag, out, flags)
+                         self._lo, self._hi, base_flags, self._flag, out, pre, flags)
         self.last_um = out[-1]
