@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import numpy as np
 import pytest
 
 from piezo_hil.apps.demo_tracking import track_sine, tracking_rows
@@ -28,6 +29,8 @@ def test_preview_on_the_full_chain_meets_the_targets_on_a_changed_truth(truth, f
     assert on["rms_error_percent"] < target < 15.0 < off["rms_error_percent"], (on["rms_error_percent"],
                                                                                   off["rms_error_percent"])
     assert on["preview"]["enabled"] and on["peak_voltage_v"] < 45.0
+    t, reference, _ = on["trace"]  # measured against the reference, and that is the sine as asked
+    np.testing.assert_allclose(reference, 7.5 * np.sin(2 * np.pi * f_hz * t), rtol=0, atol=1e-9)
     if f_hz == 50.0:
         assert on["preview"]["advance_ms"] == pytest.approx(1.41, abs=0.05)
 

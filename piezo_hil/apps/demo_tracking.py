@@ -5,9 +5,10 @@ default), compensator (:class:`piezo_hil.loop.models.Chains`: the paper's chain,
 inverse, or the full one, lag model -> PI inverse -> lag inverse) and the simulated cantilever:
 as the paper does (the reference as it is, the paper's chain: it delays the reference by the
 shaper's duration and the amplifier's lag) and with preview on the daemon's default chain
-(the generator emits the sine the chain maps onto the reference, :mod:`piezo_hil.numerics.preview`).
-The error is the deflection against the reference *in time*, rms over the second half of the
-sine (after the start transient), in % of the reference's range (15 um).
+(the generator feeds the shaper the sine the chain maps onto the reference, :mod:`piezo_hil.numerics.preview`,
+and its reference stays the sine as asked). The error is the deflection against the reference
+*in time*, rms over the second half of the sine (after the start transient), in % of the
+reference's range (15 um).
 """
 
 from __future__ import annotations
@@ -86,10 +87,10 @@ def track_sine(model: CompensationModel, frequency_hz: float, *, preview: bool =
     total = program.n_samples + int(0.01 * fs)
     gen = ReferenceGenerator(fs, (lo, hi))
     gen.start(program, 0)
-    ref = np.empty(total)
-    gen.generate(0, ref, np.empty(total, np.uint8))
+    ref, pre = np.empty(total), np.empty(total)
+    gen.generate(0, ref, np.empty(total, np.uint8), shaper_input=pre)  # the target, and what the shaper gets
     shaped, volt = np.empty(total), np.empty(total)
-    stage.process(ref, shaped)
+    stage.process(pre, shaped)
     Chains(model, fs).compensators[(chain_name, True)].process(shaped, volt)
     drv = load_driver("sim", {"seed": int(seed), **(sim_options or {})})
     drv.open(fs, block)
@@ -102,7 +103,7 @@ def track_sine(model: CompensationModel, frequency_hz: float, *, preview: bool =
         drv.close()
     n = nominal.n_samples
     j = np.arange(n // 2, n)
-    want = 0.0 + amplitude_um * np.sin(nominal.params[2] * j)
+    want = ref[j]  # the telemetry's reference: the sine as asked here, with or without preview
     err = y[j] - want
     rms = float(np.sqrt(np.nanmean(err ** 2)))
     return {"frequency_hz": float(frequency_hz), "rms_error_percent": 100.0 * rms / (2.0 * amplitude_um),

@@ -32,10 +32,10 @@ def _identification_run(rig: _Rig, plan: CalibrationPlan, st: dict[str, Any]) ->
     rig.log(f"identification run {arm['run']}")
     _record_settings(rig, "none", False)
     demag = [um(v) for v in demag_path(plan.amplitude_v, plan.demag_frequency_hz, plan.demag_cycles, plan.demag_dt_s)]
-    demag_cmd = {"type": "trajectory", "points_um": demag, "dt_s": plan.demag_dt_s}
+    demag_cmd = {"type": "trajectory", "points_um": demag, "dt_s": plan.demag_dt_s, "preview": False}
     rig.motion(demag_cmd, plan.rest_s, "demagnetisation")
     sine = rig.motion({"type": "sine", "amplitude_um": um(plan.amplitude_v), "frequency_hz": plan.frequency_hz,
-                       "offset_um": 0.0, "cycles": plan.cycles}, plan.rest_s, "identification sine")
+                       "offset_um": 0.0, "cycles": plan.cycles, "preview": False}, plan.rest_s, "identification sine")
     rig.motion(demag_cmd, plan.rest_s, "demagnetisation")
     step = rig.motion({"type": "step", "target_um": um(plan.step_v)}, plan.identification_hold_s,
                       "identification step" + (f" (held {plan.creep_hold_s:g} s for the creep)" if plan.creep_hold_s
@@ -48,7 +48,8 @@ def _identification_run(rig: _Rig, plan: CalibrationPlan, st: dict[str, Any]) ->
         for f in np.geomspace(plan.sweep_min_hz, plan.sweep_max_hz, plan.sweep_points):
             cycles = float(max(6.0, math.ceil(0.06 * f)))
             sweep.append(rig.motion({"type": "sine", "amplitude_um": um(plan.sweep_v), "frequency_hz": float(f),
-                                     "offset_um": 0.0, "cycles": cycles}, 0.0, f"sweep sine {f:.1f} Hz"))
+                                     "offset_um": 0.0, "cycles": cycles, "preview": False}, 0.0,
+                                    f"sweep sine {f:.1f} Hz"))
     rig.send({"type": "disarm"})
     return {"run": arm["run"], "sine": int(sine["sample"]), "step": int(step["sample"]), "gain_um_per_v": gain,
             "sweep": [int(r["sample"]) for r in sweep], "sweep_run": sweep_run}
@@ -81,7 +82,7 @@ def _verification_run(rig: _Rig, plan: CalibrationPlan, model) -> dict[str, Any]
     _record_settings(rig, "none", True)
     # the full identified range: through the inverse, the identification's full voltage swing
     demag = demag_path(0.999 * min(hi, -lo), plan.demag_frequency_hz, plan.demag_cycles, plan.demag_dt_s)
-    demag_cmd = {"type": "trajectory", "points_um": demag.tolist(), "dt_s": plan.demag_dt_s}
+    demag_cmd = {"type": "trajectory", "points_um": demag.tolist(), "dt_s": plan.demag_dt_s, "preview": False}
     rig.motion(demag_cmd, plan.rest_s, "demagnetisation")
     rig.send({"type": "shaper", "name": plan.verify_shaper})
     step = rig.motion({"type": "step", "target_um": plan.verify_step_um}, plan.step_hold_s, "verification step")
@@ -89,7 +90,8 @@ def _verification_run(rig: _Rig, plan: CalibrationPlan, model) -> dict[str, Any]
     rig.send({"type": "shaper", "name": "none"})
     rig.motion(demag_cmd, plan.rest_s, "demagnetisation")
     sine = rig.motion({"type": "sine", "amplitude_um": sine_um, "frequency_hz": plan.verify_sine_hz,
-                       "offset_um": 0.0, "cycles": plan.verify_cycles}, plan.rest_s, "verification sine")
+                       "offset_um": 0.0, "cycles": plan.verify_cycles, "preview": False}, plan.rest_s,
+                      "verification sine")
     # the staircase (issue 11): static error against the target at the end of each hold
     rig.motion(demag_cmd, plan.rest_s, "demagnetisation")
     rig.send({"type": "shaper", "name": plan.verify_shaper})
