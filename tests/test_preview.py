@@ -10,6 +10,7 @@ from scipy import signal
 
 from piezo_hil.errors import ModelError
 from piezo_hil.numerics.preview import (
+    envelope_coefficients,
     BAND_FRACTION_OF_MODE,
     MIN_CHAIN_GAIN,
     LinearChain,
@@ -114,3 +115,27 @@ def test_bad_parameters_are_refused_naming_them(kwargs, match):
     args = {"omega_n_rad_s": WN, "zeta": ZETA, "lag_s": TAU, "sample_rate_hz": FS, "delays": [0], "weights": [1.0]}
     with pytest.raises(ModelError, match=match):
         LinearChain(**{**args, **kwargs})
+
+
+def test_envelope_coefficients_pass_a_faded_sine_onto_its_envelope_delayed_by_the_group_delay():
+    ch = chain_for("zvd")
+    f, ramp = 100.0, 400
+    w = 2 * np.pi * f / FS
+    g = ch.response(np.array([f - 0.01, f + 0.01]))
+    d = -np.diff(np.unwrap(np.angle(g)))[0] / (2 * np.pi * 0.02) * FS  # the group delay (samples)
+    q1, q2 = envelope_coefficients(ch, f, d)
+    assert abs(q1.imag) < 1e-6 * abs(q1.real)  # with the group delay, the first order is only the gain's slope
+    p1, _ = envelope_coefficients(ch, 0.0, ch.delay_s() * FS)
+    assert abs(p1) < 1e-4  # and at DC, with the low-frequency delay, nothing is left at first order
+    j = np.arange(3000)
+    x = np.clip(j / ramp, 0, 1)
+    e, e1, e2 = (x ** 3 * (10 - 15 * x + 6 * x * x), 30 * x ** 2 * (1 - x) ** 2 / ramp,
+                 60 * x * (1 - x) * (1 - 2 * x) / ramp ** 2)
+    gw = ch.response(f)[0]
+    y = {}
+    for order, r in ((0, e + 0j), (2, e - 1j * q1 * e1 - q2 * e2)):
+        y[order] = run_chain(np.imag(r / gw * np.exp(1j * w * j)), ch)
+    xd = np.clip((j - d) / ramp, 0, 1)
+    want = xd ** 3 * (10 - 15 * xd + 6 * xd * xd) * np.sin(w * j)
+    err0, err2 = (np.max(np.abs(y[k] - want)) for k in (0, 2))
+    assert err2 < 5e-3 and err2 < err0 / 5, (err0, err2)

@@ -75,10 +75,11 @@ def test_a_previewed_sine_is_followed_in_time_then_settles_at_its_end(f_hz):
     g = ch.response(np.array([f_hz * 0.999, f_hz * 1.001]))
     group_delay = -np.diff(np.unwrap(np.angle(g)))[0] / (2 * np.pi * 0.002 * f_hz) * FS
     assert delay == pytest.approx(group_delay, rel=1e-6) and 20 < delay < 40  # ~1.4 ms: shaper, lag, mode
-    # over the whole program, fades included (where the chain's gain across the fade's band is not
-    # inverted: the error is there), within issue 12's targets, % of the 15 um range
-    whole = 100 * np.sqrt(np.mean((y[:prog.n_samples] - target[:prog.n_samples]) ** 2)) / 15.0
-    assert whole < (0.5 if f_hz <= 50.0 else 1.5), whole
+    # over the whole program, fades included (corrected to second order in the envelope: without,
+    # 0.35 % at 50 Hz and 1.3 % at 150 Hz), % of the 15 um range; and the peak
+    err = y[:prog.n_samples] - target[:prog.n_samples]
+    whole = 100 * np.sqrt(np.mean(err ** 2)) / 15.0
+    assert whole < (0.05 if f_hz <= 50.0 else 0.2) and np.max(np.abs(err)) < 0.01 * 7.5, (whole, np.max(np.abs(err)))
     want = 1.0 + 7.5 * np.sin(2 * np.pi * f_hz * j / FS)
     followed = slice(ramp + 200, n)  # after the fade-in and the chain's transient
     np.testing.assert_allclose(target[followed], want[followed], rtol=0, atol=1e-12)  # the sine as asked

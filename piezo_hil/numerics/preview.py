@@ -41,6 +41,7 @@ __all__ = [
     "smoothstep",
     "invert_path",
     "path_margin_samples",
+    "envelope_coefficients",
 ]
 
 MIN_CHAIN_GAIN = 0.5
@@ -167,6 +168,38 @@ def smoothstep(x):
     a few of its periods)."""
     x = np.clip(np.asarray(x, dtype=np.float64), 0.0, 1.0)
     return x * x * x * (10.0 + x * (-15.0 + 6.0 * x))
+
+
+def envelope_coefficients(chain: LinearChain, frequency_hz: float, delay_samples: float) -> tuple[complex, complex]:
+    """Second-order coefficients that make the chain pass a slowly faded sine onto its envelope, delayed.
+
+    For ``x(j) = R(j) exp(i w j)`` with a slow envelope ``R``, the chain's output is
+    ``exp(i w j) G(w - i D) R`` (``D = d/dj``). Writing ``G(w + W) = exp(-i (w + W) d) H(w + W)``
+    with ``d = delay_samples`` (the group delay at ``w``), the input whose output is
+    ``E(j - d) exp(i w j)`` is ``R = (1 / G(w)) (E - i q1 E' - q2 E'')`` to second order, evaluated
+    at ``j``, with ``q1 = -H'/H`` and ``q2 = (H'/H)^2 - H''/(2 H)`` at ``w`` (derivatives in rad per
+    sample, by central differences).
+
+    Parameters
+    ----------
+    chain : LinearChain
+    frequency_hz : float
+        The carrier (Hz; 0 for a slow offset change).
+    delay_samples : float
+        The delay given to the envelope (samples).
+
+    Returns
+    -------
+    (complex, complex)
+        ``q1`` (samples) and ``q2`` (samples squared).
+    """
+    w = 2.0 * math.pi * float(frequency_hz) / chain.sample_rate_hz
+    h = 1e-4  # rad per sample (0.3 Hz at 20 kHz): truncation and rounding both far below 1e-6
+    om = np.array([w - h, w, w + h])
+    hh = chain.response(om * chain.sample_rate_hz / (2.0 * math.pi)) * np.exp(1j * om * float(delay_samples))
+    d1 = (hh[2] - hh[0]) / (2.0 * h) / hh[1]
+    d2 = (hh[2] - 2.0 * hh[1] + hh[0]) / (h * h) / hh[1]
+    return complex(-d1), complex(d1 * d1 - 0.5 * d2)
 
 
 def path_margin_samples(chain: LinearChain, band: tuple[float, float]) -> int:

@@ -23,7 +23,10 @@ reference:
 - sine: ``r_pre = offset + e(j) (amplitude / |G|) sin(2 pi f j / fs - angle G)``, faded in over
   the first ``ramp`` samples (a quintic smoothstep ``e``, a few resonance periods: no kick)
   and, after the sine's ``n`` samples, out to its final value over ``ramp`` more
-  (``KIND_PREVIEW_SINE``). The chain delays that envelope by its group delay at ``f``,
+  (``KIND_PREVIEW_SINE``); in the fades the envelope gets its second-order correction
+  (:func:`~piezo_hil.numerics.preview.envelope_coefficients`: the chain's gain and delay vary
+  across the fade's band; without it the fades miss the target by up to 10 % of the amplitude
+  at 150 Hz, with it by 1 %). The chain delays that envelope by its group delay at ``f``,
   ``d`` samples (``description["preview"]["fade_delay_samples"]``), so the target is the sine
   as asked with that fade: ``offset + e(j - d) amplitude sin(2 pi f j / fs)``, faded out the
   same way ``d`` samples after ``r_pre`` (the program lasts ``n + ramp + ceil(d)`` samples);
@@ -48,6 +51,7 @@ from piezo_hil.errors import CommandError, ConfigError
 from piezo_hil.flags import FLAG_REFERENCE_LIMITED
 from piezo_hil.numerics.preview import BAND_FRACTION_OF_MODE
 from piezo_hil.numerics.preview import LinearChain
+from piezo_hil.numerics.preview import envelope_coefficients
 from piezo_hil.numerics.preview import invert_path
 from piezo_hil.numerics.preview import path_margin_samples
 from piezo_hil.numerics.preview import preview_band
@@ -89,6 +93,24 @@ def _smooth_py(x):
 _smooth = njit(cache=True)(_smooth_py)  # callable from the Python kernel too
 
 
+def _smooth_d1_py(x):
+    """First derivative of :func:`_smooth_py` (0 outside (0, 1))."""
+    if x <= 0.0 or x >= 1.0:
+        return 0.0
+    return 30.0 * x * x * (1.0 - x) * (1.0 - x)
+
+
+def _smooth_d2_py(x):
+    """Second derivative of :func:`_smooth_py` (0 outside (0, 1))."""
+    if x <= 0.0 or x >= 1.0:
+        return 0.0
+    return 60.0 * x * (1.0 - x) * (1.0 - 2.0 * x)
+
+
+_smooth_d1 = njit(cache=True)(_smooth_d1_py)
+_smooth_d2 = njit(cache=True)(_smooth_d2_py)
+
+
 def _reference_kernel_py(kind, j0, params, table, lo, hi, base_flags, limited_flag, out, pre, flags):
     """Evaluate a reference program over one block: the target and the shaper's input.
 
@@ -98,11 +120,12 @@ def _reference_kernel_py(kind, j0, params, table, lo, hi, base_flags, limited_fl
         ``KIND_HOLD``, ``KIND_SINE``, ``KIND_TABLE``, ``KIND_PREVIEW_SINE`` or ``KIND_PREVIEW_TABLE``.
     j0 : int
         Program-relative index of the block's first sample (``sample - start_sample``, >= 0).
-    params : ndarray, float64, shape (4,) or (10,)
+    params : ndarray, float64, shape (4,) or (16,)
         hold: ``[value, -, -, -]``; sine: ``[offset, amplitude, omega per sample (rad), n]``;
         trajectory: unused; previewed sine: ``[offset, r_pre's amplitude, omega, m (r_pre's end),
-        phase (rad), ramp (samples), final, amplitude, d (the target's delay, samples), -]``;
-        previewed trajectory: ``[L, -, -, -]``.
+        phase (rad), ramp (samples), final, amplitude, d (the target's delay, samples), n (the
+        sine's end), q1 (real, imag), q2 (real, imag), the offset's q1 (imag), q2 (real)]``
+        (:func:`~piezo_hil.numerics.preview.envelope_coefficients`); previewed trajectory: ``[L, -, -, -]``.
     table : ndarray, float64, shape (m,)
         Trajectory samples at the loop rate (``KIND_TABLE``); the target then ``r_pre``, ``L``
         each (``KIND_PREVIEW_TABLE``).
@@ -137,9 +160,21 @@ def _reference_kernel_py(kind, j0, params, table, lo, hi, base_flags, limited_fl
             m = params[3]
             final = params[6]
             ramp = params[5]
-            if j < m:
-                s = params[0] + _smooth(j / ramp) * params[1] * math.sin(params[2] * j + params[4])
-                u = final + _smooth((m - j) / ramp) * (s - final)
+            th = params[2] * j + params[4]
+            if ramp <= j < params[9]:  # between the fades: the sine advanced and scaled
+                u = params[0] + params[1] * math.sin(th)
+            elif j < m:  # a fade, corrected to second order (numerics.preview.envelope_coefficients)
+                if j < ramp:
+                    x = j / ramp
+                    env, d1, d2 = _smooth(x), _smooth_d1(x) / ramp, _smooth_d2(x) / (ramp * ramp)
+                    dc = params[0]
+                else:
+                    x = (m - j) / ramp
+                    env, d1, d2 = _smooth(x), -_smooth_d1(x) / ramp, _smooth_d2(x) / (ramp * ramp)
+                    dc = final + (env + params[14] * d1 - params[15] * d2) * (params[0] - final)
+                ar = env + params[11] * d1 - params[12] * d2
+                ai = -params[10] * d1 - params[13] * d2
+                u = dc + params[1] * (ar * math.sin(th) + ai * math.cos(th))
             else:
                 u = final
             d = params[8]
@@ -185,7 +220,7 @@ class ReferenceProgram:
     ----------
     kind : int
         ``KIND_HOLD``, ``KIND_SINE``, ``KIND_TABLE``, ``KIND_PREVIEW_SINE`` or ``KIND_PREVIEW_TABLE``.
-    params : ndarray, shape (4,) or (10,)
+    params : ndarray, shape (4,) or (16,)
         Kernel parameters (see :func:`reference_kernel`).
     table : ndarray
         Resampled trajectory (``KIND_TABLE``; ``KIND_PREVIEW_TABLE``: the target then ``r_pre``),
@@ -304,7 +339,21 @@ def sine_program(amplitude_um: float, frequency_hz: float, offset_um: float, cyc
     m = n + ramp  # the fade-out follows the sine's end: the whole sine is followed in time
     d = _group_delay_samples(preview, f)
     total = m + int(math.ceil(d))  # the target's fade-out ends d samples after r_pre's
-    params = np.array([o, a_pre, w, float(m), phase, float(ramp), final, a, d, 0.0])
+    q1, q2 = envelope_coefficients(preview, f, d)  # the fades' envelopes, passed in time to second order
+    p1, p2 = envelope_coefficients(preview, 0.0, d)  # and the fade-out's change of offset
+    params = np.array([o, a_pre, w, float(m), phase, float(ramp), final, a, d, float(n), q1.real, q1.imag,
+                       q2.real, q2.imag, p1.imag, p2.real])
+    for j0 in (0, n):  # the fades' corrections may swing a little beyond the sine's amplitude
+        pre = np.empty(ramp)
+        reference_kernel(KIND_PREVIEW_SINE, j0, params, _EMPTY, -math.inf, math.inf, 0, 0, np.empty(ramp), pre,
+                         np.empty(ramp, np.uint8))
+        out = np.flatnonzero((pre < lo) | (pre > hi))
+        if out.size:
+            i = int(out[0])
+            raise CommandError(
+                f"amplitude_um = {a} um at {f} Hz: with preview the pre-compensated sine's fade reaches "
+                f"{pre[i]:.4g} um at sample {j0 + i}, beyond the model's identified output range [{lo}, {hi}] um "
+                "(lower the amplitude, or send preview = false)")
     info = {"enabled": True, "advance_ms": 1e3 * phase / (2.0 * math.pi * f), "gain": gain,
             "phase_deg": math.degrees(phase), "amplitude_um": a_pre, "ramp_samples": ramp, "fade_delay_samples": d}
     return ReferenceProgram(KIND_PREVIEW_SINE, params, _EMPTY, total, final,
