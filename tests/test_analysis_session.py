@@ -505,7 +505,9 @@ def test_a_run_recorded_by_the_daemon_on_the_simulated_cantilever(tmp_path):
             step = send({"type": "step", "target_um": 10.0})
             wait_sample(step["sample"] + int(0.15 * FS))
             assert send({"type": "shaper", "name": "none"})["ok"]  # the paper's hysteresis test has no shaper
-            sine = send({"type": "sine", "amplitude_um": 5.0, "offset_um": 5.0, "frequency_hz": 2.0, "cycles": 2})
+            # and no preview (with it the shaped reference is the pre-compensated sine, not the reference)
+            sine = send({"type": "sine", "amplitude_um": 5.0, "offset_um": 5.0, "frequency_hz": 2.0, "cycles": 2,
+                         "preview": False})
             wait_sample(sine["sample"] + int(1.1 * FS))
             assert send({"type": "disarm"})["ok"]
     finally:
