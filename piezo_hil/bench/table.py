@@ -161,6 +161,7 @@ def _lab_rows(lab: dict[str, Any] | None) -> list[list[str]]:
     rows.append(["lab: router restart, launch -> telemetry of every rig s (worst)", _f(lab["reconnect_s"], ".2f"),
                  "-", f"router start-up {_f(lab['router_startup_s'], '.2f')}",
                  _f(_ratio(lab["reconnect_s"], lab["router_startup_s"]), ".2f"), "-"])
+    return rows
 
 
 def _console_rows(co: dict[str, Any] | None) -> list[list[str]]:
