@@ -66,16 +66,17 @@ def _fit_ei(zeta, v_tol=0.05):
 def test_registry_shaper_is_normalised_and_sorted(name):
     s = shaper(name, WN, ZETA)
     assert s.name == name
-    assert len(s.amplitudes) == SHAPERS[name].impulses == s.impulses
+    assert len(s.amplitudes) == s.impulses
+    assert SHAPERS[name].impulses in (None, s.impulses)  # None: the number is found by the design
     assert sum(s.amplitudes) == pytest.approx(1.0, abs=1e-12)
     assert s.times[0] == 0.0
     assert all(b > a for a, b in zip(s.times, s.times[1:]))
-    assert all(a > 0 for a in s.amplitudes)
+    assert all(a > 0 for a in s.amplitudes) or name == "um_zv"
     assert s.duration == s.times[-1]
     assert (s.omega_n, s.zeta) == (WN, ZETA)
 
 
-@pytest.mark.parametrize("name", [n for n in shaper_names() if n != "none"])
+@pytest.mark.parametrize("name", [n for n in shaper_names() if n not in ("none", "si", "robust")])
 @pytest.mark.parametrize("zeta", [0.0, ZETA, 0.1])
 def test_residual_vibration_at_design_point(name, zeta):
     s = shaper(name, WN, zeta)

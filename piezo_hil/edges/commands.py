@@ -34,6 +34,8 @@ from pydantic import (
 
 from piezo_hil.edges import strictjson
 from piezo_hil.errors import CommandError, validation_message
+from piezo_hil.numerics.shaper_robust import MAX_BAND_ZETA
+from piezo_hil.numerics.shaping import SHAPERS
 
 __all__ = [
     "Arm",
@@ -351,6 +353,10 @@ class ShaperCommand(_Command):
     ``omega_n_rad_s`` / ``zeta`` override the model's dynamics for the design, within
     :attr:`CommandLimits.shaper_omega_n_rad_s` and :attr:`CommandLimits.shaper_max_zeta`;
     the loop refuses a design lasting more than :attr:`CommandLimits.max_shaper_delay_s`.
+    ``robust`` and ``si`` take ``omega_band_percent`` (default 10, within [0, 50]) and
+    ``vibration_percent`` (default 1, within [0.1, 20]); ``robust`` also ``zeta_band``
+    (default ``[0.5, 2]`` times zeta, within (0, 10], its top times zeta at most 0.95).
+    Given to another shaper, an option is refused.
     """
 
     type: Literal["shaper"]
@@ -359,6 +365,16 @@ class ShaperCommand(_Command):
         None, gt=0, validation_alias=AliasChoices("omega_n_rad_s", "omega_n")
     )
     zeta: float | None = Field(None, ge=0, lt=1)
+    omega_band_percent: float | None = None
+    zeta_band: list[float] | None = None
+    vibration_percent: float | None = None
+
+    @property
+    def options(self) -> dict[str, Any]:
+        """The design options given (``robust``, ``si``), as :func:`piezo_hil.numerics.shaping.shaper` takes them."""
+        given = {"omega_band_percent": self.omega_band_percent, "vibration_percent": self.vibration_percent,
+                 "zeta_band": None if self.zeta_band is None else tuple(self.zeta_band)}
+        return {k: v for k, v in given.items() if v is not None}
 
     @model_validator(mode="after")
     def _known(self, info: ValidationInfo) -> ShaperCommand:
@@ -369,7 +385,32 @@ class ShaperCommand(_Command):
         error = shaper_mode_error(self.omega_n_rad_s, self.zeta, limits)
         if error is not None:
             raise ValueError(error)
+        error = _option_error(self.name, self.options, self.zeta, limits)
+        if error is not None:
+            raise ValueError(error)
         return self
+
+
+def _option_error(name: str, options: dict[str, Any], zeta: float | None, limits: CommandLimits) -> str | None:
+    """Why a shaper command's design options are refused (None: accepted); bounds from the registry."""
+    spec = SHAPERS.get(name)
+    allowed = {} if spec is None else spec.options
+    for key, value in options.items():
+        if key not in allowed:
+            takes = ", ".join(k for k in ("omega_band_percent", "zeta_band", "vibration_percent") if k in allowed)
+            return f"{key}: shaper {name!r} takes no {key} (its band options: {takes or 'none'})"
+        _, low, high = allowed[key]
+        if key == "zeta_band":
+            if len(value) != 2 or not low < value[0] <= value[1] <= high:
+                return (f"zeta_band = {list(value)} must be [low, high] factors of zeta with "
+                        f"{low:g} < low <= high <= {high:g}")
+            design_zeta = zeta if zeta is not None else (limits.dynamics[1] if limits.dynamics else None)
+            if design_zeta is not None and not value[1] * design_zeta <= MAX_BAND_ZETA:
+                return (f"zeta_band = {list(value)}: its top {value[1]:g} times zeta = {design_zeta:.4g} is "
+                        f"{value[1] * design_zeta:.4g}, above {MAX_BAND_ZETA:g} (the band must stay underdamped)")
+        elif not low <= value <= high:
+            return f"{key} = {value!r} % is outside [{low:g}, {high:g}] %"
+    return None
 
 
 class HysteresisCompensation(_Command):

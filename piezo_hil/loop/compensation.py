@@ -59,7 +59,7 @@ class Compensation:
         self.limiter = LimiterStage(lim.v_min, lim.v_max, lim.slew_v_per_s, fs,
                                     clamped_flag=T.FLAG_VOLTAGE_CLAMPED, slew_flag=T.FLAG_SLEW_LIMITED)
         comp = config.compensation
-        self.shaper_override = (comp.omega_n_rad_s, comp.zeta)
+        self.shaper_override = (comp.omega_n_rad_s, comp.zeta, {})  # the design mode and options in use
         self.hyst = comp.hysteresis_compensation
         self.transfer_n = max(1, int(round(comp.transfer_ms * fs / 1000.0)))
         self.install(model, model_path, None, 0)
@@ -83,15 +83,15 @@ class Compensation:
         self.refgen.start(hold_program(self.hold_ref), sample)
         self.command_limits, self.shaper_history = limits_for(self._config, model)
 
-    def stage_for(self, name: str, omega_n: float | None, zeta: float | None,
+    def stage_for(self, name: str, omega_n: float | None, zeta: float | None, options: dict | None = None,
                   model: CompensationModel | None = None) -> ShaperStage:
         """A shaper stage within the command bounds of ``model`` (default: the one in use); allocates,
         never on the loop thread. Raises as :func:`piezo_hil.loop.models.shaper_stage_for`."""
         if model is None:
             return shaper_stage_for(name, omega_n, zeta, self.model, self.command_limits, self.shaper_history,
-                                    self._fs)
+                                    self._fs, options)
         limits, history = limits_for(self._config, model)
-        return shaper_stage_for(name, omega_n, zeta, model, limits, history, self._fs)
+        return shaper_stage_for(name, omega_n, zeta, model, limits, history, self._fs, options)
 
     def rest_reference(self) -> float:
         """The reference the tracked actuator state rests at, within the reference range."""

@@ -191,7 +191,8 @@ def _apply_run_cut(loop: ControlLoop, cmd: RunStart | RunStop, prepared, k: int)
 
 
 def _prepare_shaper(loop: ControlLoop, cmd: ShaperCommand) -> ShaperStage:
-    return loop._comp.stage_for(cmd.name, cmd.omega_n_rad_s, cmd.zeta)  # the loop thread only swaps it in
+    # designed here (robust and si by optimisation, memoised): the loop thread only swaps it in
+    return loop._comp.stage_for(cmd.name, cmd.omega_n_rad_s, cmd.zeta, cmd.options)
 
 
 def _apply_shaper(loop: ControlLoop, cmd: ShaperCommand, stage: ShaperStage, k: int) -> dict[str, Any]:
@@ -201,7 +202,7 @@ def _apply_shaper(loop: ControlLoop, cmd: ShaperCommand, stage: ShaperStage, k: 
     else:
         stage.reset(loop._comp.hold_ref)
     loop._comp.shaper_stage = stage
-    loop._comp.shaper_override = (cmd.omega_n_rad_s, cmd.zeta)
+    loop._comp.shaper_override = (cmd.omega_n_rad_s, cmd.zeta, cmd.options)
     if loop._armed:  # bumpless: the compensator's input goes on from its last value
         loop._comp.bumpless(float(loop._cur[1][-1]))
     info = shaper_info(stage.shaper, stage)

@@ -14,6 +14,7 @@ from piezo_hil.edges.commands import shaper_mode_error
 from piezo_hil.edges.config import DaemonConfig
 from piezo_hil.errors import CommandError
 from piezo_hil.edges.modelfile import CompensationModel
+from piezo_hil.numerics.shaping import SHAPERS
 from piezo_hil.numerics.shaping import shaper
 from piezo_hil.numerics.shaping import shaper_names
 from piezo_hil.stages import ShaperStage
@@ -39,9 +40,13 @@ def limits_for(config: DaemonConfig, model: CompensationModel) -> tuple[CommandL
 
 
 def shaper_stage_for(name: str, omega_n: float | None, zeta: float | None, model: CompensationModel,
-                     limits: CommandLimits, history: int, fs: float) -> ShaperStage:
+                     limits: CommandLimits, history: int, fs: float, options: dict | None = None) -> ShaperStage:
     """Design a shaper within ``limits`` (``None``: the model's own ``omega_n`` / ``zeta``) and
     build its stage with ``history`` samples of input.
+
+    ``options`` are the command's design options (``robust``, ``si``); ``robust`` is designed
+    with the model's identified amplifier lag (``dynamics.amplifier_lag_s``; none if the file
+    has none). The designs are memoised, so the same model and options cost no second design.
 
     Raises
     ------
@@ -54,7 +59,12 @@ def shaper_stage_for(name: str, omega_n: float | None, zeta: float | None, model
     if error is not None:
         raise CommandError(error)
     dyn = model.dynamics
-    design = shaper(name, float(dyn.omega_n if omega_n is None else omega_n), float(dyn.zeta if zeta is None else zeta))
+    opts = dict(options or {})
+    spec = SHAPERS.get(name)
+    if spec is not None and "lag_s" in spec.options:
+        opts["lag_s"] = float(model.amplifier_lag_s or 0.0)
+    design = shaper(name, float(dyn.omega_n if omega_n is None else omega_n), float(dyn.zeta if zeta is None else zeta),
+                    **opts)
     if not design.duration <= limits.max_shaper_delay_s * (1.0 + 1e-9):  # the band's edge designs fit
         raise CommandError(
             f"shaper {name!r} at omega_n_rad_s = {design.omega_n!r}, zeta = {design.zeta!r} lasts "

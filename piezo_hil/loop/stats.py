@@ -10,7 +10,7 @@ import time
 from typing import TYPE_CHECKING, Any
 
 from piezo_hil.edges.modelfile import CompensationModel
-from piezo_hil.numerics.shaping import Shaper
+from piezo_hil.numerics.shaping import DesignedShaper, Shaper
 from piezo_hil.stages import ShaperStage
 from piezo_hil.loop.pacing import Pacing
 
@@ -69,6 +69,8 @@ def shaper_info(s: Shaper, stage: ShaperStage | None = None) -> dict[str, Any]:
                             "duration_s": s.duration}
     if stage is not None:
         info["delay_samples"] = int(stage.delays[-1])
+    if isinstance(s, DesignedShaper):  # an optimised design: what it was designed for and achieves
+        info["design"] = s.report()
     return info
 
 

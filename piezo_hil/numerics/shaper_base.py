@@ -11,6 +11,7 @@ import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from types import MappingProxyType
+from typing import Any
 
 import numpy as np
 
@@ -83,9 +84,10 @@ class ShaperSpec:
     name : str
         Registry key.
     builder : callable
-        ``builder(omega_n, zeta, **options) -> (amplitudes, times)``.
-    impulses : int
-        Number of impulses.
+        ``builder(omega_n, zeta, **options) -> (amplitudes, times)``, or a :class:`Shaper`
+        (the optimised designs, which carry figures of their own).
+    impulses : int or None
+        Number of impulses (None: found by the design, as for ``robust`` and ``si``).
     description : str
         One line, for listings.
     max_zeta : float
@@ -93,16 +95,17 @@ class ShaperSpec:
     zeta_inclusive : bool
         Whether ``zeta == max_zeta`` is allowed.
     options : mapping
-        ``{option: (default, low, high)}`` accepted keyword options with inclusive bounds.
+        ``{option: (default, low, high)}`` accepted keyword options with inclusive bounds; a
+        tuple default (``zeta_band``) takes a pair ``low < first <= second <= high``.
     """
 
     name: str
-    builder: Callable[..., tuple[Sequence[float], Sequence[float]]]
-    impulses: int
+    builder: Callable[..., tuple[Sequence[float], Sequence[float]] | Shaper]
+    impulses: int | None
     description: str
     max_zeta: float = 1.0
     zeta_inclusive: bool = False
-    options: Mapping[str, tuple[float, float, float]] = field(
+    options: Mapping[str, tuple[Any, float, float]] = field(
         default_factory=lambda: MappingProxyType({})
     )
 

@@ -16,7 +16,9 @@ Residual vibration of a sequence ``(A_i, t_i)`` on a mode ``(omega, zeta)`` (NOT
 with ``omega_d = omega*sqrt(1 - zeta**2)``: the amplitude of the vibration left after the
 last impulse relative to that of a single unit impulse.
 
-The ZV family and MZV are closed forms. The extra-insensitive (EI) shapers are solved
+The ZV family and MZV are closed forms; the unity-magnitude UM-ZV (``1, -1, 1``, a third of a
+period) is solved from its zero-vibration condition. ``robust`` and ``si`` are optimised
+(:mod:`~piezo_hil.numerics.shaper_robust`). The extra-insensitive (EI) shapers are solved
 numerically from their defining conditions (Singhose, Seering and Singer), starting from the
 exact undamped closed forms and continued in ``zeta``; the solutions agree with the
 published damped curve fits (used by Klipper) to about 1e-3.
@@ -28,6 +30,7 @@ import functools
 import math
 from collections.abc import Callable, Mapping, Sequence
 from types import MappingProxyType
+from typing import Any
 
 import numpy as np
 from scipy.optimize import root
@@ -37,10 +40,12 @@ from piezo_hil.numerics.shaper_base import Shaper, ShaperSpec
 from piezo_hil.numerics.shaper_base import check_mode as _check_mode
 from piezo_hil.numerics.shaper_discrete import DISCRETIZE_METHODS, MAX_DELAY_SAMPLES, discretize_shaper
 from piezo_hil.numerics.shaper_response import RobustnessBand, residual_vibration, robustness_band, sensitivity
+from piezo_hil.numerics.shaper_robust import DesignedShaper, robust_shaper, si_shaper
 
 __all__ = [
     "Shaper",
     "ShaperSpec",
+    "DesignedShaper",
     "RobustnessBand",
     "SHAPERS",
     "zv_family",
@@ -261,8 +266,46 @@ def _zv_builder(m: int) -> Callable[..., tuple[Sequence[float], Sequence[float]]
     return build
 
 
+@functools.lru_cache(maxsize=256)
+def _um_zv_normalised(zeta: float) -> tuple[float, float]:
+    """UM-ZV times ``(t2, t3)`` in undamped periods: ``1 - exp(s t2) + exp(s t3) = 0``,
+    ``s = 2 pi (zeta + j sqrt(1 - zeta^2))``, continued in ``zeta`` from the undamped ``(1/6, 1/3)``."""
+    def residual(x: np.ndarray, z: float) -> list[float]:
+        c = _vec(np.array([1.0, -1.0, 1.0]), np.array([0.0, x[0], x[1]]), 1.0, z)
+        return [c.real, c.imag]
+
+    x, z_cur, step = np.array([1.0 / 6.0, 1.0 / 3.0]), 0.0, 0.01
+    while z_cur < zeta:
+        z_next = min(zeta, z_cur + step)
+        sol = root(residual, x, args=(z_next,), method="hybr", options={"xtol": 1e-14})
+        if np.max(np.abs(residual(sol.x, z_next))) > 1e-11 or not 0.0 < sol.x[0] < sol.x[1]:
+            step /= 2.0
+            if step < 1e-5:
+                raise ModelError(f"um_zv design did not converge at zeta = {z_next!r}; use a smaller zeta")
+            continue
+        x, z_cur = sol.x, z_next
+    return float(x[0]), float(x[1])
+
+
+def _um_zv(omega_n: float, zeta: float) -> tuple[list[float], list[float]]:
+    t2, t3 = _um_zv_normalised(float(zeta))
+    period = 2.0 * math.pi / omega_n
+    return [1.0, -1.0, 1.0], [0.0, t2 * period, t3 * period]
+
+
+def _robust(omega_n: float, zeta: float, **options: Any) -> DesignedShaper:
+    return robust_shaper(omega_n, zeta, **options)
+
+
+def _si(omega_n: float, zeta: float, **options: Any) -> DesignedShaper:
+    return si_shaper(omega_n, zeta, **options)
+
+
 _EI_ZETA_MAX = 0.15
 _EI_OPTIONS = MappingProxyType({"vibration_tolerance": (0.05, 0.01, 0.10)})
+_BAND_OPTIONS = {"omega_band_percent": (10.0, 0.0, 50.0), "vibration_percent": (1.0, 0.1, 20.0)}
+_ROBUST_OPTIONS = MappingProxyType({**_BAND_OPTIONS, "zeta_band": ((0.5, 2.0), 0.0, 10.0),
+                                    "lag_s": (0.0, 0.0, 1.0), "lag_band_percent": (10.0, 0.0, 50.0)})
 
 SHAPERS: Mapping[str, ShaperSpec] = MappingProxyType(
     {
@@ -283,6 +326,14 @@ SHAPERS: Mapping[str, ShaperSpec] = MappingProxyType(
             "3hump_ei", _ei_builder("3hump_ei"), 5, "three-hump EI: three humps = tolerance",
             _EI_ZETA_MAX, True, _EI_OPTIONS,
         ),
+        "um_zv": ShaperSpec("um_zv", _um_zv, 3, "unity-magnitude negative ZV (1, -1, 1) over T/3 (Singhose)",
+                            0.3, True),
+        "si": ShaperSpec("si", _si, None, "specified insensitivity: V <= bound over an omega_n band (LP)",
+                         0.9, True, MappingProxyType(_BAND_OPTIONS)),
+        "robust": ShaperSpec(
+            "robust", _robust, None, "minimum-time over an omega_n, zeta and lag band, lag included (LP)",
+            0.45, True, _ROBUST_OPTIONS,
+        ),
     }
 )
 
@@ -292,25 +343,31 @@ def shaper_names() -> list[str]:
     return list(SHAPERS)
 
 
-def shaper(name: str, omega_n: float, zeta: float, **options: float) -> Shaper:
+def shaper(name: str, omega_n: float, zeta: float, **options: Any) -> Shaper:
     """Build a registry shaper for the mode ``(omega_n, zeta)``.
 
     Parameters
     ----------
     name : str
-        One of :func:`shaper_names`: ``none, zv, zvd, zvdd, mzv, ei, 2hump_ei, 3hump_ei``.
+        One of :func:`shaper_names`: ``none, zv, zvd, zvdd, mzv, ei, 2hump_ei, 3hump_ei, um_zv,
+        si, robust``.
     omega_n : float
         Design natural frequency in rad/s, > 0.
     zeta : float
-        Design damping ratio, in ``[0, spec.max_zeta)`` (``[0, 0.15]`` for the EI family).
+        Design damping ratio, in ``[0, spec.max_zeta)`` (``[0, 0.15]`` for the EI family,
+        ``[0, 0.3]`` for ``um_zv``, ``[0, 0.9]`` for ``si``, ``[0, 0.45]`` for ``robust``).
     **options
-        Only the EI family has one: ``vibration_tolerance`` (fraction, default 0.05,
-        within [0.01, 0.10]). Unknown options are rejected.
+        The EI family: ``vibration_tolerance`` (fraction, default 0.05, within [0.01, 0.10]).
+        ``si`` and ``robust``: ``omega_band_percent`` (default 10, [0, 50]) and
+        ``vibration_percent`` (default 1, [0.1, 20]); ``robust`` also ``zeta_band`` (default
+        ``(0.5, 2)``, within (0, 10]), ``lag_s`` (the amplifier's lag, s, default 0) and
+        ``lag_band_percent`` (default 10, [0, 50]). Unknown options are rejected.
 
     Returns
     -------
     Shaper
-        With ``omega_n`` and ``zeta`` recorded as the design mode.
+        With ``omega_n`` and ``zeta`` recorded as the design mode; a
+        :class:`~piezo_hil.numerics.shaper_robust.DesignedShaper` for ``si`` and ``robust``.
 
     Raises
     ------
@@ -333,13 +390,27 @@ def shaper(name: str, omega_n: float, zeta: float, **options: float) -> Shaper:
         if key not in spec.options:
             valid = ", ".join(spec.options) or "(none)"
             raise ModelError(f"shaper {name!r}: unknown option {key!r}; valid options: {valid}")
-        _, low, high = spec.options[key]
-        if (
-            isinstance(value, bool)
-            or not isinstance(value, (int, float, np.number))
-            or not low <= value <= high
-        ):
-            raise ModelError(f"shaper {name!r}: {key} = {value!r} is outside [{low}, {high}]")
-        kwargs[key] = float(value)
-    amps, times = spec.builder(float(omega_n), float(zeta), **kwargs)
+        default, low, high = spec.options[key]
+        kwargs[key] = _option(name, key, value, isinstance(default, tuple), low, high)
+    built = spec.builder(float(omega_n), float(zeta), **kwargs)
+    if isinstance(built, Shaper):
+        return built
+    amps, times = built
     return Shaper(name, tuple(amps), tuple(times), float(omega_n), float(zeta))
+
+
+def _is_number(value: Any) -> bool:
+    return not isinstance(value, bool) and isinstance(value, (int, float, np.number)) and math.isfinite(value)
+
+
+def _option(name: str, key: str, value: Any, pair: bool, low: float, high: float) -> Any:
+    """``value`` checked against an option's bounds (a pair: ``low < first <= second <= high``)."""
+    if not pair:
+        if not _is_number(value) or not low <= value <= high:
+            raise ModelError(f"shaper {name!r}: {key} = {value!r} is outside [{low}, {high}]")
+        return float(value)
+    ok = isinstance(value, (tuple, list)) and len(value) == 2 and all(_is_number(v) for v in value)
+    if not ok or not low < value[0] <= value[1] <= high:
+        raise ModelError(f"shaper {name!r}: {key} = {value!r} must be [low, high] with "
+                         f"{low} < low <= high <= {high}")
+    return (float(value[0]), float(value[1]))
