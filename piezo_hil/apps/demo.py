@@ -27,7 +27,7 @@ from piezo_hil.apps.identify import sine_drive
 from piezo_hil.apps.identify import step_drive
 from piezo_hil.edges.modelfile import CompensationModel
 from piezo_hil.edges.modelfile import save_model
-from piezo_hil.numerics.shaping import shaper as make_shaper
+from piezo_hil.apps import demo_robust
 from piezo_hil.stages import PIStage, ShaperStage
 
 __all__ = ["run_experiments", "identify_simulated", "format_table", "PAPER"]
@@ -47,7 +47,7 @@ PAPER = {
     },
 }
 
-STEP_SHAPERS = ("none", "zv", "zvd", "zvdd", "mzv", "ei", "2hump_ei", "3hump_ei")
+STEP_SHAPERS = ("none", "zv", "zvd", "zvdd", "mzv", "ei", "2hump_ei", "3hump_ei", "um_zv", "si", "robust")
 HARMONIC_SHAPERS = ("none", "zv", "zvd", "zvdd")
 _IMPULSES = {"none": 1, "zv": 2, "zvd": 3, "zvdd": 4}
 
@@ -86,7 +86,7 @@ class _SimCantilevers:
 
         Returns the voltage sequence and the measured deflection.
         """
-        sh = make_shaper(shaper_name, model.dynamics.omega_n, model.dynamics.zeta)
+        sh = demo_robust.design(shaper_name, model)  # robust: with the model's lag, as the loop designs it
         shaper = ShaperStage(sh, self.sample_rate_hz)
         inverse = PIStage.inverse_of(model.pi)
         lo, hi = model.output_range_um
@@ -159,7 +159,7 @@ def _steps(rig: _SimCantilevers, model: CompensationModel, fs: float, target_um:
     t = (np.arange(n) - k0) / fs
     rows = []
     for name in STEP_SHAPERS:
-        sh = make_shaper(name, model.dynamics.omega_n, model.dynamics.zeta)
+        sh = demo_robust.design(name, model)
         _, y = rig.compensated(ref, model, name)
         m = step_metrics(t[k0:], y[k0:], final=_tail_mean(y, int(0.02 * fs)))
         err = m.final - target_um  # the end of the hold (its last 20 ms) against the target
@@ -211,7 +211,8 @@ def run_experiments(sample_rate_hz: float = 20_000.0, seed: int = 1, out_dir: Pa
         ``after_percent``), ``tracking``, ``steps`` (list of ``shaper``,
         ``impulses``, ``overshoot_percent``, ``settling_time_ms``, ``final_um``, ``target_um``,
         ``final_error_um`` and ``final_error_percent``: the end of the hold against the target, %
-        of the step), ``harmonic``. ``tracking`` rows carry ``tracking_rms_percent`` and
+        of the step), ``harmonic``, ``robust_steps`` (:func:`piezo_hil.apps.demo_robust.robust_steps`:
+        zvd and robust with the truth's omega_n off by -10..+10 %, the model kept). ``tracking`` rows carry ``tracking_rms_percent`` and
         ``tracking_peak_percent``: the error against the reference, % of its range.
     """
     fs = float(sample_rate_hz)
@@ -238,6 +239,7 @@ def run_experiments(sample_rate_hz: float = 20_000.0, seed: int = 1, out_dir: Pa
         "tracking": [{k: v for k, v in r.items() if k != "traces"} for r in tracking],
         "steps": [{k: v for k, v in r.items() if k != "trace"} for r in steps],
         "harmonic": harmonic,
+        "robust_steps": demo_robust.robust_steps(model, fs, seed),
     }
     if out_dir is not None:
         out_dir = Path(out_dir)
@@ -284,4 +286,8 @@ def format_table(result: dict) -> str:
                      f"{s['settling_time_ms']:.2f}", ""))
         rows.append((f"step 15 um, {s['shaper']} ({s['impulses']} imp): final error vs target (%)", "",
                      f"{s['final_error_percent']:+.2f}", f"{s['final_error_um']:+.3f} um at the end of the hold"))
-    return text_table(rows[0], rows[1:], right_align=False)
+    text = text_table(rows[0], rows[1:], right_align=False)
+    if result.get("robust_steps"):
+        text += ("\n\n15 um steps with the truth's omega_n off, the model kept (+-45 V, 20 V per sample):\n"
+                 + demo_robust.format_robust(result["robust_steps"]))
+    return text
