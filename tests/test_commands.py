@@ -235,3 +235,49 @@ def test_absurd_references_are_refused_naming_field_value_and_bound(obj, match):
 )
 def test_references_at_the_edges_of_their_bounds_are_accepted(obj):
     assert parse(obj, RIG).type == obj["type"]
+
+
+# ----------------------------------------------------------------------------- robust and si design options (issue 12)
+
+BAND_RIG = CommandLimits.for_model((-15.0, 15.0), 3092.0, 0.029, 20_000.0,
+                                   shaper_names=("zvd", "si", "robust"))
+
+
+def test_robust_options_within_their_bounds_are_accepted_and_passed_on():
+    cmd = parse({"type": "shaper", "name": "robust", "omega_band_percent": 50, "zeta_band": [0.1, 10],
+                 "vibration_percent": 0.1}, BAND_RIG)
+    assert cmd.options == {"omega_band_percent": 50.0, "zeta_band": (0.1, 10.0), "vibration_percent": 0.1}
+    assert parse({"type": "shaper", "name": "robust"}, BAND_RIG).options == {}
+    assert parse({"type": "shaper", "name": "si", "omega_band_percent": 0, "vibration_percent": 20},
+                 BAND_RIG).options == {"omega_band_percent": 0.0, "vibration_percent": 20.0}
+
+
+@pytest.mark.parametrize("fields, match", [
+    ({"omega_band_percent": 50.5}, r"omega_band_percent = 50.5 % is outside \[0, 50\] %"),
+    ({"omega_band_percent": -1}, r"omega_band_percent = -1.0 % is outside \[0, 50\] %"),
+    ({"vibration_percent": 0.09}, r"vibration_percent = 0.09 % is outside \[0.1, 20\] %"),
+    ({"vibration_percent": 25}, r"vibration_percent = 25.0 % is outside \[0.1, 20\] %"),
+    ({"zeta_band": [0, 2]}, r"zeta_band = \[0.0, 2.0\] must be \[low, high\] factors of zeta with 0 < low <= high <= 10"),
+    ({"zeta_band": [2, 1]}, r"zeta_band = \[2.0, 1.0\] must be"),
+    ({"zeta_band": [1, 11]}, r"zeta_band = \[1.0, 11.0\] must be"),
+    ({"zeta_band": [1]}, r"zeta_band = \[1.0\] must be"),
+    ({"zeta": 0.2, "zeta_band": [0.5, 5]}, r"zeta_band = \[0.5, 5.0\]: its top 5 times zeta = 0.2 is 1, above 0.95"),
+    ({"zeta_band": "wide"}, r"zeta_band"),
+])
+def test_absurd_robust_options_are_refused_naming_field_value_and_bound(fields, match):
+    with pytest.raises(CommandError, match=r"shaper: " + match):
+        parse({"type": "shaper", "name": "robust", **fields}, BAND_RIG)
+
+
+def test_the_damping_band_is_bounded_by_the_models_zeta_when_the_command_gives_none():
+    # the model's zeta is 0.1: the band's top factor 10 reaches 1.0
+    with pytest.raises(CommandError, match=r"above 0.95"):
+        parse({"type": "shaper", "name": "robust", "zeta_band": [1, 10]},
+              CommandLimits.for_model((-15.0, 15.0), 3092.0, 0.1, 20_000.0, shaper_names=("robust",)))
+
+
+@pytest.mark.parametrize("name, field", [("zvd", "vibration_percent"), ("si", "zeta_band"), ("zvd", "omega_band_percent")])
+def test_options_a_shaper_does_not_take_are_refused(name, field):
+    value = [0.5, 2.0] if field == "zeta_band" else 5.0
+    with pytest.raises(CommandError, match=rf"shaper: {field}: shaper '{name}' takes no {field}"):
+        parse({"type": "shaper", "name": name, field: value}, BAND_RIG)

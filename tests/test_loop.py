@@ -840,3 +840,46 @@ def test_a_path_that_excites_the_resonance_faults_at_the_deflection_envelope():
     assert i_f <= first < i_f + N, "it faults in the block that crossed"
     assert np.max(np.abs(sig["deflection_um"])) < 100.0, "stopped well inside the sensor's range"
     assert np.all(sig["voltage_v"][-500:] == 0.0)
+
+
+# ----------------------------------------------------------------------------- robust and si shapers (issue 12)
+
+
+def test_robust_is_designed_with_the_model_lag_and_reported_in_the_reply_and_status():
+    import dataclasses
+
+    from piezo_hil.numerics import shaper_robust
+
+    model = dataclasses.replace(make_model(), amplifier_lag_s=0.395e-3)
+    loop, sink = make_loop({"compensation": {"shaper": "zvd"}}, model=model)
+    with running(loop):
+        send(loop, {"type": "arm"})
+        k0 = loop.sample
+        r = send(loop, {"type": "shaper", "name": "robust", "vibration_percent": 2.0})
+        assert r["ok"], r
+        info = r["shaper"]
+        expected = shaper("robust", 3092.0, 0.029, lag_s=0.395e-3, vibration_percent=2.0)
+        assert info["name"] == "robust" and info["duration_s"] == pytest.approx(expected.duration)
+        assert info["design"]["lag_s"] == 0.395e-3 and info["design"]["vibration_percent"] == 2.0
+        assert info["design"]["residual_percent"] == pytest.approx(expected.residual_percent)
+        assert info["design"]["settle_s"] == pytest.approx(expected.settle_s)
+        assert loop.status()["shaper"]["design"] == info["design"]
+        # the same model and options again: the memoised design, no second optimisation
+        misses = shaper_robust._robust_normalised.cache_info().misses
+        assert send(loop, {"type": "shaper", "name": "robust", "vibration_percent": 2.0})["ok"]
+        assert shaper_robust._robust_normalised.cache_info().misses == misses
+        assert_finite_and_armed(loop, sink, k0)
+
+
+def test_an_infeasible_or_too_long_robust_design_is_refused_and_the_loop_goes_on():
+    loop, sink = make_loop({"compensation": {"shaper": "zvd", "max_shaper_delay_ms": 2.5}})
+    with running(loop):
+        send(loop, {"type": "arm"})
+        k0 = loop.sample
+        r = send(loop, {"type": "shaper", "name": "robust", "omega_band_percent": 50, "vibration_percent": 0.1})
+        assert not r["ok"] and "robust: no design within 4 periods" in r["error"], r
+        r = send(loop, {"type": "shaper", "name": "robust", "omega_band_percent": 30})
+        assert not r["ok"] and "more than compensation.max_shaper_delay_ms = 2.5 ms" in r["error"], r
+        assert send(loop, {"type": "shaper", "name": "si", "omega_band_percent": 5, "vibration_percent": 5})["ok"]
+        assert loop.status()["shaper"]["name"] == "si"
+        assert_finite_and_armed(loop, sink, k0)

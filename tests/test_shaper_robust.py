@@ -68,7 +68,7 @@ def test_robust_is_shorter_than_any_feasible_design_one_grid_step_shorter(robust
     j_tail = int(math.ceil(tail / (dt / 2)))
     g = R._responses(r, z, t, np.arange(2 * (n + 1) + j_tail + 1) * dt / 2)
     rows = R._robust_rows(g, n - 1, j_tail)
-    worst, _ = R._minimax(rows, np.ones(rows.shape[0]), R.MAX_IMPULSE)
+    worst, _ = R._minimax(rows, np.ones(rows.shape[0]), R.MAX_IMPULSE, math.inf)
     assert worst > 0.01
 
 
@@ -99,7 +99,7 @@ def test_robust_without_lag_reduces_to_the_second_order_band():
     ({"zeta_band": (0.0, 2.0)}, r"zeta_band = \(0.0, 2.0\) must be \[low, high\]"),
     ({"zeta_band": (2.0, 1.0)}, r"zeta_band"),
     ({"lag_s": -1e-3}, r"lag_s = -0.001 is outside \[0.0, 1"),
-    ({"omega_band_percent": 50.0, "vibration_percent": 0.1}, r"no design within 4 periods .*\(best 0\.2"),
+    ({"omega_band_percent": 50.0, "vibration_percent": 0.1}, r"no design within 4 periods .*\(the longest leaves at least 0\.2"),
 ])
 def test_robust_refuses_bad_options_and_infeasible_bands(kwargs, match):
     with pytest.raises(ModelError, match=match):

@@ -155,11 +155,14 @@ def _responses(r, z, t, times: np.ndarray) -> np.ndarray:
     return np.stack([lagged_step(times, ri, zi, ti) for ri, zi, ti in zip(r, z, t)])
 
 
-def _minimax(rows: np.ndarray, rhs_scale: np.ndarray, upper: float) -> tuple[float, np.ndarray | None]:
+def _minimax(rows: np.ndarray, rhs_scale: np.ndarray, upper: float, give_up: float) -> tuple[float, np.ndarray | None]:
     """``min w`` s.t. ``rows @ a <= w * rhs_scale``, ``sum a = 1``, ``0 <= a <= upper``: ``(w, a)``.
 
     Cutting planes: solved on a subset of the rows, the most violated rows of the rest added
-    until none is violated (the optimum over every row, found on a few hundred of them).
+    until none is violated (the optimum over every row, found on a few hundred of them). A
+    subset's optimum is a lower bound of the whole one: above ``give_up`` it is returned at once
+    (with ``a = None``), so an infeasible length costs one small programme. Each step is a short
+    call, so the thread designing lets the loop's thread in often.
     """
     m, n = rows.shape
     active = np.zeros(m, dtype=bool)
@@ -169,6 +172,7 @@ def _minimax(rows: np.ndarray, rhs_scale: np.ndarray, upper: float) -> tuple[flo
     a_eq = np.ones((1, n + 1))
     a_eq[0, -1] = 0.0
     bounds = [(0.0, upper)] * n + [(0.0, None)]
+    w, a = math.inf, None
     for _ in range(50):
         sub = rows[active]
         res = linprog(cost, A_ub=np.hstack((sub, -rhs_scale[active, None])), b_ub=np.zeros(sub.shape[0]),
@@ -176,6 +180,8 @@ def _minimax(rows: np.ndarray, rhs_scale: np.ndarray, upper: float) -> tuple[flo
         if res.status != 0:
             return math.inf, None
         a, w = res.x[:-1], float(res.x[-1])
+        if w > give_up:
+            return w, None
         excess = rows @ a - w * rhs_scale
         bad = np.nonzero((excess > 1e-10) & ~active)[0]
         if bad.size == 0:
@@ -186,12 +192,20 @@ def _minimax(rows: np.ndarray, rhs_scale: np.ndarray, upper: float) -> tuple[flo
 
 def _robust_rows(g: np.ndarray, n: int, j_tail: int) -> np.ndarray:
     """Rows ``y - 1`` (``y`` the response to impulses ``0..n``) until ``j_tail`` samples after the
-    settling time (the last impulse), then ``1 - y`` from the settling time."""
+    settling time (the last impulse), then ``1 - y`` from the settling time; built plant by plant."""
     j_settle = _CHECK_POINTS * n
     j = np.arange(1, j_settle + j_tail)
     idx = j[:, None] - _CHECK_POINTS * np.arange(n + 1)[None, :]
-    y = np.where(idx >= 0, g[:, np.maximum(idx, 0)], 0.0) - 1.0  # (plants, j, k): y - 1 per unit impulse
-    return np.vstack((y.reshape(-1, n + 1), -y[:, j >= j_settle, :].reshape(-1, n + 1)))
+    neg = idx < 0
+    idx[neg] = 0
+    late = j >= j_settle
+    ups, lows = [], []
+    for gp in g:
+        y = gp[idx] - 1.0  # (j, k): y - 1 per unit impulse
+        y[neg] = -1.0
+        ups.append(y)
+        lows.append(-y[late])
+    return np.vstack(ups + lows)
 
 
 def _shortest(solve, n_max: int, v: float, start: int):
@@ -226,13 +240,13 @@ def _robust_normalised(zeta: float, lag: float, b: float, zband: tuple[float, fl
 
     def solve(n: int):
         rows = _robust_rows(g, n, j_tail)
-        return _minimax(rows, np.ones(rows.shape[0]), MAX_IMPULSE)
+        return _minimax(rows, np.ones(rows.shape[0]), MAX_IMPULSE, v)
 
     hi, best = _shortest(solve, n_max, v, GRID_PER_PERIOD)
     if hi is None:
         raise ModelError(
             f"robust: no design within {_ROBUST_PERIODS} periods keeps the residual under vibration_percent = "
-            f"{100 * v:g} % (best {100 * best[0]:.3g} %) over omega_n +-{100 * b:g} %, zeta_band = "
+            f"{100 * v:g} % (the longest leaves at least {100 * best[0]:.3g} %) over omega_n +-{100 * b:g} %, zeta_band = "
             f"{list(zband)}, lag +-{100 * lb:g} %; raise vibration_percent or narrow the band")
     amps = np.asarray(best[1])
     keep = amps > 1e-9
@@ -349,12 +363,12 @@ def _si_normalised(zeta: float, b: float, v: float):
 
     def solve(n: int):
         rows = _si_rows(zeta, ratios, n)
-        return _minimax(rows, np.full(rows.shape[0], inscribed), 1.0)
+        return _minimax(rows, np.full(rows.shape[0], inscribed), 1.0, v)
 
     hi, best = _shortest(solve, n_max, v, GRID_PER_PERIOD // 2)
     if hi is None:
         raise ModelError(f"si: no design within {_SI_PERIODS} periods keeps V under vibration_percent = "
-                         f"{100 * v:g} % over omega_n +-{100 * b:g} % (best {100 * best[0]:.3g} %)")
+                         f"{100 * v:g} % over omega_n +-{100 * b:g} % (the longest leaves at least {100 * best[0]:.3g} %)")
     amps = np.asarray(best[1])
     keep = amps > 1e-9
     times = np.arange(hi + 1)[keep] * 2.0 * math.pi / GRID_PER_PERIOD
