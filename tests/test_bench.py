@@ -104,6 +104,9 @@ def test_bench_stages_small(tmp_path):
     assert chk["python_plant_max_abs_diff_um"] < 1e-6
     assert chk["c_chain_max_abs_diff_v"] is None or chk["c_chain_max_abs_diff_v"] < 1e-9
     assert "zvdd" in r["stage_chain"] and "limiter" in r["stage_chain"]
+    ds = r["shaper_design_s"]
+    assert set(ds) == {"robust", "robust_cpu", "si", "si_cpu", "3hump_ei", "3hump_ei_cpu"}
+    assert all(v > 0 for v in ds.values()), ds
 
 
 def test_child_measure_reads_a_run(tmp_path):
@@ -135,6 +138,8 @@ def _full_result():
                      "long": {**run, "seconds_of_samples": 540.0}, "import_only_peak_rss_mb": 90.0,
                      "rss_growth": 0.0},
         "startup_s": 1.5, "startup": {"bare_zenoh_token_s": 0.5, "import_numba_s": 0.4},
+        "shaper_design_s": {"robust": 0.4, "robust_cpu": 0.35, "si": 0.2, "si_cpu": 0.2, "3hump_ei": 0.05,
+                            "3hump_ei_cpu": 0.05},
     }
 
 
@@ -142,7 +147,7 @@ def test_table_has_a_row_per_figure_and_verdicts():
     r = _full_result()
     table = B.format_table(r)
     for text in ("chain ns/sample", "plant ns/sample", "loop lateness p99", "throughput", "command reply p99",
-                 "bytes/sample", "analysis s per hour", "peak RSS", "startup"):
+                 "bytes/sample", "analysis s per hour", "peak RSS", "startup", "robust shaper design s"):
         assert text in table, text
     verdicts = [row[-1] for row in B._rows(r)]
     assert verdicts.count("FAIL") == 1  # the throughput below 1,000,000

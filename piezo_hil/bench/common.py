@@ -22,8 +22,10 @@ TARGETS = {
     "analysis_s_per_hour": 30.0,
     "analysis_rss_growth": 0.10,
     "startup_s": 3.0,
+    "robust_design_s": 1.0,
 }
-"""The targets of issue 5 (analysis memory: at most 10 % more for a run 3 times longer)."""
+"""The targets of issue 5 (analysis memory: at most 10 % more for a run 3 times longer) and issue 12
+(designing ``robust``)."""
 
 RAW_FLOAT32_BYTES_PER_SAMPLE = 4 * 4 + 1
 """Raw size of one sample: four float32 signals and one uint8 of flags (bytes)."""

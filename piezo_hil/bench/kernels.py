@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ctypes
+import math
 import shutil
 import subprocess
 import time
@@ -251,10 +252,34 @@ def bench_stages(workdir: Path, n_block: int = 1_000_000, n_python: int = 40_000
             "c_chain_max_abs_diff_v": c_diff,
             "python_plant_max_abs_diff_um": plant_diff,
         },
+        "shaper_design_s": _design_times(model, repeats=3),
         "stage_chain": (f"{design.name} shaper ({design.impulses} impulses, {sh.delays.shape[0]} taps after "
                         f"discretisation) -> PI inverse ({inv.n_operators} operators) -> limiter "
                         f"(range, slew); block size {n}; best of {repeats}"),
     }
+
+
+def _design_times(model, repeats: int) -> dict[str, float]:
+    """Seconds to design each optimised shaper for ``model`` with its memo cleared (best of
+    ``repeats``, wall and process CPU), beside the numerical 3-hump EI design as the baseline."""
+    from piezo_hil.numerics import shaper_robust, shaping
+
+    wn, zeta, lag = float(model.dynamics.omega_n), float(model.dynamics.zeta), float(model.amplifier_lag_s or 0.0)
+    jobs = {
+        "robust": (shaper_robust._robust_normalised, lambda: shaping.shaper("robust", wn, zeta, lag_s=lag)),
+        "si": (shaper_robust._si_normalised, lambda: shaping.shaper("si", wn, zeta)),
+        "3hump_ei": (shaping._ei_normalised, lambda: shaping.shaper("3hump_ei", wn, zeta)),
+    }
+    out: dict[str, float] = {}
+    for name, (memo, build) in jobs.items():
+        wall, cpu = math.inf, math.inf
+        for _ in range(repeats):
+            memo.cache_clear()
+            t, c = time.perf_counter(), time.process_time()
+            build()
+            wall, cpu = min(wall, time.perf_counter() - t), min(cpu, time.process_time() - c)
+        out[name], out[f"{name}_cpu"] = wall, cpu
+    return out
 
 
 def _sim_plant(fs: float, block_size: int):

@@ -30,6 +30,11 @@ def table_rows(r: dict[str, Any]) -> list[list[str]]:
     rows: list[list[str]] = []
     T = TARGETS
     st = r.get("stage_ns_per_sample")
+    ds = r.get("shaper_design_s")
+    if ds:
+        rows.append(["robust shaper design s (memo cleared; CPU)", f"{_f(ds['robust'], '.3f')} ({_f(ds['robust_cpu'], '.3f')})",
+                     f"< {T['robust_design_s']:g}", f"3hump_ei {_f(ds['3hump_ei'], '.3f')}, si {_f(ds['si'], '.3f')}",
+                     _f(_ratio(ds["robust"], ds["3hump_ei"]), ".1f") + "x", _verdict(ds["robust"] < T["robust_design_s"])])
     if st:
         ov = r["stage_call_overhead_us"]
         c = f", C {_f(st['c_chain'], '.1f')}" if st.get("c_chain") is not None else ""
