@@ -38,10 +38,11 @@ _LIMITS = (-45.0, 45.0, 20.0)  # the daemon's limiter: V, V, V per sample
 _PRE_S, _HOLD_S, _TAIL_S = 0.005, 0.12, 0.02
 
 
-def design(name: str, model: CompensationModel) -> Shaper:
+def design(name: str, model: CompensationModel, **options) -> Shaper:
     """The registry shaper ``name`` for ``model``, as the loop designs it (``robust``: with the
-    model's identified lag)."""
-    options = {"lag_s": float(model.amplifier_lag_s or 0.0)} if "lag_s" in SHAPERS[name].options else {}
+    model's identified lag); ``options`` are the shaper command's (``vibration_percent``, ...)."""
+    if "lag_s" in SHAPERS[name].options:
+        options = {"lag_s": float(model.amplifier_lag_s or 0.0), **options}
     return shaper(name, float(model.dynamics.omega_n), float(model.dynamics.zeta), **options)
 
 
@@ -109,10 +110,11 @@ def robust_steps(model: CompensationModel, fs: float, seed: int = 1,
     return rows
 
 
-def robustness_table(model: CompensationModel, fs: float, shapers: Iterable[str], seed: int = 1,
+def robustness_table(model: CompensationModel, fs: float, shapers: Iterable[str | Shaper], seed: int = 1,
                      omega_factors=(0.9, 1.0, 1.1), zeta_factors=(0.5, 1.0, 2.0),
                      lag_factors=(0.9, 1.0, 1.1)) -> list[dict]:
-    """Every shaper on every combination of the truth's factors (the issue's target box).
+    """Every shaper (a name, designed by :func:`design`, or a design) on every combination of the
+    truth's factors (the issue's target box).
 
     Returns
     -------
@@ -120,11 +122,11 @@ def robustness_table(model: CompensationModel, fs: float, shapers: Iterable[str]
         One per (shaper, omega, zeta, lag factor): the factors and :func:`truth_step`'s figures.
     """
     rows = []
-    for name in shapers:
-        sh = design(name, model)
+    for item in shapers:
+        sh = item if isinstance(item, Shaper) else design(item, model)
         for wf, zf, lf in itertools.product(omega_factors, zeta_factors, lag_factors):
             got = truth_step(model, sh, fs, omega_factor=wf, zeta_factor=zf, lag_factor=lf, seed=seed)
-            rows.append({"shaper": name, "omega_factor": wf, "zeta_factor": zf, "lag_factor": lf,
+            rows.append({"shaper": sh.name, "omega_factor": wf, "zeta_factor": zf, "lag_factor": lf,
                          "duration_ms": sh.duration * 1e3, **got})
     return rows
 
