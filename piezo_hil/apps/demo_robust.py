@@ -13,7 +13,8 @@ driver, and is measured with :func:`piezo_hil.analysis.step_metrics` against its
 from __future__ import annotations
 
 import itertools
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -54,8 +55,12 @@ def _truth_options(omega_factor: float, zeta_factor: float, lag_factor: float, s
 
 
 def truth_step(model: CompensationModel, sh: Shaper, fs: float, *, omega_factor: float = 1.0,
-               zeta_factor: float = 1.0, lag_factor: float = 1.0, seed: int = 1, target_um: float = 15.0) -> dict:
+               zeta_factor: float = 1.0, lag_factor: float = 1.0, seed: int = 1, target_um: float = 15.0,
+               compensator: Callable[[CompensationModel], Any] | None = None) -> dict:
     """One step on a simulated cantilever with the truth scaled by the factors.
+
+    ``compensator(model)`` builds the stage from the shaped reference to the commanded voltage
+    (``process(x, out)``); default the paper's PI inverse.
 
     Returns
     -------
@@ -72,7 +77,7 @@ def truth_step(model: CompensationModel, sh: Shaper, fs: float, *, omega_factor:
     shaped = np.empty(n)
     ShaperStage(sh, fs).process(np.clip(ref, lo, hi), shaped)
     vcmd = np.empty(n)
-    PIStage.inverse_of(model.pi).process(shaped, vcmd)
+    (PIStage.inverse_of(model.pi) if compensator is None else compensator(model)).process(shaped, vcmd)
     volt, flags = np.empty(n), np.zeros(n, np.uint8)
     LimiterStage(_LIMITS[0], _LIMITS[1], _LIMITS[2] * fs, fs).process(vcmd, volt, flags)
     drv = load_driver("sim", _truth_options(omega_factor, zeta_factor, lag_factor, seed))
@@ -112,9 +117,9 @@ def robust_steps(model: CompensationModel, fs: float, seed: int = 1,
 
 def robustness_table(model: CompensationModel, fs: float, shapers: Iterable[str | Shaper], seed: int = 1,
                      omega_factors=(0.9, 1.0, 1.1), zeta_factors=(0.5, 1.0, 2.0),
-                     lag_factors=(0.9, 1.0, 1.1)) -> list[dict]:
+                     lag_factors=(0.9, 1.0, 1.1), compensator=None) -> list[dict]:
     """Every shaper (a name, designed by :func:`design`, or a design) on every combination of the
-    truth's factors (the issue's target box).
+    truth's factors (the issue's target box); ``compensator`` as in :func:`truth_step`.
 
     Returns
     -------
@@ -125,7 +130,8 @@ def robustness_table(model: CompensationModel, fs: float, shapers: Iterable[str 
     for item in shapers:
         sh = item if isinstance(item, Shaper) else design(item, model)
         for wf, zf, lf in itertools.product(omega_factors, zeta_factors, lag_factors):
-            got = truth_step(model, sh, fs, omega_factor=wf, zeta_factor=zf, lag_factor=lf, seed=seed)
+            got = truth_step(model, sh, fs, omega_factor=wf, zeta_factor=zf, lag_factor=lf, seed=seed,
+                             compensator=compensator)
             rows.append({"shaper": sh.name, "omega_factor": wf, "zeta_factor": zf, "lag_factor": lf,
                          "duration_ms": sh.duration * 1e3, **got})
     return rows
