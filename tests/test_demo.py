@@ -110,3 +110,15 @@ def test_cli_json_and_plots(tmp_path, capsys, monkeypatch):
 def test_cli_rejects_bad_sample_rate(capsys):
     assert main(["demo", "--sample-rate", "500", "--no-plots"]) == 2
     assert "500" in capsys.readouterr().err
+
+
+def test_robust_steps_cover_both_shapers_and_every_omega_error(result):
+    rows = result["robust_steps"]
+    assert [(r["shaper"], r["omega_error_percent"]) for r in rows] == [
+        (s, e) for s in ("zvd", "robust") for e in (-10.0, -5.0, 0.0, 5.0, 10.0)]
+    for r in rows:
+        assert set(r) == {"shaper", "omega_error_percent", "overshoot_percent", "settling_time_ms", "peak_voltage_v"}
+        assert r["peak_voltage_v"] <= 45.0
+    worst = {s: max(r["settling_time_ms"] for r in rows if r["shaper"] == s) for s in ("zvd", "robust")}
+    assert worst["robust"] < worst["zvd"], worst  # zvd's omega -10 % corner is the slow one
+    assert "robust (" in format_table(result) and "omega -10 %" in format_table(result)
