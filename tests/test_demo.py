@@ -119,6 +119,7 @@ def test_robust_steps_cover_both_shapers_and_every_omega_error(result):
     for r in rows:
         assert set(r) == {"shaper", "omega_error_percent", "overshoot_percent", "settling_time_ms", "peak_voltage_v"}
         assert r["peak_voltage_v"] <= 45.0
-    worst = {s: max(r["settling_time_ms"] for r in rows if r["shaper"] == s) for s in ("zvd", "robust")}
-    assert worst["robust"] < worst["zvd"], worst  # zvd's omega -10 % corner is the slow one
+    robust = [r for r in rows if r["shaper"] == "robust"]
+    # the full chain, omega_n +-10 % (tools/robust_table.py on the shipped model: 0.99 % / 3.14 ms at worst)
+    assert max(r["overshoot_percent"] for r in robust) < 1.5 and max(r["settling_time_ms"] for r in robust) < 3.5, robust
     assert "robust (" in format_table(result) and "omega -10 %" in format_table(result)

@@ -23,18 +23,23 @@ CORNERS = [(0.9, 0.5, 0.9), (0.9, 0.5, 1.1), (1.1, 2.0, 1.1), (1.1, 0.5, 1.1)]
 
 
 @pytest.mark.parametrize("omega, zeta, lag", CORNERS)
-def test_robust_settles_fast_on_a_changed_truth_within_the_voltage_limits(model, omega, zeta, lag):
+def test_robust_on_the_full_chain_stays_within_its_measured_bounds(model, omega, zeta, lag):
+    """Measured over the whole box (tools/robust_table.py): worst 1.32 % / 3.25 ms, 40.2 V."""
     robust = D.truth_step(model, D.design("robust", model), FS, omega_factor=omega, zeta_factor=zeta,
                           lag_factor=lag)
     zvd = D.truth_step(model, D.design("zvd", model), FS, omega_factor=omega, zeta_factor=zeta, lag_factor=lag)
-    # measured (paper chain, model lag 0.483 ms against a truth of 0.356..0.435 ms): worst 1.32 % / 3.40 ms
-    assert robust["overshoot_percent"] < 1.5, robust
-    assert robust["settling_time_ms"] < 3.6, robust
+    assert robust["overshoot_percent"] < 1.0, robust  # 0.34 to 0.67 % at these corners
+    assert robust["settling_time_ms"] < 3.4, robust
     assert robust["peak_voltage_v"] <= 45.0 and robust["limited_samples"] == 0, robust
-    # never much worse than zvd, and far better where zvd is worst
-    assert robust["settling_time_ms"] < zvd["settling_time_ms"] + 0.3, (robust, zvd)
-    if (omega, zeta) == (0.9, 0.5):
-        assert robust["settling_time_ms"] < zvd["settling_time_ms"] / 2, (robust, zvd)
+    if omega == 0.9:  # where zvd overshoots beyond 1 %
+        assert zvd["overshoot_percent"] > 1.0 > robust["overshoot_percent"], (robust, zvd)
+
+
+def test_robust_on_the_paper_chain_settles_where_zvd_rings(model):
+    got = {name: D.truth_step(model, D.design(name, model), FS, omega_factor=0.9, zeta_factor=0.5, lag_factor=0.9,
+                              chain="paper") for name in ("zvd", "robust")}
+    assert got["robust"]["settling_time_ms"] < 3.6 < 2 * 3.6 < got["zvd"]["settling_time_ms"], got
+    assert got["robust"]["overshoot_percent"] < got["zvd"]["overshoot_percent"] / 2, got
 
 
 def test_robust_steps_rows_and_table(model):
@@ -42,7 +47,7 @@ def test_robust_steps_rows_and_table(model):
     assert [r["omega_error_percent"] for r in rows] == [-10.0, -5.0, 0.0, 5.0, 10.0]
     for r in rows:
         assert set(r) == {"shaper", "omega_error_percent", "overshoot_percent", "settling_time_ms", "peak_voltage_v"}
-        assert r["shaper"] == "robust" and r["overshoot_percent"] < 1.5 and r["settling_time_ms"] < 3.6
+        assert r["shaper"] == "robust" and r["overshoot_percent"] < 1.5 and r["settling_time_ms"] < 3.4
     text = D.format_robust(rows)
     assert "omega -10 %" in text and text.splitlines()[2].startswith("robust")
 

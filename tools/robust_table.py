@@ -1,51 +1,26 @@
 """The robustness table of issue 12: 15 um steps over the truth's omega_n, zeta and lag box, the model kept.
 
-    python tools/robust_table.py [--model configs/model_sim.json] [--chain paper|full]
+    python tools/robust_table.py [--model configs/model_sim.json] [--chain full|paper]
                                  [--shaper zvd --shaper robust --shaper robust:vibration_percent=0.7]
 
 Rows: every (omega_n, zeta, lag) factor of the truth; columns: the shapers (overshoot % / 2 %
-settling ms); then each shaper's worst case and peak voltage. ``--chain full`` puts the
-amplifier's lag model before the PI inverse and its exact inverse after it (the lag-aware
-chain), computed here with the model's ``amplifier_lag_s``.
+settling ms); then each shaper's worst case and peak voltage. ``--chain`` is the daemon's
+``compensation.chain`` (default ``full``: lag model -> PI inverse -> lag inverse).
 """
 
 from __future__ import annotations
 
 import argparse
-import math
-
-import numpy as np
 
 from piezo_hil.apps import demo_robust as D
 from piezo_hil.edges.modelfile import load_model
 from piezo_hil.formatting import text_table
-from piezo_hil.stages import PIStage
-
-
-class _LagAware:
-    """Shaped reference -> lag model -> PI inverse -> exact lag inverse (per sample, as the fused chain)."""
-
-    def __init__(self, model, fs: float) -> None:
-        self.pi = PIStage.inverse_of(model.pi)
-        self.b = -math.expm1(-1.0 / (fs * float(model.amplifier_lag_s)))
-
-    def process(self, x: np.ndarray, out: np.ndarray) -> None:
-        w, y = np.empty_like(x), 0.0
-        for k in range(x.shape[0]):
-            y += self.b * (x[k] - y)
-            w[k] = y
-        u = np.empty_like(x)
-        self.pi.process(w, u)
-        prev = 0.0
-        for k in range(x.shape[0]):
-            out[k] = prev + (u[k] - prev) / self.b
-            prev = u[k]
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--model", default="configs/model_sim.json")
-    p.add_argument("--chain", choices=("paper", "full"), default="paper")
+    p.add_argument("--chain", choices=("paper", "full"), default="full")
     p.add_argument("--shaper", action="append", help="name[:option=value,...] (default zvd and robust)")
     p.add_argument("--sample-rate", type=float, default=20_000.0)
     a = p.parse_args()
@@ -56,10 +31,9 @@ def main() -> None:
         name, _, opts = spec.partition(":")
         options = {k: float(v) for k, v in (o.split("=") for o in opts.split(",") if o)}
         designs.append((spec, D.design(name, model, **options)))
-    comp = (lambda m: _LagAware(m, fs)) if a.chain == "full" else None
     cells: dict[tuple, dict] = {}
     for spec, sh in designs:
-        for r in D.robustness_table(model, fs, [sh], compensator=comp):
+        for r in D.robustness_table(model, fs, [sh], chain=a.chain):
             cells[(spec, r["omega_factor"], r["zeta_factor"], r["lag_factor"])] = r
     keys = sorted({k[1:] for k in cells})
     body = [(f"omega x{w:g}, zeta x{z:g}, lag x{l:g}",

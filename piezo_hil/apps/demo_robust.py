@@ -2,8 +2,8 @@
 
 The model is identified once (by :mod:`piezo_hil.apps.demo`) and kept; the simulator's truth is
 changed (``omega_n``, ``zeta``, the amplifier's lag), as a rig drifts from its calibration. Each
-step runs shaper -> PI inverse -> the daemon's limiter (+-45 V, 20 V per sample) -> the sim
-driver, and is measured with :func:`piezo_hil.analysis.step_metrics` against its final value
+step runs shaper -> the daemon's compensator (``full``: lag model, PI inverse, lag inverse; or
+``paper``) -> its limiter (+-45 V, 20 V per sample) -> the sim driver, and is measured with :func:`piezo_hil.analysis.step_metrics` against its final value
 (the mean of the last 20 ms).
 
 :func:`robust_steps` is the demo's ``robust_steps`` (omega_n errors -10, -5, 0, +5, +10 %);
@@ -13,8 +13,7 @@ driver, and is measured with :func:`piezo_hil.analysis.step_metrics` against its
 from __future__ import annotations
 
 import itertools
-from collections.abc import Callable, Iterable, Sequence
-from typing import Any
+from collections.abc import Iterable, Sequence
 
 import numpy as np
 
@@ -22,7 +21,8 @@ from piezo_hil.analysis import step_metrics
 from piezo_hil.edges.modelfile import CompensationModel
 from piezo_hil.formatting import text_table
 from piezo_hil.numerics.shaping import SHAPERS, Shaper, shaper
-from piezo_hil.stages import LimiterStage, PIStage, ShaperStage
+from piezo_hil.loop.models import build_chains
+from piezo_hil.stages import LimiterStage, ShaperStage
 
 __all__ = ["ROBUST_SHAPERS", "OMEGA_ERRORS_PERCENT", "TRUTH", "design", "truth_step", "robust_steps",
            "robustness_table", "format_robust"]
@@ -56,11 +56,11 @@ def _truth_options(omega_factor: float, zeta_factor: float, lag_factor: float, s
 
 def truth_step(model: CompensationModel, sh: Shaper, fs: float, *, omega_factor: float = 1.0,
                zeta_factor: float = 1.0, lag_factor: float = 1.0, seed: int = 1, target_um: float = 15.0,
-               compensator: Callable[[CompensationModel], Any] | None = None) -> dict:
+               chain: str = "full") -> dict:
     """One step on a simulated cantilever with the truth scaled by the factors.
 
-    ``compensator(model)`` builds the stage from the shaped reference to the commanded voltage
-    (``process(x, out)``); default the paper's PI inverse.
+    ``chain`` is the daemon's ``compensation.chain``: ``"full"`` (lag model -> PI inverse -> lag
+    inverse, the linear part ``robust`` is designed for) or ``"paper"`` (PI inverse only).
 
     Returns
     -------
@@ -77,7 +77,7 @@ def truth_step(model: CompensationModel, sh: Shaper, fs: float, *, omega_factor:
     shaped = np.empty(n)
     ShaperStage(sh, fs).process(np.clip(ref, lo, hi), shaped)
     vcmd = np.empty(n)
-    (PIStage.inverse_of(model.pi) if compensator is None else compensator(model)).process(shaped, vcmd)
+    build_chains(model, fs).compensators[(chain, True)].process(shaped, vcmd)
     volt, flags = np.empty(n), np.zeros(n, np.uint8)
     LimiterStage(_LIMITS[0], _LIMITS[1], _LIMITS[2] * fs, fs).process(vcmd, volt, flags)
     drv = load_driver("sim", _truth_options(omega_factor, zeta_factor, lag_factor, seed))
@@ -97,8 +97,9 @@ def truth_step(model: CompensationModel, sh: Shaper, fs: float, *, omega_factor:
 
 
 def robust_steps(model: CompensationModel, fs: float, seed: int = 1,
-                 shapers: Sequence[str] = ROBUST_SHAPERS) -> list[dict]:
-    """The demo's ``robust_steps``: each shaper over omega_n errors of the truth -10..+10 %.
+                 shapers: Sequence[str] = ROBUST_SHAPERS, chain: str = "full") -> list[dict]:
+    """The demo's ``robust_steps``: each shaper over omega_n errors of the truth -10..+10 %, on the
+    daemon's default chain.
 
     Returns
     -------
@@ -109,7 +110,7 @@ def robust_steps(model: CompensationModel, fs: float, seed: int = 1,
     for name in shapers:
         sh = design(name, model)
         for err in OMEGA_ERRORS_PERCENT:
-            got = truth_step(model, sh, fs, omega_factor=1.0 + err / 100.0, seed=seed)
+            got = truth_step(model, sh, fs, omega_factor=1.0 + err / 100.0, seed=seed, chain=chain)
             rows.append({"shaper": name, "omega_error_percent": err, "overshoot_percent": got["overshoot_percent"],
                          "settling_time_ms": got["settling_time_ms"], "peak_voltage_v": got["peak_voltage_v"]})
     return rows
@@ -117,9 +118,9 @@ def robust_steps(model: CompensationModel, fs: float, seed: int = 1,
 
 def robustness_table(model: CompensationModel, fs: float, shapers: Iterable[str | Shaper], seed: int = 1,
                      omega_factors=(0.9, 1.0, 1.1), zeta_factors=(0.5, 1.0, 2.0),
-                     lag_factors=(0.9, 1.0, 1.1), compensator=None) -> list[dict]:
+                     lag_factors=(0.9, 1.0, 1.1), chain: str = "full") -> list[dict]:
     """Every shaper (a name, designed by :func:`design`, or a design) on every combination of the
-    truth's factors (the issue's target box); ``compensator`` as in :func:`truth_step`.
+    truth's factors (the issue's target box); ``chain`` as in :func:`truth_step`.
 
     Returns
     -------
@@ -131,7 +132,7 @@ def robustness_table(model: CompensationModel, fs: float, shapers: Iterable[str 
         sh = item if isinstance(item, Shaper) else design(item, model)
         for wf, zf, lf in itertools.product(omega_factors, zeta_factors, lag_factors):
             got = truth_step(model, sh, fs, omega_factor=wf, zeta_factor=zf, lag_factor=lf, seed=seed,
-                             compensator=compensator)
+                             chain=chain)
             rows.append({"shaper": sh.name, "omega_factor": wf, "zeta_factor": zf, "lag_factor": lf,
                          "duration_ms": sh.duration * 1e3, **got})
     return rows
