@@ -104,7 +104,11 @@ def test_bench_stages_small(tmp_path):
     assert chk["python_plant_max_abs_diff_um"] < 1e-6
     assert chk["c_chain_max_abs_diff_v"] is None or chk["c_chain_max_abs_diff_v"] < 1e-9
     assert "zvdd" in r["stage_chain"] and "limiter" in r["stage_chain"]
-    ds = r["shaper_design_s"]
+
+
+
+def test_bench_shapers_times_every_design(tmp_path):
+    ds = B.bench_shapers(tmp_path, repeats=1)["shaper_design_s"]
     assert set(ds) == {"robust", "robust_cpu", "si", "si_cpu", "3hump_ei", "3hump_ei_cpu"}
     assert all(v > 0 for v in ds.values()), ds
 

@@ -9,6 +9,8 @@ Parts (``--only NAME``):
   the loop) and the simulated plant in ns/sample, in one large block and per 20-sample
   block (the call overhead separately), against a straightforward per-sample Python chain
   (checked to give the same numbers) and, when a C compiler exists, the same chain in C.
+- ``shapers``: designing ``robust`` (with the model's lag) and ``si`` for the configured model,
+  memo cleared, wall and CPU seconds; baseline: the numerical 3-hump EI design.
 - ``loop``: ``piezo-hil serve`` in real time (20 kHz, 1 ms blocks, armed, recording) for
   ``--seconds``: lost samples and block lateness from the daemon's own statistics, against
   a bare sleep-until-deadline loop with the same pacing, run for half the time before and
@@ -46,7 +48,7 @@ from __future__ import annotations
 
 
 from piezo_hil.bench.common import PARTS, RAW_FLOAT32_BYTES_PER_SAMPLE, TARGETS
-from piezo_hil.bench.kernels import C_SOURCE, bench_stages, c_chain, python_chain
+from piezo_hil.bench.kernels import C_SOURCE, bench_shapers, bench_stages, c_chain, python_chain
 from piezo_hil.bench.realtime import bare_loop, bench_latency, bench_loop, bench_startup, binned_lateness_us
 from piezo_hil.bench.runs import bench_analysis, bench_recording, bench_throughput, child_measure
 from piezo_hil.bench.suite import run_parts
@@ -63,6 +65,7 @@ __all__ = [
     "bare_loop",
     "binned_lateness_us",
     "bench_stages",
+    "bench_shapers",
     "bench_loop",
     "bench_throughput",
     "bench_latency",

@@ -9,7 +9,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-PARTS = ("stages", "loop", "throughput", "latency", "recording", "analysis", "startup")
+PARTS = ("stages", "shapers", "loop", "throughput", "latency", "recording", "analysis", "startup")
 """Part names accepted by ``--only``, in the order they run."""
 
 TARGETS = {

@@ -252,11 +252,17 @@ def bench_stages(workdir: Path, n_block: int = 1_000_000, n_python: int = 40_000
             "c_chain_max_abs_diff_v": c_diff,
             "python_plant_max_abs_diff_um": plant_diff,
         },
-        "shaper_design_s": _design_times(model, repeats=3),
         "stage_chain": (f"{design.name} shaper ({design.impulses} impulses, {sh.delays.shape[0]} taps after "
                         f"discretisation) -> PI inverse ({inv.n_operators} operators) -> limiter "
                         f"(range, slew); block size {n}; best of {repeats}"),
     }
+
+
+def bench_shapers(workdir: Path, repeats: int = 3) -> dict[str, Any]:
+    """Part ``shapers``: seconds to design ``robust`` and ``si`` for the configured model (issue 12: < 1 s)."""
+    from piezo_hil.edges.modelfile import load_model
+
+    return {"shaper_design_s": _design_times(load_model(_config().model), repeats)}
 
 
 def _design_times(model, repeats: int) -> dict[str, float]:

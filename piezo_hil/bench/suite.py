@@ -9,7 +9,7 @@ from typing import Any, Callable, Iterable
 
 from piezo_hil.bench import harness, runs
 from piezo_hil.bench.common import PARTS, TARGETS, _log
-from piezo_hil.bench.kernels import bench_stages
+from piezo_hil.bench.kernels import bench_shapers, bench_stages
 from piezo_hil.bench.realtime import bench_latency, bench_loop, bench_startup
 from piezo_hil.bench.runs import bench_analysis, bench_recording, bench_throughput
 
@@ -46,6 +46,7 @@ def run_parts(parts: Iterable[str], *, seconds: float = 60.0, long_s: float = 54
     result: dict[str, Any] = {}
     jobs: dict[str, Callable[[], dict[str, Any]]] = {
         "stages": lambda: bench_stages(workdir),
+        "shapers": lambda: bench_shapers(workdir),
         "loop": lambda: bench_loop(workdir, seconds),
         "throughput": lambda: bench_throughput(workdir),
         "latency": lambda: bench_latency(workdir, commands),
