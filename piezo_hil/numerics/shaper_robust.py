@@ -44,7 +44,8 @@ __all__ = ["DesignedShaper", "robust_shaper", "si_shaper", "robust_residual", "G
            "MAX_IMPULSE", "MAX_BAND_ZETA"]
 
 GRID_PER_PERIOD = 32
-"""Impulse-time grid: this many points per undamped design period (63 us at 492 Hz)."""
+"""Impulse-time grid: this many points per undamped design period (63 us at 492 Hz); a ``robust``
+search longer than 192 points (a lag of more than about 1.9 design periods) spreads 192 over it."""
 
 MAX_IMPULSE = 0.5
 """Largest impulse of a ``robust`` design (fraction of the step): a 40 V step's biggest jump
@@ -57,6 +58,7 @@ underdamped response."""
 _ROBUST_PERIODS = 4  # longest robust design searched, design periods
 _SI_PERIODS = 6
 _CHECK_POINTS = 2  # response samples per impulse-grid step
+_MAX_GRID = 192  # impulse-grid points a robust search spans at most
 
 
 @dataclass(frozen=True)
@@ -230,13 +232,17 @@ def _shortest(solve, n_max: int, v: float, start: int):
 @functools.lru_cache(maxsize=128)
 def _robust_normalised(zeta: float, lag: float, b: float, zband: tuple[float, float], lb: float, v: float):
     """``(amplitudes, times, settle, worst %)`` in normalised time (``omega_n = 1``)."""
-    dt = 2.0 * math.pi / GRID_PER_PERIOD
-    h = dt / _CHECK_POINTS
     r, z, t = _plants(zeta, lag, b, zband, lb, fine=False)
-    n_max = _ROBUST_PERIODS * GRID_PER_PERIOD
+    # the search reaches 4 design periods beyond the lag's own settling (8 time constants), on at
+    # most _MAX_GRID points: a lag-dominated design gets a coarser grid, not a larger programme
+    reach = _ROBUST_PERIODS * 2.0 * math.pi + 8.0 * float(t.max())
+    dt = max(2.0 * math.pi / GRID_PER_PERIOD, reach / _MAX_GRID)
+    h = dt / _CHECK_POINTS
+    n_max = math.ceil(reach / dt)
     tail = 2.0 * math.pi / (1.0 - b) + 4.0 * float(t.max())  # a period of the slowest mode and the lag's decay
     j_tail = int(math.ceil(tail / h))
     g = _responses(r, z, t, np.arange(_CHECK_POINTS * n_max + j_tail + 1) * h)
+    longest = f"{n_max * dt / (2.0 * math.pi):.3g} periods"
 
     def solve(n: int):
         rows = _robust_rows(g, n, j_tail)
@@ -245,7 +251,7 @@ def _robust_normalised(zeta: float, lag: float, b: float, zband: tuple[float, fl
     hi, best = _shortest(solve, n_max, v, GRID_PER_PERIOD)
     if hi is None:
         raise ModelError(
-            f"robust: no design within {_ROBUST_PERIODS} periods keeps the residual under vibration_percent = "
+            f"robust: no design within {longest} keeps the residual under vibration_percent = "
             f"{100 * v:g} % (the longest leaves at least {100 * best[0]:.3g} %) over omega_n +-{100 * b:g} %, zeta_band = "
             f"{list(zband)}, lag +-{100 * lb:g} %; raise vibration_percent or narrow the band")
     amps = np.asarray(best[1])
@@ -320,8 +326,8 @@ def robust_shaper(omega_n: float, zeta: float, lag_s: float = 0.0, *, omega_band
     Raises
     ------
     ModelError
-        For an argument out of its bound, or when no design within 4 design periods meets the
-        bound (the message gives the best one found).
+        For an argument out of its bound, or when no design within 4 design periods plus 8 lag
+        time constants meets the bound (the message gives the lower bound found).
 
     Examples
     --------
