@@ -181,7 +181,10 @@ def test_accepted_commands_keep_every_signal_finite_and_bounded(sequence):
     w = sink.worst
     assert w["voltage_v"] <= V_MAX, (w, replies)
     assert w["slew_v"] <= SLEW / FS * (1 + 1e-12), (w, replies)
-    assert w["shaped_um"] <= max(abs(LO), abs(HI)) * (1 + 1e-9), (w, replies)
+    # the shaped reference is a weighted sum of references in the range: within it for positive
+    # impulses, within sum |A_i| times it for um_zv (1, -1, 1); the limiter bounds the voltage anyway
+    gain = 3.0 if any(obj.get("name") == "um_zv" and ok for obj, ok, _ in replies) else 1.0
+    assert w["shaped_um"] <= gain * max(abs(LO), abs(HI)) * (1 + 1e-9), (w, replies)
     assert w["deflection_um"] <= DEFLECTION_BOUND, (w, replies)
     refused = [r for r in replies if not r[1]]
     for obj, _, error in refused:  # only what the loop may refuse: state, or a design it cannot build
