@@ -94,7 +94,9 @@ def test_cli_json_and_plots(tmp_path, capsys, monkeypatch):
                         lambda fs, seed, out: run_experiments(fs, seed, out, harmonic_points=4))
     assert main(["demo", "--json", "--out", str(tmp_path)]) == 0
     data = json.loads(capsys.readouterr().out)
-    assert set(data) >= {"steps", "hysteresis"}
+    assert set(data) >= {"steps", "hysteresis", "identification", "tracking", "harmonic", "accuracy", "creep"}
+    assert {r["model"] for r in data["accuracy"]} == {"paper", "full"}
+    assert set(data["creep"]) == {"hold_s", "drift_percent_uncompensated", "drift_percent_compensated"}
     assert set(data["hysteresis"]) >= {"before_percent", "after_percent"}
     for s in data["steps"]:
         assert set(s) >= {"shaper", "impulses", "overshoot_percent", "settling_time_ms", "final_um",
@@ -103,7 +105,7 @@ def test_cli_json_and_plots(tmp_path, capsys, monkeypatch):
         for label in ("uncompensated", "compensated"):
             assert set(row[label]) >= {"hysteresis_percent", "tracking_rms_um", "tracking_peak_um",
                                        "tracking_rms_percent", "tracking_peak_percent"}
-    for name in ("fig09_hysteresis.png", "fig11_steps.png", "fig12_harmonic.png", "model.json"):
+    for name in ("fig09_hysteresis.png", "fig11_steps.png", "fig12_harmonic.png", "model.json", "model_full.json"):
         assert (tmp_path / name).stat().st_size > 1000
 
 
@@ -123,3 +125,13 @@ def test_robust_steps_cover_both_shapers_and_every_omega_error(result):
     # the full chain, omega_n +-10 % (tools/robust_table.py on the shipped model: 0.99 % / 3.14 ms at worst)
     assert max(r["overshoot_percent"] for r in robust) < 1.5 and max(r["settling_time_ms"] for r in robust) < 3.5, robust
     assert "robust (" in format_table(result) and "omega -10 %" in format_table(result)
+
+
+def test_preview_tracking_rows_beside_the_papers(result):
+    rows = result["tracking_preview"]
+    assert [r["frequency_hz"] for r in rows] == [1.0, 10.0, 50.0, 100.0, 150.0]
+    for r in rows:
+        assert r["rms_error_percent"] < r["rms_error_percent_without_preview"] + 0.01, r
+    fifty = rows[2]
+    assert fifty["rms_error_percent"] < fifty["rms_error_percent_without_preview"] / 8, fifty
+    assert "rms err in time (% of range)" in format_table(result)

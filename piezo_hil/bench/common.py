@@ -9,12 +9,13 @@ from typing import Any, Callable
 
 import numpy as np
 
-PARTS = ("stages", "shapers", "loop", "throughput", "latency", "recording", "analysis", "startup")
+PARTS = ("stages", "shapers", "loop", "throughput", "latency", "recording", "analysis", "startup", "lab", "console")
 """Part names accepted by ``--only``, in the order they run."""
 
 TARGETS = {
     "chain_ns": 25.0,
     "plant_ns": 40.0,
+    "full_chain_ns": 60.0,  # issue 11: the chain with the new stages, one block
     "loop_p99_margin_us": 100.0,
     "lost_samples": 0,
     "throughput_samples_per_s": 1_000_000.0,
@@ -22,10 +23,17 @@ TARGETS = {
     "analysis_s_per_hour": 30.0,
     "analysis_rss_growth": 0.10,
     "startup_s": 3.0,
+    "lab_command_p99_ms": 5.0,
+    "lab_completeness": 1.0,
+    "lab_restart_lost_samples": 0,
+    "console_cpu_percent": 15.0,
+    "console_latency_p99_ms": 150.0,
+    "console_frames_per_s": 20.0,
     "robust_design_s": 1.0,
 }
-"""The targets of issue 5 (analysis memory: at most 10 % more for a run 3 times longer) and issue 12
-(designing ``robust``)."""
+"""The targets of issue 5 (analysis memory: at most 10 % more for a run 3 times longer), issue 11's full chain,
+issue 13's console (CPU % of one core, sample-to-screen p99, frames a second) and issue 14 (``lab_*``: through
+the router), issue 12 (designing ``robust``)."""
 
 RAW_FLOAT32_BYTES_PER_SAMPLE = 4 * 4 + 1
 """Raw size of one sample: four float32 signals and one uint8 of flags (bytes)."""

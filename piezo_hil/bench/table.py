@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from typing import Any
 
 from piezo_hil.formatting import format_number, text_table
@@ -42,12 +43,23 @@ def table_rows(r: dict[str, Any]) -> list[list[str]]:
                      f"Python {_f(st['python_chain'], '.0f')}{c}",
                      _f(_ratio(st["python_chain"], st["chain"]), ".0f") + "x",
                      _verdict(st["chain"] < T["chain_ns"])])
+        if st.get("full_chain") is not None:
+            cf = st.get("c_full_chain")
+            rows.append(["full chain ns/sample (one block)", _f(st["full_chain"], ".1f"), f"<= {T['full_chain_ns']:g}",
+                         f"C {_f(cf, '.1f')}", _f(_ratio(st["full_chain"], cf), ".2f") + "x",
+                         _verdict(st["full_chain"] <= T["full_chain_ns"])])
+            rows.append(["  tracker ns/sample (lag, PI, P, creep)", _f(st["full_chain_tracker"], ".1f"), "-", "-", "-",
+                         "-"])
         rows.append(["chain ns/sample (20-sample blocks)", _f(st["chain_block20"], ".1f"), "-",
                      f"call {_f(ov['per_stage_call'], '.2f')} us x3/block", "-", "-"])
         if ov.get("loop_chain_fused_block") is not None:
             rows.append(["loop chain us/block (ref->...->tracker, fused)", _f(ov["loop_chain_fused_block"], ".2f"),
                          "-", f"stage by stage {_f(ov['loop_chain_separate_block'], '.2f')}",
                          _f(_ratio(ov["loop_chain_fused_block"], ov["loop_chain_separate_block"]), ".2f"), "-"])
+        if ov.get("loop_full_chain_fused_block") is not None:
+            rows.append(["loop full chain us/block (fused)", _f(ov["loop_full_chain_fused_block"], ".2f"), "-",
+                         f"paper's {_f(ov.get('loop_chain_fused_block'), '.2f')}",
+                         _f(_ratio(ov["loop_full_chain_fused_block"], ov.get("loop_chain_fused_block")), ".2f"), "-"])
         rows.append(["plant ns/sample (one block)", _f(st["plant"], ".1f"), f"< {T['plant_ns']:g}",
                      f"Python {_f(st['python_plant'], '.0f')}",
                      _f(_ratio(st["python_plant"], st["plant"]), ".0f") + "x",
@@ -116,6 +128,77 @@ def table_rows(r: dict[str, Any]) -> list[list[str]]:
                      f"python+zenoh token {_f(su['bare_zenoh_token_s'], '.2f')}; import numba "
                      f"{_f(su['import_numba_s'], '.2f')}", _f(_ratio(r["startup_s"], su["bare_zenoh_token_s"]), ".1f"),
                      _verdict(r["startup_s"] < T["startup_s"])])
+    rows += _lab_rows(r.get("lab"))
+    rows += _console_rows(r.get("console"))
+    return rows
+
+
+def _lab_rows(lab: dict[str, Any] | None) -> list[list[str]]:
+    """Rows of the ``lab`` part: through the router, the baseline peer-to-peer in the same run."""
+    if not lab:
+        return []
+    T = TARGETS
+    rows = []
+    cm, pm = lab["command_ms"], lab["p2p_command_ms"]
+    for q in ("p50", "p99"):
+        ok = cm[q] < T["lab_command_p99_ms"] if q == "p99" and cm[q] is not None else None
+        rows.append([f"lab: command round trip {q} ms (router)", _f(cm[q], ".2f"),
+                     f"< {T['lab_command_p99_ms']:g}" if q == "p99" else "-", f"peer-to-peer {_f(pm[q], '.2f')}",
+                     _f(_ratio(cm[q], pm[q]), ".2f"), _verdict(ok)])
+    for w in lab["telemetry"]:
+        four = w["rigs"] == 4
+        rows.append([f"lab: telemetry received, {w['rigs']} rigs at 20 kHz (router)", _f(w["completeness"], ".3%"),
+                     f">= {T['lab_completeness']:.0%}", f"peer-to-peer {_f(w['p2p_completeness'], '.3%')}",
+                     "-", _verdict(w["completeness"] >= T["lab_completeness"] if four else None)])
+        rows.append([f"  same window: samples lost / late blocks by the {w['rigs']} daemons",
+                     f"{w['lost_samples']} / {w['late_blocks']}", "0 lost", "-", "-",
+                     _verdict(w["lost_samples"] == 0 if four else None)])
+        rows.append([f"  router CPU % of one core ({w['rigs']} rigs)", _f(w["router_cpu_percent"], ".1f"), "-", "-",
+                     "-", "-"])
+    rows.append(["lab: largest rig count received completely, 0 lost", str(lab["largest_complete_rigs"]), "4",
+                 f"load average {_f(lab.get('load_average'), '.1f')} at start", "-",
+                 _verdict(lab["largest_complete_rigs"] >= 4)])
+    lost = lab["restart_lost_samples"]
+    rows.append([f"lab: router restarts x{lab['restarts']}, samples lost by {lab['restart_rigs']} rigs "
+                 f"({lab['restart_window_s']:g} s each)", str(lost), str(T["lab_restart_lost_samples"]),
+                 f"no restart, same times {lab['restart_baseline_lost_samples']}", "-",
+                 _verdict(lost == T["lab_restart_lost_samples"])])
+    rows.append(["lab: router restart, launch -> telemetry of every rig s (worst)", _f(lab["reconnect_s"], ".2f"),
+                 "-", f"router start-up {_f(lab['router_startup_s'], '.2f')}",
+                 _f(_ratio(lab["reconnect_s"], lab["router_startup_s"]), ".2f"), "-"])
+
+
+def _console_rows(co: dict[str, Any] | None) -> list[list[str]]:
+    """Rows of the console part: CPU, latency, frames, and the loop's lateness with and without it."""
+    if not co:
+        return []
+    T, w, wo = TARGETS, co["with"], co["without"]
+    lat = w["latency_ms"]
+    rows = [["console CPU % of one core (1 browser, 20 kHz)", _f(w["cpu_percent"], ".1f"),
+             f"< {T['console_cpu_percent']:g}", f"browser {_f(w.get('browser_cpu_percent'), '.0f')} %", "-",
+             _verdict(w["cpu_percent"] < T["console_cpu_percent"])],
+            ["console sample-to-screen p50 ms", _f(lat["p50"], ".1f"), "-", f"{w['latency_samples']} frames", "-", "-"],
+            ["console sample-to-screen p99 ms", _f(lat["p99"], ".1f"), f"< {T['console_latency_p99_ms']:g}", "-", "-",
+             _verdict(lat["p99"] is not None and lat["p99"] < T["console_latency_p99_ms"])],
+            ["console frames drawn per s", _f(w["frames_per_s"], ".1f"), f">= {T['console_frames_per_s']:g}", "-", "-",
+             _verdict(w["frames_per_s"] >= T["console_frames_per_s"])]]
+    for q in ("p50", "p99", "max"):
+        base = [x["lateness_us"][q] for x in wo]
+        ok, target = None, "-"
+        if q == "p99" and None not in base and w["lateness_us"][q] is not None:
+            noise = abs(base[0] - base[1]) + T["loop_p99_margin_us"]
+            ok = w["lateness_us"][q] <= max(base) + noise
+            target = f"<= without + {noise:.0f} (noise)"
+        rows.append([f"loop lateness {q} us with the console", _f(w["lateness_us"][q], ".0f"), target,
+                     f"without {_f(base[0], '.0f')} / {_f(base[1], '.0f')}",
+                     _f(_ratio(w["lateness_us"][q], max(b for b in base if b is not None) if any(base) else None), ".2f"),
+                     _verdict(ok)])
+    rows.append(["loop late blocks / lost samples with the console", f"{w['late_blocks']} / {w['lost_samples']}", "-",
+                 "without " + ", ".join(f"{x['late_blocks']} / {x['lost_samples']}" for x in wo), "-", "-"])
+    if "load_average" in w:
+        rows.append(["machine load average (1 min) at the end of each run", _f(w["load_average"], ".1f"), "-",
+                     "without " + " / ".join(_f(x.get("load_average"), ".1f") for x in wo),
+                     f"{os.cpu_count()} CPUs", "-"])
     return rows
 
 
