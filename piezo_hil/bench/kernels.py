@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ctypes
+import math
 import shutil
 import subprocess
 import time
@@ -282,6 +283,36 @@ def bench_stages(workdir: Path, n_block: int = 1_000_000, n_python: int = 40_000
                         f"discretisation) -> PI inverse ({inv.n_operators} operators) -> limiter "
                         f"(range, slew); block size {n}; best of {repeats}"),
     }
+
+
+def bench_shapers(workdir: Path, repeats: int = 3) -> dict[str, Any]:
+    """Part ``shapers``: seconds to design ``robust`` and ``si`` for the configured model (issue 12: < 1 s)."""
+    from piezo_hil.edges.modelfile import load_model
+
+    return {"shaper_design_s": _design_times(load_model(_config().model), repeats)}
+
+
+def _design_times(model, repeats: int) -> dict[str, float]:
+    """Seconds to design each optimised shaper for ``model`` with its memo cleared (best of
+    ``repeats``, wall and process CPU), beside the numerical 3-hump EI design as the baseline."""
+    from piezo_hil.numerics import shaper_robust, shaping
+
+    wn, zeta, lag = float(model.dynamics.omega_n), float(model.dynamics.zeta), float(model.amplifier_lag_s or 0.0)
+    jobs = {
+        "robust": (shaper_robust._robust_normalised, lambda: shaping.shaper("robust", wn, zeta, lag_s=lag)),
+        "si": (shaper_robust._si_normalised, lambda: shaping.shaper("si", wn, zeta)),
+        "3hump_ei": (shaping._ei_normalised, lambda: shaping.shaper("3hump_ei", wn, zeta)),
+    }
+    out: dict[str, float] = {}
+    for name, (memo, build) in jobs.items():
+        wall, cpu = math.inf, math.inf
+        for _ in range(repeats):
+            memo.cache_clear()
+            t, c = time.perf_counter(), time.process_time()
+            build()
+            wall, cpu = min(wall, time.perf_counter() - t), min(cpu, time.process_time() - c)
+        out[name], out[f"{name}_cpu"] = wall, cpu
+    return out
 
 
 def _sim_plant(fs: float, block_size: int):
