@@ -197,6 +197,8 @@ def test_calibrate_identifies_everything_on_a_truth_it_has_never_seen(tmp_path, 
         assert fig["passed"] is True and fig["thresholds"]["static_error_percent"] == 0.5
         ident = fig["identification"]
         assert abs(ident["omega_n_rad_s"] / 8000.0 - 1) < 0.01 and abs(ident["zeta"] / 0.05 - 1) < 0.05, ident
+        # the lag refitted through the hysteresis (the linear fit alone says about 0.24 ms)
+        assert abs(ident["amplifier_lag_s"] / 2.0e-4 - 1) < 0.05 and ident["amplifier_lag_std_s"] < 1e-5, ident
         assert abs(ident["asymmetric"]["poly"][0] / 0.0105 - 1) < 0.05, ident["asymmetric"]
         # the truth's creep from 0.05 s to 60 s: 1.90 % of the step
         assert abs(ident["creep"]["drift_percent"] - 1.90) < 0.1, ident["creep"]
@@ -207,7 +209,8 @@ def test_calibrate_identifies_everything_on_a_truth_it_has_never_seen(tmp_path, 
         assert abs(holds[0]["final_error_um"]) < 0.005 * 15.0, holds[0]
         assert fig["sines"][1]["tracking_peak_percent"] < 0.3, fig["sines"][1]
         model = load_model(out)
-        assert model.asymmetric is not None and model.creep is not None and model.amplifier_lag_s > 0
+        assert model.asymmetric is not None and model.creep is not None
+        assert model.amplifier_lag_s == ident["amplifier_lag_s"] == model.provenance["lag_refit"]["amplifier_lag_s"]
         assert status(d)["model"]["path"] == str(out.resolve())
     finally:
         assert d.stop() == 0, "".join(d.stderr)

@@ -10,6 +10,7 @@ from piezo_hil.numerics.hysteresis import PIModel
 from piezo_hil.apps.identify import identify_model
 from piezo_hil.apps.identify import sine_drive
 from piezo_hil.apps.identify import step_drive
+from piezo_hil.numerics.lag_refit import step_through_hysteresis
 from piezo_hil.edges.modelfile import load_model
 from piezo_hil.paths import config_path
 
@@ -27,9 +28,10 @@ def test_recovers_a_known_pi_model_and_second_order():
     truth = PIModel(np.arange(15) * 40.0 / 15, np.r_[0.2, np.full(14, 0.02)])
     u = sine_drive(40.0, 1.0, 2.0, FS)
     y = truth.run(u)
-    dyn = SecondOrder(3092.0, 0.029, 15.0)
     t = np.arange(2400) / FS
-    model = identify_model(u, y, t, dyn.step(t), n_operators=15, provenance={"rig": "analytic"})
+    u_step = np.full(t.size, 40.0)  # acts from the second sample on: the first is the rest
+    y_step = step_through_hysteresis(truth, u_step, FS, 3092.0, 0.029, 0.0)  # a rig without a lag
+    model = identify_model(u, y, t, y_step, u_step=u_step, n_operators=15, provenance={"rig": "analytic"})
     np.testing.assert_allclose(model.pi.weights, truth.weights, atol=1e-9)
     assert abs(model.dynamics.omega_n - 3092.0) < 0.1 and abs(model.dynamics.zeta - 0.029) < 1e-4
     assert model.dynamics.gain == 1.0  # the static gain lives in the PI model
@@ -37,7 +39,8 @@ def test_recovers_a_known_pi_model_and_second_order():
     lo, hi = model.output_range_um
     assert lo == pytest.approx(truth.run(u).min()) and hi == pytest.approx(truth.run(u).max())
     assert model.provenance["rig"] == "analytic" and model.provenance["pi_fit_rms_um"] < 1e-9
-    assert model.amplifier_lag_s is not None and model.amplifier_lag_s < 1e-6  # this step has no lag
+    assert model.amplifier_lag_s < 0.1 / FS  # this step has no lag (a tenth of a sample's is none)
+    assert model.provenance["lag_refit"]["amplifier_lag_s"] == model.amplifier_lag_s
 
 
 def test_refuses_a_sine_record_with_too_many_missing_samples():
@@ -46,7 +49,7 @@ def test_refuses_a_sine_record_with_too_many_missing_samples():
     y[::5] = np.nan
     t = np.arange(2400) / FS
     with pytest.raises(ModelError, match="y_sine: 8000 of 40000 samples are not finite"):
-        identify_model(u, y, t, SecondOrder(3092.0, 0.029).step(t))
+        identify_model(u, y, t, SecondOrder(3092.0, 0.029).step(t), u_step=np.full(t.size, 1.0))
 
 
 def test_the_shipped_model_is_what_the_identification_gives_today():
@@ -68,10 +71,29 @@ def test_the_shipped_model_is_what_the_identification_gives_today():
     assert fresh.amplifier_lag_s == pytest.approx(shipped.amplifier_lag_s, rel=1e-6)
 
 
+def _shipped_truth():
+    from drivers._cantilever import load_cantilever_config
+
+    params, _ = load_cantilever_config(config_path("sim_cantilever.toml"))
+    return params
+
+
 def test_the_simulated_rig_is_identified_with_its_amplifier_lag():
     """The sim's truth: 3092 rad/s, zeta 0.029, a 0.395 ms lag before a convex virgin curve."""
+    truth = _shipped_truth()
     model, _ = identify_simulated(FS, 1)
-    assert model.dynamics.omega_n == pytest.approx(3092.0, rel=0.001)
-    assert model.dynamics.zeta == pytest.approx(0.029, rel=0.01)
+    assert model.dynamics.omega_n == pytest.approx(truth.dynamics.omega_n_rad_s, rel=0.001)
+    assert model.dynamics.zeta == pytest.approx(truth.dynamics.zeta, rel=0.01)
     assert model.provenance["step"]["method"] == "free oscillation"  # hysteresis bends the rise
-    assert 0.395e-3 < model.amplifier_lag_s < 0.55e-3  # the effective lag of the bent rise
+    lag = truth.amplifier.time_constant_s
+    assert model.provenance["step"]["amplifier_lag_s"] > 1.15 * lag  # the linear fit: the bent rise taken for lag
+    assert model.amplifier_lag_s == pytest.approx(lag, rel=0.05)  # refitted through the PI model
+
+
+def test_the_shipped_models_lag_is_the_shipped_truths():
+    truth = _shipped_truth()
+    shipped = load_model(config_path("model_sim.json"))
+    assert shipped.amplifier_lag_s == pytest.approx(truth.amplifier.time_constant_s, rel=0.05)
+    assert shipped.dynamics.omega_n == pytest.approx(truth.dynamics.omega_n_rad_s, rel=0.01)
+    std = shipped.provenance["lag_refit"]["std"]["amplifier_lag_s"]
+    assert 0 < std < 0.05 * shipped.amplifier_lag_s

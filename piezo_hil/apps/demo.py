@@ -24,7 +24,6 @@ from piezo_hil.formatting import text_table
 from piezo_hil.numerics.hysteresis import hysteresis_percent
 from piezo_hil.apps.demo_tracking import tracking_preview, tracking_rows
 from piezo_hil.apps.identify import identify_model
-from piezo_hil.apps.identify_lag import with_refitted_lag
 from piezo_hil.apps.identify import sine_drive
 from piezo_hil.apps.identify import step_drive
 from piezo_hil.edges.modelfile import CompensationModel
@@ -123,10 +122,9 @@ def _identify(rig: _SimCantilevers, fs: float) -> tuple[CompensationModel, dict]
     y_step = rig.voltage(u_step)
     k0 = int(round(pre * fs))
     t_step = np.arange(len(u_step) - k0) / fs
-    model = identify_model(u_sine, y_sine, t_step, y_step[k0:],
+    model = identify_model(u_sine, y_sine, t_step, y_step[k0:], u_step=u_step[k0:],
                            provenance={"source": "piezo-hil demo, simulated cantilever",
                                        "sample_rate_hz": fs})
-    model = with_refitted_lag(model, u_step, y_step, fs)  # the linear fit takes the virgin curve for lag (+22 %)
     last = slice(len(u_sine) // 2, None)  # the second cycle: the major loop
     raw = {"u_sine": u_sine, "y_sine": y_sine, "t_step": t_step, "y_step": y_step[k0:],
            "hysteresis_before_percent": hysteresis_percent(u_sine[last], y_sine[last]),

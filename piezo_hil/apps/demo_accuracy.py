@@ -89,7 +89,7 @@ def identify_full(rig, fs: float, u_sine: np.ndarray, y_sine: np.ndarray,
     t = np.arange(len(u_step) - k0) / fs
     m = int(round(0.115 * fs))
     start = float(np.mean(y_step[:k0]))
-    return identify_model(u_sine, y_sine, t[:m], y_step[k0:k0 + m], asymmetric=True,
+    return identify_model(u_sine, y_sine, t[:m], y_step[k0:k0 + m], u_step=u_step[k0:k0 + m], asymmetric=True,
                           creep_hold=(t, y_step[k0:], start),
                           provenance={"source": "piezo-hil demo, simulated cantilever", "sample_rate_hz": fs})
 

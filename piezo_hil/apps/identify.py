@@ -22,6 +22,7 @@ from piezo_hil.errors import ModelError
 from piezo_hil.numerics.gpi import identify_asymmetric_pi
 from piezo_hil.numerics.hysteresis import hysteresis_percent
 from piezo_hil.numerics.hysteresis import identify_pi
+from piezo_hil.numerics.lag_refit import refit_through_hysteresis
 from piezo_hil.edges.modelfile import CompensationModel
 
 __all__ = ["sine_drive", "step_drive", "identify_model", "creep_settle_s", "amplifier_lagged",
@@ -77,13 +78,27 @@ def _filled(y: np.ndarray, ok: np.ndarray) -> np.ndarray:
     return np.interp(k, k[ok], y[ok])
 
 
+def _hysteresis(u_sine, y_static, ok, lag_s: float, dt: float, asymmetric: bool, n_operators: int, degree: int):
+    """``(asym, pi, u_fit)``: the classical PI on ``u_sine``, or the asymmetric PI on it through the lag."""
+    if not asymmetric:
+        return None, identify_pi(u_sine[ok], y_static[ok], n_operators=n_operators), u_sine
+    # the actuator sees the voltage through the amplifier's lag: 0.4 ms at 1 Hz / 40 V is 0.1 V
+    # of apparent loop width, which a static model fitted to u would add to its hysteresis
+    u_fit = amplifier_lagged(u_sine, lag_s, dt)
+    # every 10th sample of a 20 kHz sine is still a fine path for the play operators (they
+    # depend on the extrema) and makes the constrained fit ten times cheaper
+    keep = np.flatnonzero(ok)[::max(1, int(ok.sum()) // _ASYM_FIT_SAMPLES)]
+    asym = identify_asymmetric_pi(u_fit[keep], y_static[keep], n_operators=n_operators, degree=degree)
+    return asym, asym.pi, u_fit
+
+
 def creep_settle_s(omega_n: float, zeta: float) -> float:
     """When a step's oscillation has decayed (envelope ``exp(-8)``, 0.03 %), at least 50 ms (s)."""
     return max(0.05, 8.0 / max(zeta * omega_n, 1e-9))
 
 
 def identify_model(u_sine: np.ndarray, y_sine: np.ndarray, t_step: np.ndarray, y_step: np.ndarray,
-                   *, n_operators: int = 15, provenance: dict | None = None, asymmetric: bool = False,
+                   *, u_step: np.ndarray, n_operators: int = 15, provenance: dict | None = None, asymmetric: bool = False,
                    degree: int = 3, creep_hold: tuple | None = None,
                    creep_horizon_s: float = CREEP_HORIZON_S) -> CompensationModel:
     """Identify the PI model from a sine sweep and the dynamics from a step response.
@@ -94,6 +109,11 @@ def identify_model(u_sine: np.ndarray, y_sine: np.ndarray, t_step: np.ndarray, y
         Voltage (V) and measured deflection (um) of the identification sine, starting from rest.
     t_step, y_step : ndarray
         Time (s, zero at the step) and deflection (um) of the step response.
+    u_step : ndarray
+        The step's voltage (V), sample for sample with ``y_step`` (``u_step[k]`` acts from sample
+        ``k + 1``; ``y_step[0]`` is the rest): the mode and the amplifier lag are refitted through
+        the identified hysteresis (:func:`~piezo_hil.numerics.lag_refit.refit_through_hysteresis`),
+        as the linear fit takes the convex virgin curve for lag.
     n_operators : int
         Number of PI operators (the paper: 15).
     provenance : dict, optional
@@ -113,14 +133,16 @@ def identify_model(u_sine: np.ndarray, y_sine: np.ndarray, t_step: np.ndarray, y
     Returns
     -------
     CompensationModel
-        Dynamics with unit DC gain (the static gain lives in the PI model) and the identified
-        amplifier lag; ``asymmetric`` and ``creep`` when asked for (``creep`` None when the hold
+        Dynamics with unit DC gain (the static gain lives in the PI model) and the amplifier lag,
+        both refitted through the hysteresis (the linear fit in ``provenance["step"]``, the refit
+        with its uncertainties in ``provenance["lag_refit"]``); ``asymmetric`` and ``creep`` when asked for (``creep`` None when the hold
         shows none).
 
     Raises
     ------
     ModelError
-        A recording that supports no model (the identification's message).
+        A recording that supports no model (the identification's message), e.g. a step the
+        refit through the hysteresis cannot support.
     """
     u_sine = np.asarray(u_sine, dtype=float)
     y_sine = np.asarray(y_sine, dtype=float)
@@ -128,8 +150,9 @@ def identify_model(u_sine: np.ndarray, y_sine: np.ndarray, t_step: np.ndarray, y
     if ok.sum() < 0.9 * len(y_sine):
         raise ModelError(f"y_sine: {np.count_nonzero(~ok)} of {len(y_sine)} samples are not finite (bound: 10 %)")
     t_step = np.asarray(t_step, float)
+    y_step = np.asarray(y_step, float)
     dt = float(t_step[1] - t_step[0])
-    fit = identify_second_order(t_step, np.asarray(y_step, float))
+    fit = identify_second_order(t_step, y_step)
     creep = None
     creep_record = None
     if creep_hold is not None:
@@ -142,19 +165,11 @@ def identify_model(u_sine: np.ndarray, y_sine: np.ndarray, t_step: np.ndarray, y
     # (the exact inverse of the identified elements, from rest), or 1 % creep at 1 s looks like
     # 0.15 % of extra loop width
     y_static = y_sine if creep is None else creep_inverse_run(_filled(y_sine, ok), dt, creep)
-    asym = None
-    if asymmetric:
-        # the actuator sees the voltage through the amplifier's lag: 0.4 ms at 1 Hz / 40 V is 0.1 V
-        # of apparent loop width, which a static model fitted to u would add to its hysteresis
-        u_fit = amplifier_lagged(u_sine, float(fit.tau_s), dt)
-        # every 10th sample of a 20 kHz sine is still a fine path for the play operators (they
-        # depend on the extrema) and makes the constrained fit ten times cheaper
-        keep = np.flatnonzero(ok)[::max(1, int(ok.sum()) // _ASYM_FIT_SAMPLES)]
-        asym = identify_asymmetric_pi(u_fit[keep], y_static[keep], n_operators=n_operators, degree=degree)
-        pi = asym.pi
-    else:
-        u_fit = u_sine
-        pi = identify_pi(u_sine[ok], y_static[ok], n_operators=n_operators)
+    asym, pi, u_fit = _hysteresis(u_sine, y_static, ok, float(fit.tau_s), dt, asymmetric, n_operators, degree)
+    refit = refit_through_hysteresis(pi if asym is None else asym, u_step, y_step, 1.0 / dt, float(fit.omega_n),
+                                     float(fit.zeta), float(fit.tau_s), linear_rms_um=float(fit.residual_rms))
+    if asymmetric:  # the sine seen through the refitted lag
+        asym, pi, u_fit = _hysteresis(u_sine, y_static, ok, refit.lag_s, dt, asymmetric, n_operators, degree)
     y_model = pi.run(u_fit) if asym is None else asym.run(u_fit)
     residual = y_static[ok] - y_model[ok]
     record = {
@@ -170,18 +185,19 @@ def identify_model(u_sine: np.ndarray, y_sine: np.ndarray, t_step: np.ndarray, y
                  "std": {"omega_n_rad_s": float(fit.omega_n_std), "zeta": float(fit.zeta_std),
                          "amplifier_lag_s": float(fit.tau_std_s)},
                  "residual_rms_um": float(fit.residual_rms)},
+        "lag_refit": refit.record(),
     }
     if creep_record is not None:
         record["creep"] = creep_record
     record.update(provenance or {})
     return CompensationModel(
         pi=pi,
-        dynamics=SecondOrder(float(fit.omega_n), float(fit.zeta), 1.0),
+        dynamics=SecondOrder(refit.omega_n_rad_s, refit.zeta, 1.0),
         input_range_v=(float(u_sine.min()), float(u_sine.max())),
         output_range_um=(float(y_model.min()), float(y_model.max())),
         gain_um_per_v=float(np.ptp(y_sine[ok]) / np.ptp(u_sine[ok])),
         provenance=record,
-        amplifier_lag_s=float(fit.tau_s),
+        amplifier_lag_s=refit.lag_s,
         asymmetric=asym,
         creep=creep,
     )

@@ -130,7 +130,8 @@ def _identify(path: Path, ident: dict[str, Any], plan: CalibrationPlan, st: dict
     m_hold = max(m, int(round(plan.creep_hold_s * fs)))
     data = segment_samples(path, seg_step)
     y_hold = np.asarray(data["deflection_um"][:m_hold], dtype=np.float64)
-    if y_hold.shape[0] != m_hold:
+    u_step = np.asarray(data["voltage_v"][:m], dtype=np.float64)  # as sent (limits included): the lag's input
+    if y_hold.shape[0] != m_hold or u_step.shape[0] != m:
         raise RecordingError(f"{path}: the identification step has {y_hold.shape[0]} of its {m_hold} samples")
     y_step = y_hold[:m]
     t_step = np.arange(m) / fs
@@ -151,8 +152,8 @@ def _identify(path: Path, ident: dict[str, Any], plan: CalibrationPlan, st: dict
                      "step": [seg_step.start_sample, seg_step.start_sample + m_hold]},
         "previous_model": (st.get("model") or {}).get("path"),
     }
-    model = identify_model(u_sine, y_sine, t_step, y_step, n_operators=plan.n_operators, provenance=provenance,
-                           asymmetric=plan.asymmetric, degree=plan.degree, creep_hold=creep_hold)
+    model = identify_model(u_sine, y_sine, t_step, y_step, u_step=u_step, n_operators=plan.n_operators,
+                           provenance=provenance, asymmetric=plan.asymmetric, degree=plan.degree, creep_hold=creep_hold)
     last = slice(n // 2, None)
     extra = {"amplitude_um_at_40v": float(np.ptp(y_sine[last]) / 2), "sine_start_um": float(y_sine[0])}
     return model, extra

@@ -123,6 +123,7 @@ def calibrate(client, plan: CalibrationPlan | None = None, thresholds: Threshold
             **extra,
             "shaper": {"name": design.name, "amplitudes": list(design.amplitudes), "times_s": list(design.times)},
             "amplifier_lag_s": model.amplifier_lag_s,
+            "amplifier_lag_std_s": model.provenance["lag_refit"]["std"]["amplifier_lag_s"],
             "hysteresis_model": model.provenance.get("hysteresis_model"),
             "asymmetric": None if model.asymmetric is None else {"poly": list(model.asymmetric.poly),
                                                                  "q_range": list(model.asymmetric.q_range)},
