@@ -73,13 +73,10 @@ def test_a_preview_prepared_for_a_shaper_that_changed_since_is_refused():
 
 
 def test_through_the_daemons_loop_a_previewed_150_hz_sine_is_followed_in_time_on_the_sim():
-    import dataclasses
-
     from piezo_hil.edges.modelfile import load_model
     from tests.conftest import ROOT
 
-    # the shipped model with its lag refitted through the PI model (apps/identify_lag: 0.398 ms; file: 0.483)
-    model = dataclasses.replace(load_model(ROOT / "configs" / "model_sim.json"), amplifier_lag_s=3.98e-4)
+    model = load_model(ROOT / "configs" / "model_sim.json")  # its lag refitted through the hysteresis: 0.395 ms
     loop, sink = make_loop(SLOW_OK, model=model)
     with running(loop):
         send(loop, {"type": "arm"})
