@@ -2,15 +2,13 @@
 
 from __future__ import annotations
 
-import dataclasses
-
 import pytest
 
 from piezo_hil.apps.demo_tracking import track_sine, tracking_rows
 from piezo_hil.edges.modelfile import load_model
 from tests.conftest import ROOT
 
-MODEL = load_model(ROOT / "configs" / "model_sim.json")  # identified on the sim: its lag 0.483 ms, the truth's 0.395
+MODEL = load_model(ROOT / "configs" / "model_sim.json")  # identified on the sim: its lag 0.395 ms, the truth's 0.3955
 TRUTH_LAG_S = 3.954801e-4
 # truths the model was not fitted to: the mode 3 % stiffer, 10 % more damped, the lag 5 % slower; and the opposite
 CHANGED = {"dynamics": {"omega_n_rad_s": 3092.0 * 1.03, "zeta": 0.029 * 1.1},
@@ -22,9 +20,8 @@ CHANGED_DOWN = {"dynamics": {"omega_n_rad_s": 3092.0 * 0.97, "zeta": 0.029 * 0.9
 @pytest.mark.parametrize("truth", [CHANGED, CHANGED_DOWN], ids=["stiffer", "softer"])
 @pytest.mark.parametrize("f_hz, target", [(50.0, 0.5), (150.0, 1.5)])  # issue 12's targets, % of range
 def test_preview_on_the_full_chain_meets_the_targets_on_a_changed_truth(truth, f_hz, target):
-    model = dataclasses.replace(MODEL, amplifier_lag_s=TRUTH_LAG_S)  # the lag as the truth had it, then changed
-    on = track_sine(model, f_hz, sim_options=truth)
-    off = track_sine(model, f_hz, preview=False, chain_name="paper", sim_options=truth)
+    on = track_sine(MODEL, f_hz, sim_options=truth)  # the shipped model, the truth changed
+    off = track_sine(MODEL, f_hz, preview=False, chain_name="paper", sim_options=truth)
     assert on["rms_error_percent"] < target < 15.0 < off["rms_error_percent"], (on["rms_error_percent"],
                                                                                   off["rms_error_percent"])
     assert on["preview"]["enabled"] and on["peak_voltage_v"] < 45.0

@@ -87,6 +87,14 @@ def test_a_hysteresis_model_that_does_not_describe_the_step_is_refused():
                                  linear["amplifier_lag_s"], linear_rms_um=linear["residual_rms_um"])
 
 
+def test_a_step_too_small_for_the_noise_leaves_the_lag_uncertain_and_is_refused():
+    pi = PIModel(np.array([0.0]), np.array([0.4]))
+    u = np.full(2400, 0.05)  # 20 nm of step in 5 nm of noise
+    y = step_through_hysteresis(pi, u, FS, 3092.0, 0.029, 4e-4) + np.random.default_rng(1).normal(0.0, 0.005, u.size)
+    with pytest.raises(ModelError, match=r"leaves the amplifier lag uncertain: .* ms \+- .* ms \(bound: .*, 5 %\)"):
+        refit_through_hysteresis(pi, u, y, FS, 3092.0, 0.029, 4e-4)
+
+
 @pytest.mark.parametrize("u, y, match", [
     (np.full(300, 40.0), np.zeros(200), "need equal 1-D records"),
     (np.full(300, 40.0), np.r_[np.zeros(100), np.full(200, np.nan)], "y_step: 200 of 300 samples are not finite"),

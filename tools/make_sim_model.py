@@ -4,7 +4,8 @@ The model is produced by the project's own identification code
 (:func:`piezo_hil.demo.identify_simulated`: a 40 V / 1 Hz sine and a 40 V step,
 measured through the simulated laser sensor; then
 :func:`piezo_hil.apps.demo_accuracy.identify_full`: the asymmetric PI on the same sine and the
-creep from a 40 V step held 20 s), never copied from the simulator's truth parameters.
+creep from a 40 V step held 20 s; the mode and the amplifier lag refitted through the identified
+hysteresis, :mod:`piezo_hil.numerics.lag_refit`), never copied from the simulator's truth parameters.
 Re-run after changing ``configs/sim_cantilever.toml``::
 
     python tools/make_sim_model.py [--out configs/model_sim.json] [--sample-rate 20000] [--classical]
