@@ -114,6 +114,19 @@ def test_cli_rejects_bad_sample_rate(capsys):
     assert "500" in capsys.readouterr().err
 
 
+def test_robust_steps_cover_both_shapers_and_every_omega_error(result):
+    rows = result["robust_steps"]
+    assert [(r["shaper"], r["omega_error_percent"]) for r in rows] == [
+        (s, e) for s in ("zvd", "robust") for e in (-10.0, -5.0, 0.0, 5.0, 10.0)]
+    for r in rows:
+        assert set(r) == {"shaper", "omega_error_percent", "overshoot_percent", "settling_time_ms", "peak_voltage_v"}
+        assert r["peak_voltage_v"] <= 45.0
+    robust = [r for r in rows if r["shaper"] == "robust"]
+    # the full chain, omega_n +-10 % (tools/robust_table.py on the shipped model: 0.99 % / 3.14 ms at worst)
+    assert max(r["overshoot_percent"] for r in robust) < 1.5 and max(r["settling_time_ms"] for r in robust) < 3.5, robust
+    assert "robust (" in format_table(result) and "omega -10 %" in format_table(result)
+
+
 def test_preview_tracking_rows_beside_the_papers(result):
     rows = result["tracking_preview"]
     assert [r["frequency_hz"] for r in rows] == [1.0, 10.0, 50.0, 100.0, 150.0]

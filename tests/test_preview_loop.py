@@ -84,13 +84,10 @@ def test_a_preview_prepared_for_a_shaper_that_changed_since_is_refused():
 
 
 def test_through_the_daemons_loop_a_previewed_150_hz_sine_is_followed_in_time_on_the_sim():
-    import dataclasses
-
     from piezo_hil.edges.modelfile import load_model
     from tests.conftest import ROOT
 
-    # the shipped model with its lag refitted through the PI model (apps/identify_lag: 0.398 ms; file: 0.483)
-    model = dataclasses.replace(load_model(ROOT / "configs" / "model_sim.json"), amplifier_lag_s=3.98e-4)
+    model = load_model(ROOT / "configs" / "model_sim.json")  # its lag refitted through the hysteresis: 0.395 ms
     loop, sink = make_loop(SLOW_OK, model=model)
     with running(loop):
         send(loop, {"type": "arm"})
@@ -111,19 +108,15 @@ def test_a_recorded_previewed_sine_tracks_its_reference_in_the_analysis(tmp_path
     """Through the daemon (real Zenoh, real MCAP read back): ``reference_um`` is the sine as asked,
     ``shaped_um`` the shaper's output of the pre-compensated one, and ``piezo-hil analyze``'s tracking
     error against the reference is issue 12's small one at 50 Hz on the full chain."""
-    import json
     import time
 
     from piezo_hil.analysis.session import analyze_run
     from piezo_hil.edges.runfile import RunFile
-    from tests.conftest import ROOT, DaemonProcess, daemon_config, free_port
+    from tests.conftest import DaemonProcess, daemon_config, free_port
 
-    model = json.loads((ROOT / "configs" / "model_sim.json").read_text())
-    model["dynamics"]["amplifier_lag_s"] = 3.98e-4  # refitted through the PI model (apps/identify_lag), as above
-    (tmp_path / "model.json").write_text(json.dumps(model))
     port = free_port()
     rig = f"preview{port}"
-    cfg = daemon_config(tmp_path, rig, port, {"model": str(tmp_path / "model.json")})
+    cfg = daemon_config(tmp_path, rig, port)  # the shipped model: its lag refitted through the hysteresis
     proc = DaemonProcess(cfg, "--no-pace", rig=rig, listen=f"tcp/127.0.0.1:{port}")
     try:
         with proc.client() as c:

@@ -24,12 +24,11 @@ from piezo_hil.formatting import text_table
 from piezo_hil.numerics.hysteresis import hysteresis_percent
 from piezo_hil.apps.demo_tracking import tracking_preview, tracking_rows
 from piezo_hil.apps.identify import identify_model
-from piezo_hil.apps.identify_lag import with_refitted_lag
 from piezo_hil.apps.identify import sine_drive
 from piezo_hil.apps.identify import step_drive
 from piezo_hil.edges.modelfile import CompensationModel
 from piezo_hil.edges.modelfile import save_model
-from piezo_hil.numerics.shaping import shaper as make_shaper
+from piezo_hil.apps import demo_robust
 from piezo_hil.stages import PIStage, ShaperStage
 
 __all__ = ["run_experiments", "identify_simulated", "format_table", "PAPER"]
@@ -49,7 +48,7 @@ PAPER = {
     },
 }
 
-STEP_SHAPERS = ("none", "zv", "zvd", "zvdd", "mzv", "ei", "2hump_ei", "3hump_ei")
+STEP_SHAPERS = ("none", "zv", "zvd", "zvdd", "mzv", "ei", "2hump_ei", "3hump_ei", "um_zv", "si", "robust")
 HARMONIC_SHAPERS = ("none", "zv", "zvd", "zvdd")
 _IMPULSES = {"none": 1, "zv": 2, "zvd": 3, "zvdd": 4}
 
@@ -89,7 +88,7 @@ class _SimCantilevers:
 
         Returns the voltage sequence and the measured deflection.
         """
-        sh = make_shaper(shaper_name, model.dynamics.omega_n, model.dynamics.zeta)
+        sh = demo_robust.design(shaper_name, model)  # robust: with the model's lag, as the loop designs it
         shaper = ShaperStage(sh, self.sample_rate_hz)
         inverse = PIStage.inverse_of(model.pi)
         lo, hi = model.output_range_um
@@ -123,10 +122,9 @@ def _identify(rig: _SimCantilevers, fs: float) -> tuple[CompensationModel, dict]
     y_step = rig.voltage(u_step)
     k0 = int(round(pre * fs))
     t_step = np.arange(len(u_step) - k0) / fs
-    model = identify_model(u_sine, y_sine, t_step, y_step[k0:],
+    model = identify_model(u_sine, y_sine, t_step, y_step[k0:], u_step=u_step[k0:],
                            provenance={"source": "piezo-hil demo, simulated cantilever",
                                        "sample_rate_hz": fs})
-    model = with_refitted_lag(model, u_step, y_step, fs)  # the linear fit takes the virgin curve for lag (+22 %)
     last = slice(len(u_sine) // 2, None)  # the second cycle: the major loop
     raw = {"u_sine": u_sine, "y_sine": y_sine, "t_step": t_step, "y_step": y_step[k0:],
            "hysteresis_before_percent": hysteresis_percent(u_sine[last], y_sine[last]),
@@ -163,7 +161,7 @@ def _steps(rig: _SimCantilevers, model: CompensationModel, fs: float, target_um:
     t = (np.arange(n) - k0) / fs
     rows = []
     for name in STEP_SHAPERS:
-        sh = make_shaper(name, model.dynamics.omega_n, model.dynamics.zeta)
+        sh = demo_robust.design(name, model)
         _, y = rig.compensated(ref, model, name)
         m = step_metrics(t[k0:], y[k0:], final=_tail_mean(y, int(0.02 * fs)))
         err = m.final - target_um  # the end of the hold (its last 20 ms) against the target
@@ -215,7 +213,8 @@ def run_experiments(sample_rate_hz: float = 20_000.0, seed: int = 1, out_dir: Pa
         ``after_percent``), ``tracking``, ``steps`` (list of ``shaper``,
         ``impulses``, ``overshoot_percent``, ``settling_time_ms``, ``final_um``, ``target_um``,
         ``final_error_um`` and ``final_error_percent``: the end of the hold against the target, %
-        of the step), ``harmonic``, ``tracking_preview`` (:func:`piezo_hil.apps.demo_tracking.tracking_preview`:
+        of the step), ``harmonic``, ``robust_steps`` (:func:`piezo_hil.apps.demo_robust.robust_steps`:
+        zvd and robust with the truth's omega_n off by -10..+10 %, the model kept), ``tracking_preview`` (:func:`piezo_hil.apps.demo_tracking.tracking_preview`:
         ``frequency_hz``, ``rms_error_percent`` with preview, ...). ``tracking`` rows carry ``tracking_rms_percent`` and
         ``tracking_peak_percent``: the error against the reference, % of its range. ``accuracy``
         and ``creep``: :func:`piezo_hil.apps.demo_accuracy.run_accuracy`.
@@ -249,6 +248,7 @@ def run_experiments(sample_rate_hz: float = 20_000.0, seed: int = 1, out_dir: Pa
         "tracking": [{k: v for k, v in r.items() if k != "traces"} for r in tracking],
         "steps": [{k: v for k, v in r.items() if k != "trace"} for r in steps],
         "harmonic": harmonic,
+        "robust_steps": demo_robust.robust_steps(model, fs, seed),
         **accuracy,
         "tracking_preview": preview_rows,
     }
@@ -299,4 +299,8 @@ def format_table(result: dict) -> str:
         rows.append((f"step 15 um, {s['shaper']} ({s['impulses']} imp): final error vs target (%)", "",
                      f"{s['final_error_percent']:+.2f}", f"{s['final_error_um']:+.3f} um at the end of the hold"))
     rows += tracking_rows(result.get("tracking_preview", []))
-    return text_table(rows[0], rows[1:], right_align=False)
+    text = text_table(rows[0], rows[1:], right_align=False)
+    if result.get("robust_steps"):
+        text += ("\n\n15 um steps with the truth's omega_n off, the model kept (+-45 V, 20 V per sample):\n"
+                 + demo_robust.format_robust(result["robust_steps"]))
+    return text

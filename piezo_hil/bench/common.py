@@ -9,7 +9,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-PARTS = ("stages", "loop", "throughput", "latency", "recording", "analysis", "startup", "lab", "console")
+PARTS = ("stages", "shapers", "loop", "throughput", "latency", "recording", "analysis", "startup", "lab", "console")
 """Part names accepted by ``--only``, in the order they run."""
 
 TARGETS = {
@@ -29,10 +29,11 @@ TARGETS = {
     "console_cpu_percent": 15.0,
     "console_latency_p99_ms": 150.0,
     "console_frames_per_s": 20.0,
+    "robust_design_s": 1.0,
 }
 """The targets of issue 5 (analysis memory: at most 10 % more for a run 3 times longer), issue 11's full chain,
 issue 13's console (CPU % of one core, sample-to-screen p99, frames a second) and issue 14 (``lab_*``: through
-the router)."""
+the router), issue 12 (designing ``robust``)."""
 
 RAW_FLOAT32_BYTES_PER_SAMPLE = 4 * 4 + 1
 """Raw size of one sample: four float32 signals and one uint8 of flags (bytes)."""
