@@ -173,3 +173,15 @@ def test_a_path_too_fast_at_the_range_edge_is_refused_with_preview_only():
                                            r"at .* s into the path, outside .*\[-15\.0, 15\.0\] um"):
         trajectory_program(points, 0.004, FS, preview=zvd_chain(), range_um=RANGE)
     assert not trajectory_program(points, 0.004, FS).description["preview"]["enabled"]
+
+
+def test_a_fade_whose_correction_leaves_the_range_is_refused_where_the_steady_sine_fits():
+    ch = zvd_chain()
+    with pytest.raises(CommandError, match=r"amplitude_um = 12\.16 um at 150\.0 Hz: with preview the pre-compensated "
+                                           r"sine's fade reaches 15\.\d+ um at sample \d+, beyond .*\[-15\.0, 15\.0\] um"):
+        sine_program(12.16, 150.0, 0.0, 6.25, FS, preview=ch, range_um=RANGE)
+    ok = sine_program(12.0, 150.0, 0.0, 6.25, FS, preview=ch, range_um=RANGE)
+    _, pre = generate_both(ok, ok.n_samples)
+    assert RANGE[0] <= pre.min() and pre.max() <= RANGE[1]
+    assert 12.16 / abs(ch.response(150.0)[0]) < 15.0  # the steady pre-compensated sine alone fits at 12.16 um
+    assert sine_program(12.16, 150.0, 0.0, 6.25, FS, preview=ch, range_um=(-15.0, 15.5)).kind == KIND_PREVIEW_SINE

@@ -352,7 +352,7 @@ def sine_program(amplitude_um: float, frequency_hz: float, offset_um: float, cyc
             i = int(out[0])
             raise CommandError(
                 f"amplitude_um = {a} um at {f} Hz: with preview the pre-compensated sine's fade reaches "
-                f"{pre[i]:.4g} um at sample {j0 + i}, beyond the model's identified output range [{lo}, {hi}] um "
+                f"{pre[i]:.6g} um at sample {j0 + i}, beyond the model's identified output range [{lo}, {hi}] um "
                 "(lower the amplitude, or send preview = false)")
     info = {"enabled": True, "advance_ms": 1e3 * phase / (2.0 * math.pi * f), "gain": gain,
             "phase_deg": math.degrees(phase), "amplitude_um": a_pre, "ramp_samples": ramp, "fade_delay_samples": d}
