@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from piezo_hil.bench.common import _config, _log, _pct
+from piezo_hil.paths import config_path
 from piezo_hil.bench.harness import _arm, _client, _command, _daemon, _TelemetryCounter
 from piezo_hil.testing import ConsoleProcess, free_port
 
@@ -38,6 +39,8 @@ CHROMIUM = Path("/usr/bin/chromium")
 BROWSER_NICE = 10
 """Niceness of the browser here: in the lab it runs on another machine; on the daemon's machine it
 yields the CPU to the loop, as ``piezo-hil web`` itself does (:data:`piezo_hil.apps.web.server.NICE`)."""
+RT_PRIORITY = 10
+"""The daemon's SCHED_FIFO priority in the ``console_rt`` phases (as ``configs/daemon_remote.toml``)."""
 
 
 def _cpu_s(pid: int) -> float:
@@ -95,12 +98,23 @@ def _browser():
             pass
 
 
-def _phase(workdir: Path, label: str, seconds: float, with_console: bool) -> dict[str, Any]:
+def _rt_config(workdir: Path, priority: int) -> Path:
+    """The shipped daemon config with ``[pacing] realtime_priority`` set (SCHED_FIFO; root or CAP_SYS_NICE)."""
+    text = config_path("daemon_sim.toml").read_text()
+    assert "[pacing]\n" in text and 'model = "model_sim.json"' in text
+    config = workdir / f"daemon_console_rt{priority}.toml"
+    config.write_text(text.replace("[pacing]\n", f"[pacing]\nrealtime_priority = {priority}\n").replace(
+        'model = "model_sim.json"', f'model = "{config_path("model_sim.json")}"'))
+    return config
+
+
+def _phase(workdir: Path, label: str, seconds: float, with_console: bool,
+           config: Path | None = None) -> dict[str, Any]:
     rig = f"bench-console-{label}-{os.getpid()}"
     _log(f"console: daemon {label}, real time, armed, {seconds:g} s" + (" with the console and a browser"
                                                                           if with_console else ""))
     out: dict[str, Any] = {}
-    with _daemon(workdir, rig) as d:
+    with _daemon(workdir, rig, config=config) as d:
         c = _client(d)
         console = pw = browser = None
         try:
@@ -162,11 +176,21 @@ def _phase(workdir: Path, label: str, seconds: float, with_console: bool) -> dic
 
 
 def bench_console(workdir: Path, seconds: float = 60.0) -> dict[str, Any]:
-    """The console part: three daemons of ``seconds / 4`` (5 to 30 s) each, the middle one with the console."""
+    """The console part: three daemons of ``seconds / 4`` (5 to 30 s) each, the middle one with the console;
+    as root, the same three again with the daemon under SCHED_FIFO (``console_rt``: how a rig that shares
+    its machine with a browser is run, ``[pacing] realtime_priority``)."""
     cfg = _config()
     phase_s = min(30.0, max(5.0, seconds / 4.0))
     before = _phase(workdir, "without-1", phase_s, False)
     with_console = _phase(workdir, "with", phase_s, True)
     after = _phase(workdir, "without-2", phase_s, False)
-    return {"console": {"sample_rate_hz": float(cfg.sample_rate_hz), "seconds": phase_s,
-                        "with": with_console, "without": [before, after]}}
+    out = {"console": {"sample_rate_hz": float(cfg.sample_rate_hz), "seconds": phase_s,
+                       "with": with_console, "without": [before, after]}}
+    if os.geteuid() == 0:
+        rt = _rt_config(workdir, RT_PRIORITY)
+        before = _phase(workdir, "rt-without-1", phase_s, False, rt)
+        with_console = _phase(workdir, "rt-with", phase_s, True, rt)
+        after = _phase(workdir, "rt-without-2", phase_s, False, rt)
+        out["console_rt"] = {"sample_rate_hz": float(cfg.sample_rate_hz), "seconds": phase_s,
+                             "realtime_priority": RT_PRIORITY, "with": with_console, "without": [before, after]}
+    return out

@@ -130,6 +130,7 @@ def table_rows(r: dict[str, Any]) -> list[list[str]]:
                      _verdict(r["startup_s"] < T["startup_s"])])
     rows += _lab_rows(r.get("lab"))
     rows += _console_rows(r.get("console"))
+    rows += _console_rows(r.get("console_rt"), "daemon SCHED_FIFO")
     return rows
 
 
@@ -169,8 +170,9 @@ def _lab_rows(lab: dict[str, Any] | None) -> list[list[str]]:
     return rows
 
 
-def _console_rows(co: dict[str, Any] | None) -> list[list[str]]:
-    """Rows of the console part: CPU, latency, frames, and the loop's lateness with and without it."""
+def _console_rows(co: dict[str, Any] | None, tag: str = "") -> list[list[str]]:
+    """Rows of the console part: CPU, latency, frames, and the loop's lateness with and without it
+    (``tag`` names the daemon's scheduling in every row's figure)."""
     if not co:
         return []
     T, w, wo = TARGETS, co["with"], co["without"]
@@ -200,7 +202,7 @@ def _console_rows(co: dict[str, Any] | None) -> list[list[str]]:
         rows.append(["machine load average (1 min) at the end of each run", _f(w["load_average"], ".1f"), "-",
                      "without " + " / ".join(_f(x.get("load_average"), ".1f") for x in wo),
                      f"{os.cpu_count()} CPUs", "-"])
-    return rows
+    return [[f"{r[0]} [{tag}]"] + r[1:] for r in rows] if tag else rows
 
 
 def format_table(result: dict[str, Any]) -> str:
