@@ -15,8 +15,8 @@ from piezo_hil.edges.commands import shaper_mode_error
 from piezo_hil.edges.config import DaemonConfig
 from piezo_hil.errors import CommandError
 from piezo_hil.edges.modelfile import CompensationModel
+from piezo_hil.loop.designer import design_shaper
 from piezo_hil.numerics.shaping import SHAPERS
-from piezo_hil.numerics.shaping import shaper
 from piezo_hil.numerics.shaping import shaper_names
 from piezo_hil.stages import ShaperStage
 from piezo_hil.stages.compensator import Compensator
@@ -81,7 +81,8 @@ def shaper_stage_for(name: str, omega_n: float | None, zeta: float | None, model
 
     ``options`` are the command's design options (``robust``, ``si``); ``robust`` is designed
     with the model's identified amplifier lag (``dynamics.amplifier_lag_s``; none if the file
-    has none). The designs are memoised, so the same model and options cost no second design.
+    has none). The designs are memoised, so the same model and options cost no second design;
+    ``robust`` and ``si`` are designed in a worker process (:mod:`piezo_hil.loop.designer`).
 
     Raises
     ------
@@ -98,8 +99,8 @@ def shaper_stage_for(name: str, omega_n: float | None, zeta: float | None, model
     spec = SHAPERS.get(name)
     if spec is not None and "lag_s" in spec.options:
         opts["lag_s"] = float(model.amplifier_lag_s or 0.0)
-    design = shaper(name, float(dyn.omega_n if omega_n is None else omega_n), float(dyn.zeta if zeta is None else zeta),
-                    **opts)
+    design = design_shaper(name, float(dyn.omega_n if omega_n is None else omega_n),  # robust, si: in a worker process
+                           float(dyn.zeta if zeta is None else zeta), **opts)
     if not design.duration <= limits.max_shaper_delay_s * (1.0 + 1e-9):  # the band's edge designs fit
         raise CommandError(
             f"shaper {name!r} at omega_n_rad_s = {design.omega_n!r}, zeta = {design.zeta!r} lasts "
