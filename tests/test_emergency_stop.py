@@ -238,6 +238,31 @@ def test_disarm_arm_disarm_3_ms_apart_ends_disarmed(rig):
             assert st["state"] == "disarmed", st
 
 
+def test_disarm_and_status_get_through_while_a_costly_shaper_is_designed(rig):
+    """A well-formed shaper command whose LP design takes seconds (widest band, tightest bound) used
+    to occupy Zenoh's callback thread: a disarm sent meanwhile waited for the whole design (9.8 s).
+    Now the design runs on the daemon's preparing thread, in a worker process: the disarm and a
+    status are answered while it runs, and the design, applied after the disarm, is cancelled."""
+    port, name = rig
+    costly = {"type": "shaper", "name": "robust", "omega_band_percent": 50, "vibration_percent": 0.1,
+              "zeta_band": [0.01, 10]}
+    with Client(name, f"tcp/127.0.0.1:{port}") as op, Client(name, f"tcp/127.0.0.1:{port}") as other:
+        arm(op, "costly-design", tries=1)
+        design: dict = {}
+        worker = threading.Thread(target=lambda: design.update(op.command(costly, 120.0)))
+        worker.start()
+        time.sleep(0.3)  # the design has started
+        assert worker.is_alive(), f"the costly design came back at once: {design}"
+        stop = other.command({"type": "disarm"}, 10.0)
+        st = other.status()
+        design_still_running = worker.is_alive()
+        worker.join(120.0)
+    assert stop["ok"], stop
+    assert st["state"] == "disarmed", st
+    assert design_still_running, "the disarm's reply waited for the design"
+    assert not design["ok"] and "cancelled by disarm" in design["error"], design
+
+
 # ----------------------------------------------------------------------------- with [security]
 
 USERS = {"alice": "alice-pw-1", "bob": "bob-pw-2"}

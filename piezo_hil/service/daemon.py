@@ -51,10 +51,11 @@ import queue
 import signal
 import sys
 import threading
+from concurrent.futures import ThreadPoolExecutor
 import time
 from typing import Any
 
-from piezo_hil.edges.commands import Disarm
+from piezo_hil.edges.commands import Disarm, Status
 from piezo_hil.edges.commands import error_reply
 from piezo_hil.edges.commands import parse_command
 from piezo_hil.edges.config import DaemonConfig
@@ -202,6 +203,8 @@ class Daemon:
         self.prefix = f"piezo/{config.rig}"
         self._reply_throttle = Throttle()
         self._status_throttle = Throttle()
+        # every command but disarm is prepared (parsed, designed) and queued here, one at a time
+        self._preparer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="piezo-hil-prepare")
 
     @classmethod
     def from_config(cls, config: DaemonConfig) -> Daemon:
@@ -280,6 +283,7 @@ class Daemon:
             if self._token is not None:
                 self._token.undeclare()
             queryable.undeclare()
+            self._preparer.shutdown(wait=False, cancel_futures=True)
             for q in runs_queryables:
                 q.undeclare()
             self.retention.stop()
@@ -394,6 +398,17 @@ class Daemon:
                 self.loop.record_refused({"raw": _preview(payload)}, reply)
                 self._answer(query, reply)
                 return
+            if isinstance(cmd, Status):  # read-only: never waits behind a design
+                self._submit(query, cmd, ticket)
+                return
+            # preparing may take seconds (a robust design, a previewed trajectory): on a thread of its own,
+            # in arrival order, so that Zenoh's callback thread is free for the next query (a disarm)
+            self._preparer.submit(self._submit_guarded, query, cmd, ticket)
+        except Exception as err:  # never let a query die without a reply
+            self._answer(query, error_reply(f"internal error: {type(err).__name__}: {err}"))
+
+    def _submit_guarded(self, query, cmd, ticket: int) -> None:
+        try:
             self._submit(query, cmd, ticket)
         except Exception as err:  # never let a query die without a reply
             self._answer(query, error_reply(f"internal error: {type(err).__name__}: {err}"))
