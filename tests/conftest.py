@@ -276,3 +276,16 @@ def assert_ramped_to_zero(samples: dict[str, Any], fault_sample: int, ramp_sampl
     assert np.all(v[first_zero:] == 0.0), "the output left 0 V after the ramp"
     print(f"[ramp] 0 V {first_zero - i_f} samples after the fault block's first sample (from {v[i_f]:.2f} V)")
     return first + first_zero
+
+
+@pytest.fixture(scope="module")
+def browser():
+    """A headless Debian Chromium driven by Playwright, one per test module (tests/web_helpers.py)."""
+    from tests.web_helpers import launch_browser
+
+    pw, browser = launch_browser()
+    try:
+        yield browser
+    finally:
+        browser.close()
+        pw.stop()

@@ -22,19 +22,9 @@ from piezo_hil.edges.telemetry import SIGNALS
 from piezo_hil.testing import ConsoleProcess
 from tests.conftest import ROOT, DaemonProcess, Observer, daemon_config, free_port, telemetry_arrays, wait_for
 from tests.test_emergency_stop import Flooder
-from tests.web_helpers import PageProbe, artifacts, launch_browser
+from tests.web_helpers import PageProbe, artifacts
 
 MODULE = "test_web_console"
-
-
-@pytest.fixture(scope="module")
-def browser():
-    pw, browser = launch_browser()
-    try:
-        yield browser
-    finally:
-        browser.close()
-        pw.stop()
 
 
 @pytest.fixture(scope="module")

@@ -13,19 +13,9 @@ import pytest
 
 from piezo_hil.testing import ConsoleProcess
 from tests.conftest import ROOT, DaemonProcess, Observer, daemon_config, free_port, wait_for
-from tests.web_helpers import PageProbe, artifacts, launch_browser
+from tests.web_helpers import PageProbe, artifacts
 
 MODULE = "test_web_rigs"
-
-
-@pytest.fixture(scope="module")
-def browser():
-    pw, browser = launch_browser()
-    try:
-        yield browser
-    finally:
-        browser.close()
-        pw.stop()
 
 
 @pytest.fixture(scope="module")

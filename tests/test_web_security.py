@@ -17,7 +17,7 @@ import pytest
 from piezo_hil.service.client import Client
 from piezo_hil.testing import ConsoleProcess
 from tests.conftest import ROOT, DaemonProcess, daemon_config, free_port, wait_for
-from tests.web_helpers import PageProbe, artifacts, launch_browser
+from tests.web_helpers import PageProbe, artifacts
 
 MODULE = "test_web_security"
 USERS = {"operator": "op-Secret-7781", "viewer": "view-Secret-5530"}
@@ -27,16 +27,6 @@ def _secret_file(path, text: str):
     path.write_text(text)
     path.chmod(0o600)
     return path
-
-
-@pytest.fixture(scope="module")
-def browser():
-    pw, browser = launch_browser()
-    try:
-        yield browser
-    finally:
-        browser.close()
-        pw.stop()
 
 
 @pytest.fixture(scope="module")
