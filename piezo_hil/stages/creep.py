@@ -17,6 +17,7 @@ import numpy as np
 from numba import njit
 
 from piezo_hil.errors import ModelError
+from piezo_hil.stages.packed import PackedStage
 from piezo_hil.numerics.creep import CreepModel, creep_rates
 
 __all__ = ["CreepStage", "creep_kernel", "creep_inverse_kernel"]
@@ -58,7 +59,7 @@ def _creep_inverse_kernel_py(x, p, out):
 creep_inverse_kernel = njit(cache=True)(_creep_inverse_kernel_py)
 
 
-class CreepStage:
+class CreepStage(PackedStage):
     """Creep elements (or their inverse) per sample, with their state.
 
     Parameters
@@ -78,6 +79,8 @@ class CreepStage:
     """
 
     __slots__ = ("_model", "_p", "_inverse", "kernel_args")
+
+    _kernels = (creep_kernel, creep_inverse_kernel)
 
     def __init__(self, model: CreepModel, sample_rate_hz: float, state=None, *, inverse: bool = False) -> None:
         if not isinstance(model, CreepModel):
@@ -134,21 +137,3 @@ class CreepStage:
         if not np.all(np.isfinite(c)):
             raise ModelError(f"creep state: must be finite, got {c.tolist()}")
         self._p[2 * m:] = c
-
-    def bind(self, view: np.ndarray) -> None:
-        """Move the stage's array into ``view`` (float64, length :attr:`size`)."""
-        view[:] = self._p
-        self._p = view
-        self.kernel_args = (view,)
-
-    def process(self, x: np.ndarray, out: np.ndarray) -> None:
-        """One block (``out`` may be ``x``).
-
-        Raises
-        ------
-        ModelError
-            If the shapes differ.
-        """
-        if x.shape != out.shape:
-            raise ModelError(f"out: shape {out.shape} must equal the shape of x, {x.shape}")
-        (creep_inverse_kernel if self._inverse else creep_kernel)(x, self._p, out)

@@ -28,6 +28,7 @@ import numpy as np
 from numba import njit
 
 from piezo_hil.errors import ModelError
+from piezo_hil.stages.packed import PackedStage
 
 __all__ = ["LagStage", "lag_kernel", "lag_inverse_kernel", "lag_rate", "LAG_SIZE"]
 
@@ -82,7 +83,7 @@ def _lag_inverse_kernel_py(x, p, out):
 lag_inverse_kernel = njit(cache=True)(_lag_inverse_kernel_py)
 
 
-class LagStage:
+class LagStage(PackedStage):
     """The amplifier's lag (or its exact inverse) per sample, with its state.
 
     Parameters
@@ -111,6 +112,8 @@ class LagStage:
     """
 
     __slots__ = ("_p", "_inverse", "_tau", "kernel_args")
+
+    _kernels = (lag_kernel, lag_inverse_kernel)
 
     def __init__(self, time_constant_s: float, sample_rate_hz: float, state: float = 0.0, *,
                  inverse: bool = False) -> None:
@@ -154,21 +157,3 @@ class LagStage:
         if not math.isfinite(v):
             raise ModelError(f"lag state: must be finite, got {state!r}")
         self._p[2] = v
-
-    def bind(self, view: np.ndarray) -> None:
-        """Move the stage's array into ``view`` (float64, length :data:`LAG_SIZE`, e.g. part of a fused chain's array)."""
-        view[:] = self._p
-        self._p = view
-        self.kernel_args = (view,)
-
-    def process(self, x: np.ndarray, out: np.ndarray) -> None:
-        """One block (``out`` may be ``x``).
-
-        Raises
-        ------
-        ModelError
-            If the shapes differ.
-        """
-        if x.shape != out.shape:
-            raise ModelError(f"out: shape {out.shape} must equal the shape of x, {x.shape}")
-        (lag_inverse_kernel if self._inverse else lag_kernel)(x, self._p, out)
