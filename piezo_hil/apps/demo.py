@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from piezo_hil.analysis import step_metrics
+from piezo_hil.apps.simrun import sim_response
 from piezo_hil.formatting import text_table
 from piezo_hil.numerics.hysteresis import hysteresis_percent
 from piezo_hil.apps.demo_tracking import tracking_preview, tracking_rows
@@ -62,25 +63,10 @@ class _SimCantilevers:
     block: int = 2000
     truth: dict | None = None  # the sim driver's options over its shipped truth (a lab's own actuator)
 
-    def _driver(self):
-        from piezo_hil.edges.driver import load_driver  # the sim driver through the seam, as the daemon loads it
-
-        self.seed += 1
-        drv = load_driver("sim", {**(self.truth or {}), "seed": self.seed})
-        drv.open(self.sample_rate_hz, self.block)
-        return drv
-
     def voltage(self, u: np.ndarray) -> np.ndarray:
         """Deflection (um) measured for the voltage sequence ``u`` from rest."""
-        drv = self._driver()
-        y = np.empty_like(u)
-        try:
-            for k in range(0, len(u), self.block):
-                drv.write_block(k, np.ascontiguousarray(u[k:k + self.block]))
-                drv.read_block(k, y[k:k + self.block])
-        finally:
-            drv.close()
-        return y
+        self.seed += 1
+        return sim_response(u, self.sample_rate_hz, {**(self.truth or {}), "seed": self.seed}, self.block)
 
     def compensated(self, ref: np.ndarray, model: CompensationModel, shaper_name: str = "none",
                     hysteresis: bool = True) -> tuple[np.ndarray, np.ndarray]:

@@ -18,6 +18,7 @@ from collections.abc import Iterable, Sequence
 import numpy as np
 
 from piezo_hil.analysis import step_metrics
+from piezo_hil.apps.simrun import sim_response
 from piezo_hil.edges.modelfile import CompensationModel
 from piezo_hil.formatting import text_table
 from piezo_hil.numerics.shaping import SHAPERS, Shaper, shaper
@@ -80,16 +81,7 @@ def truth_step(model: CompensationModel, sh: Shaper, fs: float, *, omega_factor:
     build_chains(model, fs).compensators[(chain, True)].process(shaped, vcmd)
     volt, flags = np.empty(n), np.zeros(n, np.uint8)
     LimiterStage(_LIMITS[0], _LIMITS[1], _LIMITS[2] * fs, fs).process(vcmd, volt, flags)
-    drv = load_driver("sim", _truth_options(omega_factor, zeta_factor, lag_factor, seed))
-    block = 2000
-    drv.open(fs, block)
-    y = np.empty(n)
-    try:
-        for k in range(0, n, block):
-            drv.write_block(k, np.ascontiguousarray(volt[k:k + block]))
-            drv.read_block(k, y[k:k + block])
-    finally:
-        drv.close()
+    y = sim_response(volt, fs, _truth_options(omega_factor, zeta_factor, lag_factor, seed))
     t = (np.arange(n - k0)) / fs
     m = step_metrics(t, y[k0:], final=float(np.nanmean(y[-int(_TAIL_S * fs):])))
     return {"overshoot_percent": float(m.overshoot_percent), "settling_time_ms": float(m.settling_time_s * 1e3),

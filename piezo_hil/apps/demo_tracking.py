@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from piezo_hil.apps.simrun import sim_response
 from piezo_hil.edges.modelfile import CompensationModel
 from piezo_hil.loop.models import Chains
 from piezo_hil.numerics.preview import LinearChain
@@ -92,15 +93,7 @@ def track_sine(model: CompensationModel, frequency_hz: float, *, preview: bool =
     shaped, volt = np.empty(total), np.empty(total)
     stage.process(pre, shaped)
     Chains(model, fs).compensators[(chain_name, True)].process(shaped, volt)
-    drv = load_driver("sim", {"seed": int(seed), **(sim_options or {})})
-    drv.open(fs, block)
-    y = np.empty(total)
-    try:
-        for k in range(0, total, block):
-            drv.write_block(k, np.ascontiguousarray(volt[k:k + block]))
-            drv.read_block(k, y[k:k + block])
-    finally:
-        drv.close()
+    y = sim_response(volt, fs, {"seed": int(seed), **(sim_options or {})}, block)
     n = nominal.n_samples
     j = np.arange(n // 2, n)
     want = ref[j]  # the telemetry's reference: the sine as asked here, with or without preview
