@@ -26,6 +26,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "plant": ("piezo_hil.cli.plant", "serve a simulated plant to a daemon's remote driver"),
     "analyze": ("piezo_hil.cli.analyze", "analyse recorded runs"),
     "calibrate": ("piezo_hil.cli.calibrate", "identify both compensators through a running daemon"),
+    "learn": ("piezo_hil.cli.learn", "learn the feed-forward of a repeated motion and store it with the model"),
     "web": ("piezo_hil.cli.web", "serve the lab console (live scope, controls, status) as a web page"),
     "bench": ("piezo_hil.cli.bench", "benchmarks with baselines measured in the same run"),
 }

@@ -33,6 +33,7 @@ from pydantic import (
 )
 
 from piezo_hil.edges import strictjson
+from piezo_hil.edges.learnedfile import LearnedName
 from piezo_hil.errors import CommandError, validation_message
 from piezo_hil.numerics.shaper_robust import MAX_BAND_ZETA
 from piezo_hil.numerics.shaping import SHAPERS
@@ -48,7 +49,7 @@ __all__ = [
     "RunStart",
     "RunStop",
     "Status",
-    "ReloadModel",
+    "ReloadModel", "Replay",
     "Command",
     "COMMAND_TYPES",
     "CommandLimits",
@@ -460,10 +461,17 @@ class ReloadModel(_Command):
         return self
 
 
+class Replay(_Command):
+    """Play the loaded model's learned input ``name`` (``piezo-hil learn``) open-loop: a trajectory, preview off."""
+
+    type: Literal["replay"]
+    name: LearnedName
+
+
 Command = Annotated[
     Union[
         Arm, Disarm, Step, Sine, Trajectory, ShaperCommand, HysteresisCompensation,
-        RunStart, RunStop, Status, ReloadModel,
+        RunStart, RunStop, Status, ReloadModel, Replay,
     ],
     Field(discriminator="type"),
 ]
@@ -471,7 +479,7 @@ Command = Annotated[
 
 COMMAND_TYPES: tuple[str, ...] = (
     "arm", "disarm", "step", "sine", "trajectory", "shaper", "hysteresis_compensation",
-    "run_start", "run_stop", "status", "reload_model",
+    "run_start", "run_stop", "status", "reload_model", "replay",
 )
 
 _ADAPTER: TypeAdapter = TypeAdapter(Command)

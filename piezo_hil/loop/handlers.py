@@ -17,6 +17,7 @@ from piezo_hil.edges.commands import (
     Disarm,
     HysteresisCompensation,
     ReloadModel,
+    Replay,
     RunStart,
     RunStop,
     ShaperCommand,
@@ -27,6 +28,7 @@ from piezo_hil.edges.commands import (
     error_reply,
 )
 from piezo_hil.errors import CommandError, PiezoHilError, RecordingError
+from piezo_hil.edges.learnedfile import replay_input
 from piezo_hil.edges.modelfile import CompensationModel
 from piezo_hil.edges.modelfile import load_model
 from piezo_hil.stages.reference import hold_program
@@ -118,6 +120,27 @@ def _apply_reference(loop: ControlLoop, cmd: Any, prepared, k: int) -> dict[str,
         raise CommandError("refused: the shaper changed while the preview was computed; send it again")
     loop._comp.refgen.start(program, k)
     return {"reference": program.description, "end_sample": k + program.n_samples}
+
+
+def _prepare_replay(loop: ControlLoop, cmd: Replay):
+    """The learned input read, checked against the model, rate, shaper and chain, as a trajectory without preview."""
+    comp, cc = loop._comp, loop.config.commands
+    stage, chain, hyst = comp.shaper_stage, comp.chain, comp.hyst
+    learned = replay_input(comp.model_path, cmd.name, comp.model, max_samples=cc.max_trajectory_samples,
+                           max_model_bytes=cc.max_model_bytes, sample_rate_hz=loop._fs,
+                           shaper=shaper_info(stage.shaper, stage),
+                           chain={"name": chain, "stages": list(comp.compensator(chain, hyst).stages)},
+                           hysteresis_compensation=hyst, range_um=comp.refgen.range_um)
+    program = trajectory_program(learned.input_um, 1.0 / loop._fs, loop._fs)
+    program.description["replay"] = {"name": cmd.name, "model_sha256": learned.meta.model_sha256}
+    return program, stage, (chain, hyst)
+
+
+def _apply_replay(loop: ControlLoop, cmd: Replay, prepared, k: int) -> dict[str, Any]:
+    program, stage, chain = prepared
+    if chain != (loop._comp.chain, loop._comp.hyst):
+        raise CommandError("refused: the compensation chain changed while the learned input was read; send it again")
+    return _apply_reference(loop, cmd, (program, stage), k)
 
 
 # ---------------------------------------------------------------------------- arm, disarm, runs
@@ -280,6 +303,7 @@ HANDLERS: dict[type, Handler] = {
     RunStart: Handler(_prepare_run, _apply_run_cut),
     RunStop: Handler(_prepare_run, _apply_run_cut),
     ReloadModel: Handler(_prepare_reload, _apply_reload),
+    Replay: Handler(_prepare_replay, _apply_replay),
 }
 """Every command type the loop applies, with its handlers."""
 
