@@ -174,7 +174,12 @@ def learn(client, name: str, spec: dict[str, Any], plan: LearnPlan | None = None
         for k in range(plan.iterations + 1):
             rig_.check_input(u, f"iteration {k}")
             if not armed:
-                rig.send({"type": "arm", "label": f"learn-{name}"})
+                try:
+                    rig.send({"type": "arm", "label": f"learn-{name}"})
+                except CommandError as err:
+                    if "sensor" not in str(err):
+                        raise
+                    raise CommandError(f"{err}: learning needs the rig's sensor") from None
                 armed = True
             y, run = _trial(rig, f"learn-{name}-{k}", u, rig_.fs, plan, runs_dir)
             e = target - y

@@ -177,9 +177,10 @@ def load_learned(path: str | Path, max_samples: int, *, bound: str = "commands.m
         if size > cap:
             raise ConfigError(f"learned input {shown}: {size} bytes, more than two arrays of {bound} = "
                               f"{max_samples} samples take")
-        with np.load(path, allow_pickle=False) as npz:
-            if not isinstance(npz, np.lib.npyio.NpzFile):
-                raise ConfigError(f"learned input {shown}: a single array, not an archive of {list(_ARRAYS)}")
+        npz = np.load(path, allow_pickle=False)
+        if not isinstance(npz, np.lib.npyio.NpzFile):
+            raise ConfigError(f"learned input {shown}: a single array, not an archive of {list(_ARRAYS)}")
+        with npz:
             if sorted(npz.files) != sorted(_ARRAYS):
                 raise ConfigError(f"learned input {shown}: arrays {sorted(npz.files)[:8]}, expected exactly "
                                   f"{list(_ARRAYS)}")
@@ -223,7 +224,7 @@ def _check_arrays(arrays: dict[str, np.ndarray], bound: tuple[int, str] | None, 
                               f"({bound[1]})")
         bad = np.flatnonzero(~np.isfinite(x))
         if bad.size:
-            raise ConfigError(f"learned input {shown}: {name}[{int(bad[0])}] = {x[bad[0]]!r} must be finite")
+            raise ConfigError(f"learned input {shown}: {name}[{int(bad[0])}] = {float(x[bad[0]])} must be finite")
     a, b = arrays["input_um"], arrays["target_um"]
     if a.shape != b.shape:
         raise ConfigError(f"learned input {shown}: input_um has {a.shape[0]} samples, target_um {b.shape[0]}: "
