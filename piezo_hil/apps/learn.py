@@ -10,7 +10,8 @@ Through a running daemon (like ``calibrate``: Zenoh commands, the finished run f
    Trial 0 plays the preview-inverted path, what ``"preview": true`` would play.
 3. Each trial is a run of its own (``run_start`` label ``learn-NAME-k``): a step to the input's
    first value and a rest, the input as a ``trajectory`` at ``dt = 1 / fs`` with
-   ``"preview": false``, then ``run_stop``. The deflection is read from the run file from the
+   ``"preview": false``, then ``run_stop``. Trial 0 is played once before (in the run
+   ``learn-NAME``), so that every trial starts from the state the motion leaves the actuator in. The deflection is read from the run file from the
    trajectory's start sample (its reply's ``sample``) on; its error against the target
    updates the input (:func:`~piezo_hil.numerics.learning.ilc_update`).
 4. It stops after ``iterations`` updates, or early when a trial is worse than the best; the best
@@ -181,6 +182,9 @@ def learn(client, name: str, spec: dict[str, Any], plan: LearnPlan | None = None
                         raise
                     raise CommandError(f"{err}: learning needs the rig's sensor") from None
                 armed = True
+                # trial 0 starts from where the motion leaves the actuator, as every later trial does (after
+                # arming its hysteresis and creep hold another state: a static offset learning would chase)
+                _play(rig, u, rig_.fs, plan, f"learn-{name}: the warm-up")
             y, run = _trial(rig, f"learn-{name}-{k}", u, rig_.fs, plan, runs_dir)
             e = target - y
             rms, peak = error_percent(e, span)
@@ -358,15 +362,20 @@ def _daemon_shaper(st: dict[str, Any], model, fs: float):
     return stage
 
 
+def _play(rig: _Rig, u: np.ndarray, fs: float, plan: LearnPlan, what: str) -> dict[str, Any]:
+    """A step to the input's first value, a rest, the input as a trajectory (preview off), the settling."""
+    rig.motion({"type": "step", "target_um": float(u[0])}, plan.rest_s, f"{what}: the step to the input's start")
+    return rig.motion({"type": "trajectory", "points_um": u.tolist(), "dt_s": 1.0 / fs, "preview": False},
+                      plan.settle_s, what)
+
+
 def _trial(rig: _Rig, label: str, u: np.ndarray, fs: float, plan: LearnPlan,
            runs_dir: str | Path | None) -> tuple[np.ndarray, Path]:
     """One trial in a run of its own: the deflection from the trajectory's first sample, and the run file."""
     from piezo_hil.edges.runfile import RunFile
 
     rig.send({"type": "run_start", "label": label})
-    rig.motion({"type": "step", "target_um": float(u[0])}, plan.rest_s, f"{label}: the step to the input's start")
-    reply = rig.motion({"type": "trajectory", "points_um": u.tolist(), "dt_s": 1.0 / fs, "preview": False},
-                       plan.settle_s, label)
+    reply = _play(rig, u, fs, plan, label)
     closed = rig.send({"type": "run_stop"})["closed"]
     path = _local_run(closed, None if runs_dir is None else Path(runs_dir))
     k0 = int(reply["sample"])
