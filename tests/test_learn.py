@@ -250,6 +250,29 @@ def test_an_armed_daemon_is_refused_untouched(daemon, learned):
         send(daemon, {"type": "disarm"})
 
 
+def test_a_disarm_during_learning_stops_it_and_nothing_is_written(daemon, learned):
+    import threading
+    import time
+
+    def disarm_once_a_trial_runs() -> None:
+        with Client(daemon.rig, daemon.endpoint) as c:
+            deadline = time.monotonic() + 60.0
+            while time.monotonic() < deadline:
+                run = c.status().get("run") or {}
+                if "learn-cut-1" in str(run.get("path")):  # trial 1 is running
+                    c.command({"type": "disarm"}, 10.0)
+                    return
+                time.sleep(0.005)
+
+    t = threading.Thread(target=disarm_once_a_trial_runs)
+    t.start()
+    rc, fig, err = learn_cli(daemon, "cut", "--sine-hz", "50", "--amplitude-um", "7.5")
+    t.join(60.0)
+    assert rc == 1 and "disarm" in err, err  # "the daemon left the armed state (disarmed)", "cancelled by disarm", ...
+    assert not learned_path(daemon.model, "cut").exists()
+    assert send(daemon, {"type": "status"})["state"] == "disarmed"
+
+
 def test_no_daemon_exits_2():
     rc = main(["learn", "x", "--sine-hz", "50", "--amplitude-um", "1", "--rig", "nobody",
                "--connect", f"tcp/127.0.0.1:{free_port()}", "--timeout", "0.5"])

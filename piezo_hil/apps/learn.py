@@ -156,24 +156,24 @@ def learn(client, name: str, spec: dict[str, Any], plan: LearnPlan | None = None
     if st["state"] != "disarmed" or st.get("ramping"):
         raise CommandError(f"the daemon is {st['state']}{' (ramping)' if st.get('ramping') else ''}: learn needs the "
                            "rig to itself; disarm it first (piezo-hil send disarm)")
-    rig_ = _RigModel(st, lf)
-    out = lf.learned_path(rig_.model_path, name)
+    here = _RigModel(st)
+    out = lf.learned_path(here.model_path, name)
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
     except OSError as err:
         raise ConfigError(f"cannot create {out.parent} for the learned input ({err.strerror or err})") from None
-    target, u, path_desc = rig_.program(spec)
+    target, u, path_desc = here.program(spec)
     span = float(np.ptp(target))
-    log(f"daemon {st['rig']}: model {Path(rig_.model_path).name} ({rig_.sha[:8]}), {rig_.fs:g} Hz, shaper "
+    log(f"daemon {st['rig']}: model {Path(here.model_path).name} ({here.sha[:8]}), {here.fs:g} Hz, shaper "
         f"{st['shaper']['name']}, chain {st['chain']['name']}; {u.size} samples a trial "
-        f"({path_desc['lead_samples']} of lead-in and of settling), learning below {rig_.band[0]:.0f} Hz")
+        f"({path_desc['lead_samples']} of lead-in and of settling), learning below {here.band[0]:.0f} Hz")
     rows: list[dict[str, Any]] = []
     best: tuple[float, int, np.ndarray] | None = None
     stopped = None
     armed = False
     try:
         for k in range(plan.iterations + 1):
-            rig_.check_input(u, f"iteration {k}")
+            here.check_input(u, f"iteration {k}")
             if not armed:
                 try:
                     rig.send({"type": "arm", "label": f"learn-{name}"})
@@ -184,8 +184,8 @@ def learn(client, name: str, spec: dict[str, Any], plan: LearnPlan | None = None
                 armed = True
                 # trial 0 starts from where the motion leaves the actuator, as every later trial does (after
                 # arming its hysteresis and creep hold another state: a static offset learning would chase)
-                _play(rig, u, rig_.fs, plan, f"learn-{name}: the warm-up")
-            y, run = _trial(rig, f"learn-{name}-{k}", u, rig_.fs, plan, runs_dir)
+                _play(rig, u, here.fs, plan, f"learn-{name}: the warm-up")
+            y, run = _trial(rig, f"learn-{name}-{k}", u, here.fs, plan, runs_dir)
             e = target - y
             rms, peak = error_percent(e, span)
             rows.append({"iteration": k, "rms_error_percent": rms, "max_error_percent": peak, "run": run.name})
@@ -196,13 +196,17 @@ def learn(client, name: str, spec: dict[str, Any], plan: LearnPlan | None = None
                 break
             best = (rms, k, u)
             if k < plan.iterations:
-                u = np.round(ilc_update(u, e, rig_.chain, rig_.band, plan.gain), 9)
+                u = np.round(ilc_update(u, e, here.chain, here.band, plan.gain), 9)
     finally:
         if armed:
             _disarm(rig, log)
     assert best is not None
-    meta = {"format": lf.FORMAT, "version": lf.VERSION, "name": name, "model_sha256": rig_.sha,
-            "model_file": Path(rig_.model_path).name, "sample_rate_hz": rig_.fs, "shaper": st["shaper"],
+    now = rig.status()
+    for key in ("model", "sample_rate_hz", "shaper", "chain", "hysteresis_compensation"):
+        if now[key] != st[key]:
+            raise CommandError(f"the daemon's {key} changed while learning ({st[key]} -> {now[key]}): nothing written")
+    meta = {"format": lf.FORMAT, "version": lf.VERSION, "name": name, "model_sha256": here.sha,
+            "model_file": Path(here.model_path).name, "sample_rate_hz": here.fs, "shaper": st["shaper"],
             "chain": st["chain"], "hysteresis_compensation": bool(st["hysteresis_compensation"]), "gain": plan.gain,
             "path": {k: v for k, v in path_desc.items() if k != "lead_samples"},
             "lead_samples": int(path_desc["lead_samples"]), "iterations": rows, "best_iteration": best[1],
@@ -210,9 +214,9 @@ def learn(client, name: str, spec: dict[str, Any], plan: LearnPlan | None = None
     written = lf.save_learned(out, best[2], target, meta)
     lf.load_learned(written, max(u.size, 2))  # what was written reads back
     log(f"learned input written to {written}")
-    fig = {"name": name, "file": str(written), "model": rig_.model_path, "model_sha256": rig_.sha,
-           "sample_rate_hz": rig_.fs, "shaper": st["shaper"]["name"], "chain": st["chain"]["name"],
-           "samples": int(u.size), "lead_samples": int(path_desc["lead_samples"]), "band_hz": list(rig_.band),
+    fig = {"name": name, "file": str(written), "model": here.model_path, "model_sha256": here.sha,
+           "sample_rate_hz": here.fs, "shaper": st["shaper"]["name"], "chain": st["chain"]["name"],
+           "samples": int(u.size), "lead_samples": int(path_desc["lead_samples"]), "band_hz": list(here.band),
            "path": meta["path"], "gain": plan.gain, "iterations": rows, "best_iteration": best[1],
            "best_rms_error_percent": best[0], "first_rms_error_percent": rows[0]["rms_error_percent"],
            "stopped": stopped}
@@ -222,7 +226,8 @@ def learn(client, name: str, spec: dict[str, Any], plan: LearnPlan | None = None
 class _RigModel:
     """The daemon's model, shaper and chain as seen from here, and the checks of an input against them."""
 
-    def __init__(self, st: dict[str, Any], lf) -> None:
+    def __init__(self, st: dict[str, Any]) -> None:
+        from piezo_hil.edges import learnedfile as lf
         from piezo_hil.edges import strictjson
         from piezo_hil.edges.modelfile import model_from_dict
         from piezo_hil.loop.stats import model_info
