@@ -46,10 +46,12 @@ def secret_file(path, text: str):
 @pytest.fixture(scope="module")
 def secured(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("secure")
-    secret_file(tmp / "users.txt", "".join(f"{u}:{p}\n" for u, p in USERS.items()))
-    secret_file(tmp / "operator.pw", USERS["operator"] + "\n")
     port = free_port()
     rig = f"ac{port}"
+    # the rig's own login too: a second daemon of this rig logs in as it (security.user is the rig)
+    secret_file(tmp / "users.txt", "".join(f"{u}:{p}\n" for u, p in {**USERS, rig: "rig-pw"}.items()))
+    secret_file(tmp / "operator.pw", USERS["operator"] + "\n")
+    secret_file(tmp / "rig.pw", "rig-pw\n")
     cfg = daemon_config(tmp, rig, port, {"security": {"enabled": True, "dictionary_file": str(tmp / "users.txt"),
                                                       "operators": ["operator"]}})
     daemon = DaemonProcess(cfg)
@@ -147,7 +149,7 @@ def test_a_duplicate_rig_is_seen_through_access_control(secured, tmp_path):
     endpoint = f"tcp/127.0.0.1:{port}"
     second = DaemonProcess(daemon_config(tmp_path, rig, free_port(), {
         "security": {"enabled": True, "dictionary_file": str(tmp / "users.txt"), "operators": ["operator"],
-                     "user": "operator", "password_file": str(tmp / "operator.pw")},
+                     "user": rig, "password_file": str(tmp / "rig.pw")},
         "zenoh": {"connect": [endpoint]}}))
     try:
         assert second.proc.wait(90) == 1

@@ -172,6 +172,31 @@ def test_observers_list_runs_but_only_operators_and_archivers_confirm_them(lab):
             assert bool(replies) == answered, (user, replies)
 
 
+def test_a_daemon_whose_rig_is_not_its_login_is_refused_before_it_starts(lab):
+    """The router lets daemon user D serve ``piezo/D/...`` only: rig 'lab1' logged in as 'rig1' connected,
+    printed its serving line and published nothing (no token, so `piezo-hil rigs` never listed it).
+
+    ``serve --check-config`` and ``serve`` refuse it, naming both names and the rule; the same
+    for ``--rig`` reusing a rig's config for another rig.
+    """
+    endpoint, tmp, daemon, _ = lab
+    cfg = daemon_config(tmp, "lab1", free_port(), {"zenoh": {"listen": [], "connect": [endpoint]},
+                                                   "security": {"user": "rig1",
+                                                                "password_file": str(tmp / "rig1.password")}})
+    why = "security.user: 'rig1' is not the rig 'lab1'"
+    for args in (("--config", str(cfg)), ("--config", str(daemon.proc.args[daemon.proc.args.index("--config") + 1]),
+                                           "--rig", "lab1")):
+        checked = run_cli("serve", *args, "--check-config")
+        assert checked.returncode == 1 and why in checked.stderr, checked.stdout + checked.stderr
+        assert "serves piezo/rig1/... only" in checked.stderr, checked.stderr
+    with DaemonProcess(cfg) as refused:
+        try:
+            rc = refused.proc.wait(60)
+        except subprocess.TimeoutExpired:
+            rc = None
+    assert rc == 2 and why in "".join(refused.stderr), refused.log_tail()
+
+
 def test_a_session_without_credentials_cannot_connect(lab):
     endpoint, _, _, _ = lab
     with pytest.raises(DaemonUnreachable, match="refused the Zenoh session"):

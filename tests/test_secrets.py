@@ -105,17 +105,17 @@ def test_router_credentials_in_security_work_without_access_control(tmp_path):
     """A daemon that only logs in to a router: security.user / password_file, enabled = false."""
     router_port, port = free_port(), free_port()
     rig = f"rt{port}"
-    users = _secret(tmp_path / "router-users.txt", f"rig1:{PASSWORD}\n")
+    users = _secret(tmp_path / "router-users.txt", f"{rig}:{PASSWORD}\n")
     router = open_session([f"tcp/127.0.0.1:{router_port}"],
                           extra={"transport/auth/usrpwd": {"dictionary_file": str(users)}})
     try:
         _secret(tmp_path / "rig1.password", PASSWORD + "\n")
         path = daemon_config(tmp_path, rig, port, {"zenoh": {"connect": [f"tcp/127.0.0.1:{router_port}"]},
-                                                   "security": {"user": "rig1",
+                                                   "security": {"user": rig,
                                                                 "password_file": str(tmp_path / "rig1.password")}})
         cfg = load_config(path)
         assert not cfg.security.enabled
-        assert session_options(cfg)["transport/auth/usrpwd"] == {"user": "rig1", "password": PASSWORD}
+        assert session_options(cfg)["transport/auth/usrpwd"] == {"user": rig, "password": PASSWORD}
         daemon = DaemonProcess(path)
         try:
             daemon.wait_serving()
@@ -128,7 +128,8 @@ def test_router_credentials_in_security_work_without_access_control(tmp_path):
     finally:
         router.close()
     with pytest.raises(ConfigError, match=r"zenoh.options: transport/auth/usrpwd is set by \[security\]"):
-        session_options(config_from_dict({"security": {"user": "rig1", "password_file": str(tmp_path / "rig1.password")},
+        session_options(config_from_dict({"rig": "rig1",
+                                          "security": {"user": "rig1", "password_file": str(tmp_path / "rig1.password")},
                                           "zenoh": {"options": {"transport/auth/usrpwd/user": "x"}}}))
 
 
@@ -141,7 +142,7 @@ def test_secret_files_other_users_may_read_are_refused(tmp_path, mode):
                                           rf"read or write it; it holds passwords: chmod 600"):
         session_options(cfg)
     with pytest.raises(ConfigError, match=rf"security.password_file {pw}: mode {mode:04o}"):
-        session_options(config_from_dict({"security": {"user": "rig1", "password_file": str(pw)}}))
+        session_options(config_from_dict({"rig": "rig1", "security": {"user": "rig1", "password_file": str(pw)}}))
     with pytest.raises(ConfigError, match=rf"password file {pw}: mode {mode:04o}"):
         client_credentials("operator", pw, environ={})
     users.chmod(0o600)

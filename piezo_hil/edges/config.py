@@ -333,6 +333,8 @@ class SecurityConfig(_Section):
         first line, relative to the config file's folder; like ``dictionary_file`` it
         must not be readable by other users). This is the place for router credentials:
         they never reach a run file, unlike ``zenoh.options``, whose secrets are redacted.
+        ``user`` must be the config's ``rig``: the lab router lets user ``D`` serve
+        ``piezo/D/...`` only (:func:`piezo_hil.service.security.lab_access_control`).
     archivers : list of str
         Users (besides the operators) allowed to confirm that a run is archived (query
         ``runs/<name>/archived``), which lets retention delete the rig's copy; see
@@ -448,6 +450,13 @@ class DaemonConfig(_Section):
         if ramp_samples < 1.0:
             raise ValueError(
                 f"safety.ramp_ms: {self.safety.ramp_ms} ms is shorter than one sample at {self.sample_rate_hz} Hz"
+            )
+        user = self.security.user
+        if user is not None and user != self.rig:
+            raise ValueError(
+                f"security.user: {user!r} is not the rig {self.rig!r}; the lab router lets a daemon user serve "
+                f"the rig of its own name only (user {user!r} serves piezo/{user}/... only), so this daemon would "
+                f"connect and publish nothing: log in as user = {self.rig!r} or set rig = {user!r}"
             )
         return self
 
