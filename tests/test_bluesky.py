@@ -1,5 +1,5 @@
-"""piezo_hil.bluesky: the settle judgement on analytic responses, then PiezoRig with a real RunEngine
-against real daemons (``piezo-hil serve`` on the sim driver, loopback).
+"""piezo_hil.bluesky: PiezoRig with a real RunEngine against real daemons (``piezo-hil serve`` on the sim
+driver, loopback); the settle judgement on analytic responses is in tests/test_bluesky_settle.py.
 
 The device's claims are checked on telemetry received by a second, independent client
 (:class:`tests.conftest.Observer`), with plain numpy, not with the device's own judgement.
@@ -7,7 +7,6 @@ The device's claims are checked on telemetry received by a second, independent c
 
 from __future__ import annotations
 
-import math
 import re
 import time
 from pathlib import Path
@@ -24,99 +23,13 @@ from bluesky import RunEngine  # noqa: E402
 from bluesky.utils import FailedStatus  # noqa: E402
 from ophyd_async.core import NotConnectedError, init_devices  # noqa: E402
 
-from piezo_hil.bluesky import PiezoRig, SettleCriterion, SettleWatcher  # noqa: E402
-from piezo_hil.errors import CommandError, ConfigError  # noqa: E402
-from piezo_hil.flags import FLAG_ARMED  # noqa: E402
+from piezo_hil.bluesky import PiezoRig, SettleCriterion  # noqa: E402
+from piezo_hil.errors import CommandError  # noqa: E402
 from piezo_hil.edges.telemetry import peek_block  # noqa: E402
 from tests.conftest import DaemonProcess, Observer, closed_run, daemon_config, free_port, telemetry_arrays, \
     wait_for  # noqa: E402
 
 FS = 20_000.0
-
-
-# ----------------------------------------------------------------------------- the settle judgement
-
-
-def _blocks(y: np.ndarray, first: int, n: int = 20, flags: int = FLAG_ARMED):
-    for i in range(0, y.size, n):
-        chunk = y[i:i + n].astype(np.float32)
-        yield {"first_sample": first + i, "sample_rate_hz": FS, "deflection_um": chunk,
-               "reference_um": np.zeros_like(chunk), "flags": np.full(chunk.size, flags, np.uint8)}
-
-
-def _settle_sample(watcher: SettleWatcher, y: np.ndarray, first: int, lost: tuple[int, ...] = ()) -> int | None:
-    """Feed ``y`` from sample ``first`` in 20-sample blocks (less those starting at ``lost``); where it settled."""
-    for block in _blocks(y, first):
-        if block["first_sample"] in lost:
-            continue
-        watcher.add(block)
-        if watcher.settled():
-            return watcher.settled_sample
-    return None
-
-
-def test_a_first_order_step_settles_a_window_after_its_band_time():
-    """5 um step, y = 5 (1 - exp(-t/tau)): inside the 2 % band from tau ln 50; settled one window later."""
-    tau, window = 2e-3, 0.01
-    crit = SettleCriterion(band=0.02, accuracy=0.0, min_band_um=1e-3, window_s=window)
-    k = np.arange(int(0.1 * FS))
-    y = 5.0 * (1.0 - np.exp(-(k / FS) / tau))
-    w = SettleWatcher(1000, 5.0, 0.0, FS, crit)
-    done = _settle_sample(w, y, 1000)
-    expected = 1000 + (tau * math.log(50.0) + window) * FS
-    # judged every window / 4 (50 samples), rounded up to a 20-sample block
-    assert done is not None and expected <= done <= expected + 50 + 20, (done, expected)
-    assert w.band_um == pytest.approx(0.1)
-
-
-def test_the_band_is_the_widest_of_step_accuracy_and_floor():
-    crit = SettleCriterion(band=0.02, accuracy=0.03, min_band_um=0.05)
-    assert crit.band_um(0.0, 5.0) == pytest.approx(0.15)      # accuracy: 3 % of 5 um
-    assert crit.band_um(10.0, -10.0) == pytest.approx(0.4)    # 2 % of the 20 um step
-    assert crit.band_um(0.0, 0.0) == pytest.approx(0.05)      # a 0 um step: the floor
-
-
-def test_a_zero_step_settles_inside_the_floor_and_not_outside_it():
-    crit = SettleCriterion(min_band_um=0.05, window_s=0.005)
-    rng = np.random.default_rng(3)
-    inside = 2.0 + rng.uniform(-0.04, 0.04, 2000)
-    assert _settle_sample(SettleWatcher(0, 2.0, 2.0, FS, crit), inside, 0) is not None
-    outside = inside + 0.07 * np.sign(np.sin(np.arange(2000) * 2 * np.pi / 40))  # +-0.07 um square wave
-    assert _settle_sample(SettleWatcher(0, 2.0, 2.0, FS, crit), outside, 0) is None
-
-
-def test_invalid_or_lost_samples_restart_the_window_and_a_disarm_fails_the_move():
-    crit = SettleCriterion(min_band_um=0.05, window_s=0.005)
-    y = np.full(1000, 1.0)
-    y[80] = np.nan  # sensor invalid at sample 80, before a window is complete: it starts again after it
-    done = _settle_sample(SettleWatcher(0, 1.0, 1.0, FS, crit), y, 0)
-    assert done is not None and done >= 81 + crit.window_s * FS - 1
-    y[80] = 1.0
-    assert _settle_sample(SettleWatcher(0, 1.0, 1.0, FS, crit), y, 0) < 81 + crit.window_s * FS - 1
-    w = SettleWatcher(0, 1.0, 1.0, FS, crit)  # a lost block (samples 60..79) restarts it too
-    done = _settle_sample(w, np.full(1000, 1.0), 0, lost=(60,))
-    assert done is not None and done >= 80 + crit.window_s * FS - 1
-    w = SettleWatcher(0, 1.0, 0.0, FS, crit)
-    for block in _blocks(np.full(40, 0.5), 0, flags=0):
-        w.add(block)
-    assert w.failure is not None and "left the armed state at sample 0" in w.failure
-
-
-def test_samples_before_the_step_are_not_judged():
-    crit = SettleCriterion(min_band_um=0.05, window_s=0.005)
-    w = SettleWatcher(400, 1.0, 0.0, FS, crit)
-    for block in _blocks(np.full(400, 1.0), 0):  # in band, but before the step
-        w.add(block)
-    assert not w.settled() and w.samples == 0
-
-
-@pytest.mark.parametrize("field, value, words", [("band", 1.5, "outside (0, 1)"), ("accuracy", -0.1, "outside [0, 1)"),
-                                                 ("window_s", 0.0, "must be finite and > 0"),
-                                                 ("timeout_s", 0.001, "must exceed window_s")])
-def test_a_bad_criterion_is_refused_naming_field_and_value(field, value, words):
-    with pytest.raises(ConfigError, match=rf"{field} = {value!r}.*{words}".replace("(", r"\(").replace(")", r"\)")
-                       .replace("[", r"\[")):
-        SettleCriterion(**{field: value})
 
 
 # ----------------------------------------------------------------------------- real daemons
@@ -206,17 +119,17 @@ def test_mv_ends_settled_near_the_target(armed):
     RE(bps.mv(rig.position_um, 0.0))
     RE(bps.mv(rig.position_um, 5.0))
     k, y, move = _in_band_before_completion(armed, 5.0)
-    # the model's accuracy (settle_accuracy, 3 % of the target: what calibrate passes) bounds the rest
+    # the model's accuracy (settle_accuracy, 0.2 % of the target, or the 0.01 um floor) bounds the rest
     after = (k > move.settled_sample) & (k <= move.settled_sample + int(0.02 * FS))
-    tol = 0.03 * 5.0
+    tol = move.static_um
     assert abs(float(np.mean(y[after])) - 5.0) <= tol, f"rests at {np.mean(y[after]):.4f} um, not 5 +- {tol} um"
     # it moved: the deflection left the band after the step, before completing
     moving = (k >= move.step_sample) & (k < move.settled_sample)
     assert np.max(np.abs(y[moving] - 5.0)) > move.band_um
-    reading = rd(RE, rig.position_um)
-    assert abs(reading - 5.0) <= tol
+    reading = rd(RE, rig.position_um)  # one block's mean: the noise and what is left of the ringing
+    assert abs(reading - 5.0) <= move.band_um
     assert armed.obs.send({"type": "status"})["reference"]["value_um"] == 5.0
-    print(f"[bluesky] step 0 -> 5 um: settled (2 % band) {move.metrics.settling_time_s * 1e3:.2f} ms after the step, "
+    print(f"[bluesky] step 0 -> 5 um: in band {move.metrics.settling_time_s * 1e3:.2f} ms after the step, "
           f"completed {(move.settled_sample - move.step_sample) / FS * 1e3:.1f} ms after it (window "
           f"{move.criterion.window_s * 1e3:g} ms); rests at {np.mean(y[after]):.4f} um")
 
@@ -237,7 +150,7 @@ def test_scan_records_readings_and_the_run_file_in_the_documents(armed):
     for event, target in zip(events, (0.0, 5.0, 10.0)):
         data = event["data"]
         assert set(data) == {"rig-deflection_um", "rig-voltage_v", "rig-position_um"}
-        band = max(0.02 * 5.0, 0.03 * target, 0.05)
+        band = SettleCriterion().band_um(target)
         assert abs(data["rig-deflection_um"] - target) <= band, (target, data)
         assert data["rig-position_um"] == pytest.approx(data["rig-deflection_um"], abs=0.05)
     volts = [e["data"]["rig-voltage_v"] for e in events]
@@ -292,12 +205,15 @@ def test_the_shaper_set_reaches_the_daemon(armed):
 def _unreachable(RE, rig, timeout_s: float) -> None:
     """A band narrower than the sensor's noise: the move cannot settle."""
     p = rig.position_um
-    RE(bps.mv(p.settle_accuracy, 0.0, p.settle_min_band_um, 1e-4, p.settle_band, 1e-4, p.settle_timeout_s, timeout_s))
+    RE(bps.mv(p.settle_accuracy, 0.0, p.settle_min_band_um, 1e-4, p.settle_noise_um, 1e-4, p.settle_timeout_s,
+              timeout_s))
 
 
 def _restore(RE, rig) -> None:
     p = rig.position_um
-    RE(bps.mv(p.settle_accuracy, 0.03, p.settle_min_band_um, 0.05, p.settle_band, 0.02, p.settle_timeout_s, 2.0))
+    c = SettleCriterion()
+    RE(bps.mv(p.settle_accuracy, c.accuracy, p.settle_min_band_um, c.min_band_um, p.settle_noise_um, c.noise_um,
+              p.settle_timeout_s, c.timeout_s))
 
 
 def test_a_move_that_does_not_settle_times_out_with_where_it_stands(armed):
@@ -310,7 +226,8 @@ def test_a_move_that_does_not_settle_times_out_with_where_it_stands(armed):
         _restore(RE, rig)
     text = str(err.value.__cause__)
     assert "the step to 3 um did not settle within 0.3 s" in text, text
-    assert re.search(r"the deflection is [+-][0-9.e-]+ um from it \(band \+-0\.000[0-9]+ um, window 10 ms\)", text), text
+    assert re.search(r"the deflection is [+-][0-9.e-]+ um from it, its window's mean [+-][0-9.e-]+ um "
+                     r"\(band \+-0\.000[0-9]+ um, the mean's \+-0\.000[0-9]+ um, window 10 ms\)", text), text
     assert armed.obs.send({"type": "status"})["state"] == "armed"
 
 

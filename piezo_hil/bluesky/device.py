@@ -81,7 +81,7 @@ class PiezoPosition(StandardReadable, StandardMovable[float]):
 
     Read as ``<rig>-position_um``: the mean measured deflection of the newest telemetry block
     (um). ``setpoint`` holds the last accepted target. Its configuration carries the settle
-    criterion (``settle_band``, ``settle_accuracy``, ``settle_min_band_um``, ``settle_window_s``,
+    criterion (``settle_accuracy``, ``settle_min_band_um``, ``settle_noise_um``, ``settle_window_s``,
     ``settle_timeout_s``, settable) and the rig's ``shaper`` and ``run_path``, so every plan
     that moves it records them.
 
@@ -97,10 +97,11 @@ class PiezoPosition(StandardReadable, StandardMovable[float]):
             self.readback, _ = soft_signal_r_and_setter(float, math.nan, units="um", precision=4, poll_period=0.1,
                                                         getter=lambda: _block_mean(link.latest(), "deflection_um"))
         with self.add_children_as_readables(Format.CONFIG_SIGNAL):
-            self.settle_band = soft_signal_rw(float, criterion.band, setter=self._criterion_setter("band"))
             self.settle_accuracy = soft_signal_rw(float, criterion.accuracy, setter=self._criterion_setter("accuracy"))
             self.settle_min_band_um = soft_signal_rw(float, criterion.min_band_um, units="um",
                                                      setter=self._criterion_setter("min_band_um"))
+            self.settle_noise_um = soft_signal_rw(float, criterion.noise_um, units="um",
+                                                  setter=self._criterion_setter("noise_um"))
             self.settle_window_s = soft_signal_rw(float, criterion.window_s, units="s",
                                                   setter=self._criterion_setter("window_s"))
             self.settle_timeout_s = soft_signal_rw(float, criterion.timeout_s, units="s",
@@ -205,8 +206,8 @@ class PiezoRig(StandardReadable):
         e.g. ``lambda: f"scan{RE.md.get('scan_id', 0) + 1}"`` for the scan id Bluesky is about
         to give the plan). None: staging leaves the run files alone.
     settle : SettleCriterion, optional
-        When a move has settled (default: within the widest of 2 % of the step, 3 % of the
-        target and 0.05 um, for 10 ms, within 2 s).
+        When a move has settled (default: for 10 ms, the mean within 0.1 % of the target plus
+        0.015 um, every sample within that plus the sensor's 0.03 um noise; within 2 s).
     command_timeout_s : float
         Seconds to wait for a command's reply.
     name : str

@@ -1,13 +1,19 @@
 """When a step has settled, judged from the rig's telemetry with :func:`piezo_hil.analysis.step_metrics`.
 
-A step to ``target_um`` has settled once the measured deflection has stayed inside the
-settling band of the target for the settling window: the last time it was outside the
-band (the step's settling time, interpolated by ``step_metrics``) lies at least
-``window_s`` before the newest sample. The band's half-width is the widest of ``band``
-times the step's size (the project's 2 % settling band), ``accuracy`` times the target's
-distance from 0 um (the feed-forward model's static accuracy: open loop, the rig rests
-only that close to a target; ``piezo-hil calibrate`` passes a model whose step ends within
-3 % of its target), and ``min_band_um`` (the sensor's noise: a 0 um step needs a band too).
+A step to ``target_um`` has settled once, for the whole settling window (``window_s``, the
+newest continuously measured samples):
+
+- every sample lies inside the band of the target: the last time one was outside (the
+  step's settling time, interpolated by ``step_metrics``) lies at least ``window_s`` before
+  the newest sample. The band's half-width is the static band plus ``noise_um``, how far
+  the sensor's noise scatters single samples;
+- and the window's mean lies inside the static band: ``accuracy`` times the target's
+  distance from 0 um plus ``min_band_um``, the model's static accuracy (open loop, the rig
+  rests only that close to a target: the full chain within about 0.1 % of it, and about
+  0.01 um near a reversal of the hysteresis, whatever the target).
+
+So a move completes once the rig rests at the target to the model's accuracy and what is
+left of the ringing is within the sensor's noise, not merely inside a 2 % settling band.
 
 Samples without a valid deflection (sensor invalid, NaN) and telemetry blocks lost on the
 way restart the judgement after them: a window counts only continuously measured samples.
@@ -29,6 +35,9 @@ from piezo_hil.flags import FLAG_ARMED
 
 __all__ = ["SettleCriterion", "SettleWatcher"]
 
+_FRACTION = 0.02
+"""``step_metrics``' band fraction; the watcher's ``initial`` scales it to ``band_um``."""
+
 
 @dataclass(frozen=True)
 class SettleCriterion:
@@ -36,39 +45,45 @@ class SettleCriterion:
 
     Attributes
     ----------
-    band : float
-        Settling band as a fraction of the step, in (0, 1) (``step_metrics``' ``band``).
     accuracy : float
-        The model's static accuracy as a fraction of ``|target|``, in [0, 1).
+        The model's static accuracy as a fraction of ``|target|``, in [0, 1); default 0.1 %,
+        what the full chain reaches on the shipped simulated rig.
     min_band_um : float
-        Narrowest band in um, > 0.
+        The model's static accuracy at 0 um, um, > 0, added to ``accuracy`` times the target
+        (0.015 um: the hysteresis model's error near a reversal; a 2 um step after a disarm
+        from 10 um rests 0.012 um off on the shipped simulated rig).
+    noise_um : float
+        How far the sensor's noise scatters single samples around the rest, um, > 0 (30 nm:
+        the simulated sensor's 5 nm rms noise, 5 sigma, and half its 10 nm resolution).
     window_s : float
         How long the deflection must stay inside the band, s, > 0.
     timeout_s : float
         How long a move may take to settle before it fails, s, > ``window_s``.
     """
 
-    band: float = 0.02
-    accuracy: float = 0.03
-    min_band_um: float = 0.05
+    accuracy: float = 0.001
+    min_band_um: float = 0.015
+    noise_um: float = 0.03
     window_s: float = 0.01
     timeout_s: float = 2.0
 
     def __post_init__(self) -> None:
-        if not 0.0 < self.band < 1.0:
-            raise ConfigError(f"settle band = {self.band!r} is outside (0, 1) (a fraction of the step)")
         if not 0.0 <= self.accuracy < 1.0:
             raise ConfigError(f"settle accuracy = {self.accuracy!r} is outside [0, 1) (a fraction of the target)")
-        for name in ("min_band_um", "window_s", "timeout_s"):
+        for name in ("min_band_um", "noise_um", "window_s", "timeout_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
                 raise ConfigError(f"settle {name} = {value!r} must be finite and > 0")
         if not self.timeout_s > self.window_s:
             raise ConfigError(f"settle timeout_s = {self.timeout_s!r} s must exceed window_s = {self.window_s!r} s")
 
-    def band_um(self, initial_um: float, target_um: float) -> float:
-        """The band's half-width in um for a step from ``initial_um`` to ``target_um``."""
-        return max(self.band * abs(target_um - initial_um), self.accuracy * abs(target_um), self.min_band_um)
+    def static_um(self, target_um: float) -> float:
+        """Half-width (um) of the band the window's mean must lie in: the model's accuracy at ``target_um``."""
+        return self.accuracy * abs(target_um) + self.min_band_um
+
+    def band_um(self, target_um: float) -> float:
+        """Half-width (um) of the band every sample must lie in: the static band plus the sensor's noise."""
+        return self.static_um(target_um) + self.noise_um
 
 
 class SettleWatcher:
@@ -87,7 +102,9 @@ class SettleWatcher:
     Attributes
     ----------
     band_um : float
-        The band's half-width for this step, um.
+        The band's half-width for this step, um (every sample of the window).
+    static_um : float
+        The static band's half-width, um (the window's mean).
     metrics : StepMetrics or None
         Once settled: ``step_metrics`` of the judged record (its ``settling_time_s`` from the
         first judged sample; the band refers to ``band_um``).
@@ -102,11 +119,12 @@ class SettleWatcher:
         self.step_sample = int(step_sample)
         self.target_um = float(target_um)
         self.criterion = criterion
-        self.band_um = criterion.band_um(float(initial_um), self.target_um)
+        self.band_um = criterion.band_um(self.target_um)
+        self.static_um = criterion.static_um(self.target_um)
         # step_metrics' band is a fraction of |final - initial|: an initial that far from the
-        # target makes its band exactly band_um (wider than band times the step, or a 0 um step)
+        # target makes its band exactly band_um, whatever the step's size (also a 0 um step)
         step = self.target_um - float(initial_um)
-        self._initial = self.target_um - math.copysign(self.band_um / criterion.band, step if step else -1.0)
+        self._initial = self.target_um - math.copysign(self.band_um / _FRACTION, step if step else -1.0)
         self._fs = float(sample_rate_hz)
         self._t: list[np.ndarray] = []
         self._y: list[np.ndarray] = []
@@ -117,6 +135,7 @@ class SettleWatcher:
         self.metrics: StepMetrics | None = None
         self.settled_sample: int | None = None
         self.last_error_um = math.nan
+        self.mean_error_um = math.nan
 
     def add(self, block: dict[str, Any]) -> None:
         """Take the samples of one telemetry block (:func:`~piezo_hil.telemetry.decode_block`) from the step on."""
@@ -162,14 +181,18 @@ class SettleWatcher:
         t, y = np.concatenate(self._t), np.concatenate(self._y)
         if t.size < 2 or t[-1] - t[0] < self.criterion.window_s:
             return False
-        m = step_metrics(t, y, final=self.target_um, band=self.criterion.band, initial=self._initial)
-        if t[-1] - (t[0] + m.settling_time_s) >= self.criterion.window_s:  # inf - never settled: False
-            self.metrics, self.settled_sample = m, self._next - 1
-            return True
-        return False
+        self.mean_error_um = float(np.mean(y[t > t[-1] - self.criterion.window_s]) - self.target_um)
+        m = step_metrics(t, y, final=self.target_um, band=_FRACTION, initial=self._initial)
+        if not t[-1] - (t[0] + m.settling_time_s) >= self.criterion.window_s:  # inf - never settled: False
+            return False
+        if abs(self.mean_error_um) > self.static_um:  # in band, but resting off the target
+            return False
+        self.metrics, self.settled_sample = m, self._next - 1
+        return True
 
     def describe(self) -> str:
         """Where the move stands, for a timeout's message."""
+        mean = "" if math.isnan(self.mean_error_um) else f", its window's mean {self.mean_error_um:+.2g} um"
         return (f"{self.elapsed_s * 1e3:.1f} ms after the step to {self.target_um:g} um, the deflection is "
-                f"{self.last_error_um:+.4g} um from it (band +-{self.band_um:.4g} um, window "
-                f"{self.criterion.window_s * 1e3:g} ms)")
+                f"{self.last_error_um:+.4g} um from it{mean} (band +-{self.band_um:.4g} um, the mean's "
+                f"+-{self.static_um:.4g} um, window {self.criterion.window_s * 1e3:g} ms)")
