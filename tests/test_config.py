@@ -121,3 +121,13 @@ def test_integers_are_floats_and_every_shipped_config_loads(tmp_path):
     assert len(shipped) >= 3
     for path in shipped:
         assert load_config(path).sample_rate_hz == 20_000.0, path
+
+
+def test_the_daemons_login_is_its_rig():
+    """Behind the lab router user D serves piezo/D/... only: a rig logged in under another name is refused."""
+    lab = {"rig": "rig1", "security": {"user": "rig1", "password_file": "/x/rig1.password"}}
+    assert config_from_dict(lab).security.user == "rig1"
+    for data, overrides in (({**lab, "rig": "lab1"}, None), (lab, {"rig": "lab1"})):  # the file, or --rig
+        with pytest.raises(ConfigError, match=r"security.user: 'rig1' is not the rig 'lab1'; the lab router lets "
+                                              r"a daemon user serve the rig of its own name only .*piezo/rig1/"):
+            config_from_dict(data, overrides=overrides)
