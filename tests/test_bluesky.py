@@ -134,6 +134,22 @@ def test_mv_ends_settled_near_the_target(armed):
           f"{move.criterion.window_s * 1e3:g} ms); rests at {np.mean(y[after]):.4f} um")
 
 
+def test_a_move_after_a_disarm_and_rearm_settles_with_the_default_criterion(armed):
+    """A disarm from 10 um leaves the actuator at its hysteresis remnant (about 1.8 um at 0 V); a 2 um step
+    from there rests about 0.012 um off (the model's error near a reversal), inside the default static band."""
+    RE, rig, obs = armed.RE, armed.rig, armed.obs
+    RE(bps.mv(rig.position_um, 10.0))
+    assert obs.send({"type": "disarm"})["ok"]
+    wait_for(lambda: not obs.send({"type": "status"})["ramping"], 10, "the ramp to 0 V")
+    armed.arm()
+    RE(bps.mv(rig.position_um, 2.0))
+    k, y, move = _in_band_before_completion(armed, 2.0)
+    window = (k > move.settled_sample - int(move.criterion.window_s * FS)) & (k <= move.settled_sample)
+    rest = float(np.mean(y[window])) - 2.0
+    print(f"[bluesky] 2 um after a disarm from 10 um: rests {rest:+.4f} um off (static band +-{move.static_um:g} um)")
+    assert abs(rest) <= move.static_um == pytest.approx(0.017)
+
+
 def test_scan_records_readings_and_the_run_file_in_the_documents(armed):
     RE, rig = armed.RE, armed.rig
     RE(bps.mv(rig.position_um, 0.0))  # each step of the scan then at most 5 um: bands as computed below
