@@ -112,10 +112,10 @@ def replay_error_percent(d: DaemonProcess, name: str) -> float:
 def test_learning_beats_the_preview_on_a_truth_off_the_model_and_replays_within_noise(daemon, learned):
     rows = learned["iterations"]
     first, best = rows[0]["rms_error_percent"], learned["best_rms_error_percent"]
-    # measured: the preview's trial 0.18 %, learned 0.079 % (the rest: the sensor's 0.033 % noise and the
-    # mode's ringing above the band, which learning leaves alone by design); doing nothing keeps 1.0 x
+    # measured: the preview's trial 0.165 %, learned 0.078 % (0.47 x; the rest: the sensor's 0.033 % noise and
+    # the mode's ringing above the band, which learning leaves alone by design); doing nothing keeps 1.0 x
     assert first > 0.12, rows
-    assert best < 0.5 * first, rows
+    assert best < 0.6 * first, rows
     assert len(rows) >= 3 and learned["best_iteration"] >= 2, rows
     assert [r["run"].split("_")[-1] for r in rows] == [f"learn-s50-{k}.mcap" for k in range(len(rows))]
     # the file next to the model, bound to its bytes, read back by the edge module
@@ -129,9 +129,23 @@ def test_learning_beats_the_preview_on_a_truth_off_the_model_and_replays_within_
     assert got.input_um.size == learned["samples"] == got.target_um.size
     lead = got.meta.lead_samples
     assert np.all(got.target_um[:lead] == got.target_um[0]) and np.ptp(got.target_um) == pytest.approx(15.0, abs=1e-3)
+    # within the band the error is gone: measured 0.022 um -> 0.0011 um below the pass edge (185 Hz)
+    below = [in_band_rms_um(daemon, rows[k]["run"], got.target_um, learned["band_hz"][0])
+             for k in (0, learned["best_iteration"])]
+    assert below[1] < 0.1 * below[0], below
     # open-loop, as in the gripper: the daemon plays it, and the recorded error is the last trial's, within noise
     replayed = replay_error_percent(daemon, "s50")
     assert abs(replayed - best) < 0.1 * best, (replayed, best)
+
+
+def in_band_rms_um(d: DaemonProcess, run: str, target: np.ndarray, below_hz: float) -> float:
+    """The rms (um) of a recorded trial's error against ``target``, its content below ``below_hz`` only."""
+    rf = RunFile(d.runs / run)
+    k0 = next(c["reply"]["sample"] for c in rf.commands() if c["command"]["type"] == "trajectory")
+    e = target - np.asarray(rf.read_samples(k0, k0 + target.size)["deflection_um"], dtype=np.float64)
+    spec = np.fft.rfft(e)
+    spec[np.fft.rfftfreq(e.size, 1.0 / 20000.0) >= below_hz] = 0.0
+    return float(np.sqrt(np.mean(np.fft.irfft(spec, e.size) ** 2)))
 
 
 def tamper(daemon, name: str, **change) -> None:
