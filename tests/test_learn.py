@@ -234,6 +234,8 @@ def test_learn_refuses_inputs_beyond_the_limits_and_bad_paths(daemon, learned, t
     points.write_text(json.dumps({"points_um": [0.0, 1.0], "dt_s": 1e-6}))
     rc, _, err = learn_cli(daemon, "bad", "--points", str(points))
     assert rc == 1 and "dt_s = 1e-06 s: points closer than the loop's sample period" in err, err
+    rc, _, err = learn_cli(daemon, "nan", "--sine-hz", "nan", "--amplitude-um", "1")
+    assert rc == 1 and "frequency_hz = nan must be a finite number" in err, err
     rc, _, err = learn_cli(daemon, "hi", "--sine-hz", "200", "--amplitude-um", "1")
     assert rc == 1 and "at or above the learning band's pass edge" in err, err
     rc, _, err = learn_cli(daemon, "big", "--sine-hz", "50", "--amplitude-um", "15")

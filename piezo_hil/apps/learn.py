@@ -276,8 +276,10 @@ class _RigModel:
         limits = CommandLimits.for_model(self.range_um, dyn.omega_n, dyn.zeta, self.fs)
         desc = {k: v for k, v in spec.items() if k not in ("points_um",)}
         if spec.get("kind") == "sine":
-            f = float(spec["frequency_hz"]) if _number(spec.get("frequency_hz")) else math.nan
-            pass_hz = self.band[0]
+            for key in ("frequency_hz", "amplitude_um", "offset_um"):
+                if not _number(spec.get(key)):
+                    raise CommandError(f"--sine-hz: {key} = {spec.get(key)!r} must be a finite number")
+            f, pass_hz = float(spec["frequency_hz"]), self.band[0]
             if not f < pass_hz:
                 raise CommandError(f"--sine-hz {spec.get('frequency_hz')} Hz: at or above the learning band's pass edge "
                                    f"{pass_hz:.4g} Hz (three quarters of the preview band, below half the model's "
