@@ -213,6 +213,18 @@ def test_replay_is_refused_once_the_model_changed(daemon, learned):
         assert send(daemon, {"type": "reload_model", "path": str(daemon.model)})["ok"]
 
 
+def test_learn_takes_a_points_file(daemon, learned, tmp_path):
+    points = tmp_path / "path.json"
+    points.write_text(json.dumps({"points_um": [0.0, 5.0, -5.0, 2.0, 0.0], "sample_rate_hz": 40.0}))
+    rc, fig, err = learn_cli(daemon, "pts", "--points", str(points), "--iterations", "1", "--gain", "1")
+    assert rc == 0, err
+    assert fig["path"] == {"kind": "points", "file": str(points), "sample_rate_hz": 40.0, "points": 5, "dt_s": 0.025}
+    assert len(fig["iterations"]) in (1, 2) and fig["gain"] == 1.0
+    got = load_learned(learned_path(daemon.model, "pts"), MAX_SAMPLES)
+    lead = got.meta.lead_samples
+    assert got.target_um[lead + 500] == pytest.approx(5.0) and got.target_um.size == 2 * lead + 2001
+
+
 def test_learn_refuses_inputs_beyond_the_limits_and_bad_paths(daemon, learned, tmp_path):
     # 14 um asks about 37 V of the amplifier, beyond this daemon's 35 V: refused before anything is sent
     points = tmp_path / "far.json"
