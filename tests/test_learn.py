@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from piezo_hil.apps.calibrate.rig import _Rig, _local_run
+from piezo_hil.apps.rig import Rig, local_run
 from piezo_hil.cli import main
 from piezo_hil.edges.learnedfile import learned_path, load_learned
 from piezo_hil.edges.runfile import RunFile
@@ -92,7 +92,7 @@ def replay_error_percent(d: DaemonProcess, name: str) -> float:
     learned = load_learned(learned_path(d.model, name), MAX_SAMPLES)
     u, target = learned.input_um, learned.target_um
     with Client(d.rig, d.endpoint) as c:
-        rig = _Rig(c, 10.0, lambda line: None)
+        rig = Rig(c, 10.0, lambda line: None)
         rig.send({"type": "arm", "label": "replay"})
         try:
             for _ in range(2):
@@ -104,7 +104,7 @@ def replay_error_percent(d: DaemonProcess, name: str) -> float:
             run = rig.send({"type": "disarm"})["run"]
             rig.wait_rest("disarm")
     k0 = int(reply["sample"])
-    data = RunFile(_local_run(run, None)).read_samples(k0, k0 + u.size)
+    data = RunFile(local_run(run, None)).read_samples(k0, k0 + u.size)
     e = target - np.asarray(data["deflection_um"], dtype=np.float64)
     return 100.0 * float(np.sqrt(np.mean(e ** 2))) / float(np.ptp(target))
 
@@ -209,7 +209,7 @@ def test_replay_is_refused_once_the_model_changed(daemon, learned):
     finally:
         send(daemon, {"type": "disarm"})
         daemon.model.write_bytes(original)
-        _Rig(Client(daemon.rig, daemon.endpoint), 10.0, print).wait_rest("disarm")
+        Rig(Client(daemon.rig, daemon.endpoint), 10.0, print).wait_rest("disarm")
         assert send(daemon, {"type": "reload_model", "path": str(daemon.model)})["ok"]
 
 

@@ -1,7 +1,7 @@
 """Issue 10: each shared helper exists once, read from the source (nothing run but the re-exports).
 
 One pydantic error formatter, one NaN-to-null JSON cleaner, one ``json_dumps``, the flag bits
-once, one meaning per ``encode_block`` and ``_Rig``, and the block protocol in ``piezo_hil`` so
+once, one meaning per ``encode_block`` and ``Rig``, and the block protocol in ``piezo_hil`` so
 that the service never imports a driver.
 """
 
@@ -77,7 +77,7 @@ def test_the_flag_bits_are_defined_once():
     assert reference.ReferenceGenerator(1000.0, (0.0, 1.0))._flag == flags.FLAG_REFERENCE_LIMITED
 
 
-@pytest.mark.parametrize("name", ["encode_block", "_Rig"])
+@pytest.mark.parametrize("name", ["encode_block", "Rig"])
 def test_a_name_means_one_thing(name):
     assert len(_where(lambda n: n.name == name)) == 1, _where(lambda n: n.name == name)
 

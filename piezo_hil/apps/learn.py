@@ -34,7 +34,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from piezo_hil.apps.calibrate.rig import _Rig, _local_run
+from piezo_hil.apps.rig import Rig, local_run
 from piezo_hil.errors import CommandError, ConfigError, PiezoHilError
 from piezo_hil.flags import FLAG_NAMES, FLAG_REFERENCE_LIMITED, FLAG_SENSOR_INVALID, FLAG_SLEW_LIMITED
 from piezo_hil.flags import FLAG_VOLTAGE_CLAMPED
@@ -148,7 +148,7 @@ def learn(client, name: str, spec: dict[str, Any], plan: LearnPlan | None = None
     if len(f"learn-{name}-{plan.iterations}") > 64:
         raise CommandError(f"name = {name!r}: at most {64 - len(f'learn--{plan.iterations}')} characters (the "
                            "runs are labelled learn-NAME-k, 64 characters at most)")
-    rig = _Rig(client, timeout_s, log)
+    rig = Rig(client, timeout_s, log)
     st = rig.status()
     if st["state"] == "fault":
         raise CommandError(f"the daemon is in fault ({(st.get('fault') or {}).get('cause', '')}): clear it "
@@ -369,14 +369,14 @@ def _daemon_shaper(st: dict[str, Any], model, fs: float):
     return stage
 
 
-def _play(rig: _Rig, u: np.ndarray, fs: float, plan: LearnPlan, what: str) -> dict[str, Any]:
+def _play(rig: Rig, u: np.ndarray, fs: float, plan: LearnPlan, what: str) -> dict[str, Any]:
     """A step to the input's first value, a rest, the input as a trajectory (preview off), the settling."""
     rig.motion({"type": "step", "target_um": float(u[0])}, plan.rest_s, f"{what}: the step to the input's start")
     return rig.motion({"type": "trajectory", "points_um": u.tolist(), "dt_s": 1.0 / fs, "preview": False},
                       plan.settle_s, what)
 
 
-def _trial(rig: _Rig, label: str, u: np.ndarray, fs: float, plan: LearnPlan,
+def _trial(rig: Rig, label: str, u: np.ndarray, fs: float, plan: LearnPlan,
            runs_dir: str | Path | None) -> tuple[np.ndarray, Path]:
     """One trial in a run of its own: the deflection from the trajectory's first sample, and the run file."""
     from piezo_hil.edges.runfile import RunFile
@@ -384,7 +384,7 @@ def _trial(rig: _Rig, label: str, u: np.ndarray, fs: float, plan: LearnPlan,
     rig.send({"type": "run_start", "label": label})
     reply = _play(rig, u, fs, plan, label)
     closed = rig.send({"type": "run_stop"})["closed"]
-    path = _local_run(closed, None if runs_dir is None else Path(runs_dir))
+    path = local_run(closed, None if runs_dir is None else Path(runs_dir))
     k0 = int(reply["sample"])
     data = RunFile(path).read_samples(k0, k0 + u.size)
     y = np.asarray(data["deflection_um"], dtype=np.float64)
@@ -403,7 +403,7 @@ def _trial(rig: _Rig, label: str, u: np.ndarray, fs: float, plan: LearnPlan,
     return y, path
 
 
-def _disarm(rig: _Rig, log: Callable[[str], None]) -> None:
+def _disarm(rig: Rig, log: Callable[[str], None]) -> None:
     try:
         if rig.status()["state"] == "armed":
             rig.send({"type": "disarm"})

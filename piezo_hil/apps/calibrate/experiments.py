@@ -11,11 +11,11 @@ import numpy as np
 
 from piezo_hil.apps.calibrate.plan import CalibrationPlan, demag_path
 from piezo_hil.apps.demo_accuracy import staircase_targets
-from piezo_hil.apps.calibrate.rig import _Rig
+from piezo_hil.apps.rig import Rig
 from piezo_hil.errors import CommandError, RecordingError
 
 
-def _identification_run(rig: _Rig, plan: CalibrationPlan, st: dict[str, Any]) -> dict[str, Any]:
+def _identification_run(rig: Rig, plan: CalibrationPlan, st: dict[str, Any]) -> dict[str, Any]:
     gain = float(st["model"]["gain_um_per_v"])
     lo, hi = (float(x) for x in st["limits"]["reference_range_um"])
     reach = min(hi, -lo) / gain
@@ -55,7 +55,7 @@ def _identification_run(rig: _Rig, plan: CalibrationPlan, st: dict[str, Any]) ->
             "sweep": [int(r["sample"]) for r in sweep], "sweep_run": sweep_run}
 
 
-def _record_settings(rig: _Rig, shaper: str, hysteresis: bool) -> None:
+def _record_settings(rig: Rig, shaper: str, hysteresis: bool) -> None:
     """Repeat the settings once armed (no change at rest), so the run's own commands say them.
 
     Settings sent while disarmed are not in the run file, and the analysis would take the
@@ -65,7 +65,7 @@ def _record_settings(rig: _Rig, shaper: str, hysteresis: bool) -> None:
     rig.send({"type": "hysteresis_compensation", "enabled": hysteresis})
 
 
-def _verification_run(rig: _Rig, plan: CalibrationPlan, model) -> dict[str, Any]:
+def _verification_run(rig: Rig, plan: CalibrationPlan, model) -> dict[str, Any]:
     lo, hi = (float(x) for x in model.output_range_um)
     if not plan.verify_step_um <= hi:
         raise CommandError(f"verify_step_um = {plan.verify_step_um:g} um leaves the identified output range "

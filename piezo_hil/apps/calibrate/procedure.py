@@ -12,7 +12,7 @@ from typing import Any, Callable
 from piezo_hil.apps.calibrate.experiments import _identification_run, _identify, _verification_run
 from piezo_hil.apps.calibrate.plan import Calibration, CalibrationPlan, Thresholds, default_model_path
 from piezo_hil.apps.calibrate.plan import _SINE_KEYS, _STEP_KEYS, _judge, _pick, _row, hold_error
-from piezo_hil.apps.calibrate.rig import _local_run, _Rig
+from piezo_hil.apps.rig import local_run, Rig
 from piezo_hil.errors import CommandError, ConfigError, ModelError, PiezoHilError
 
 
@@ -67,7 +67,7 @@ def calibrate(client, plan: CalibrationPlan | None = None, thresholds: Threshold
                          f"{max(plan.amplitude_v, plan.step_v):g} V")
     thresholds = thresholds or Thresholds()
     log = log or (lambda line: None)
-    rig = _Rig(client, timeout_s, log)
+    rig = Rig(client, timeout_s, log)
     st = rig.status()
     if st["state"] == "fault":
         raise CommandError(f"the daemon is in fault ({(st.get('fault') or {}).get('cause', '')}): see what happened, "
@@ -104,7 +104,7 @@ def calibrate(client, plan: CalibrationPlan | None = None, thresholds: Threshold
         loaded = boot
         ident = _identification_run(rig, plan, rig.status())
         rig.wait_rest("after the identification run")
-        ident_path = _local_run(ident["run"], None if runs_dir is None else Path(runs_dir))
+        ident_path = local_run(ident["run"], None if runs_dir is None else Path(runs_dir))
         model, extra = _identify(ident_path, ident, plan, st)
         result.model = model
         a_ident = analyze_run(ident_path, opt)
@@ -130,7 +130,7 @@ def calibrate(client, plan: CalibrationPlan | None = None, thresholds: Threshold
             "creep": model.provenance.get("creep"),
         }
         if ident["sweep_run"] is not None:
-            sweep_path = _local_run(ident["sweep_run"], None if runs_dir is None else Path(runs_dir))
+            sweep_path = local_run(ident["sweep_run"], None if runs_dir is None else Path(runs_dir))
             a_sweep = analyze_run(sweep_path, opt)
             result.analyses["sweep"] = a_sweep
             w, z = model.dynamics.omega_n, model.dynamics.zeta
@@ -147,7 +147,7 @@ def calibrate(client, plan: CalibrationPlan | None = None, thresholds: Threshold
         loaded = candidate
         ver = _verification_run(rig, plan, model)
         rig.wait_rest("after the verification run")
-        ver_path = _local_run(ver["run"], None if runs_dir is None else Path(runs_dir))
+        ver_path = local_run(ver["run"], None if runs_dir is None else Path(runs_dir))
         a_ver = analyze_run(ver_path, opt)
         result.analyses["verify"] = a_ver
         after_step = _pick(_row(a_ver.steps, ver["step"]), _STEP_KEYS)
@@ -208,7 +208,7 @@ def _identification_model(st: dict[str, Any], plan: CalibrationPlan):
                                          "reference / gain_um_per_v", "previous_model": st["model"].get("path")})
 
 
-def _restore(rig: _Rig, saved: dict[str, Any], loaded: Path | None, final_path: Path | None,
+def _restore(rig: Rig, saved: dict[str, Any], loaded: Path | None, final_path: Path | None,
              log: Callable[[str], None]) -> str | None:
     """Disarm, load the written model (or the previous one back), restore shaper and compensation.
 

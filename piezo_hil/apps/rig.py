@@ -1,4 +1,4 @@
-"""The daemon as calibrate drives it: commands, waits in loop samples, its finished run files."""
+"""The daemon as a procedure drives it (calibrate, learn): commands, waits in loop samples, its finished run files."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ from piezo_hil.errors import CommandError, RecordingError
 _MCAP_MAGIC = b"\x89MCAP0\r\n"
 
 
-class _Rig:
+class Rig:
     """Commands to one daemon, and waits measured in loop samples (paced or not)."""
 
     def __init__(self, client, timeout_s: float, log: Callable[[str], None]) -> None:
@@ -93,7 +93,7 @@ def _short(cmd: dict[str, Any]) -> str:
     return json.dumps(cmd)
 
 
-def _local_run(path: str, runs_dir: Path | None, timeout_s: float = 30.0) -> Path:
+def local_run(path: str, runs_dir: Path | None, timeout_s: float = 30.0) -> Path:
     """The daemon's run file here, once it is finished (footer written on its closing thread)."""
     candidates = [Path(path)]
     if runs_dir is not None:
@@ -110,6 +110,6 @@ def _local_run(path: str, runs_dir: Path | None, timeout_s: float = 30.0) -> Pat
                 continue
         if time.monotonic() > deadline:
             where = " or ".join(str(p) for p in candidates)
-            raise RecordingError(f"run file {where} not found or not finished within {timeout_s:g} s; calibrate "
-                                 "reads the daemon's runs: run it on the daemon's machine, or give --runs DIR")
+            raise RecordingError(f"run file {where} not found or not finished within {timeout_s:g} s; calibrate and "
+                                 "learn read the daemon's runs: run them on the daemon's machine, or give --runs DIR")
         time.sleep(0.02)
