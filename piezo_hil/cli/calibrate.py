@@ -14,7 +14,7 @@ from typing import Any
 
 from piezo_hil.apps.calibrate import CalibrationPlan, Thresholds, calibrate, write_calibration_report
 from piezo_hil.apps.calibrate.plan import _fmt
-from piezo_hil.cli.options import add_auth_args, seconds
+from piezo_hil.cli.options import add_connection_args
 from piezo_hil.errors import ModelError, PiezoHilError
 from piezo_hil.formatting import json_ready
 
@@ -30,12 +30,7 @@ def configure_calibrate(parser: argparse.ArgumentParser) -> None:
                           "compensation on the rig, and write the model only if it passes. Exit status: 0 "
                           "written, 1 verification failed or an experiment could not run, 2 no daemon.")
     d, t = CalibrationPlan(), Thresholds()
-    parser.add_argument("--rig", default="sim", help="daemon rig: key prefix piezo/<rig> (default: sim)")
-    parser.add_argument("--connect", action="append", metavar="ENDPOINT",
-                        help="Zenoh endpoint of the daemon, repeatable (default tcp/127.0.0.1:7447)")
-    parser.add_argument("--timeout", type=seconds, default=5.0, metavar="S",
-                        help="seconds to wait for each reply (default 5)")
-    add_auth_args(parser)
+    add_connection_args(parser)
     parser.add_argument("--out", type=Path, metavar="FILE",
                         help="model file to write (default configs/model_<rig>_<UTC time>.json)")
     parser.add_argument("--report", type=Path, metavar="DIR", help="write calibration.md and PNG plots into DIR")
@@ -102,7 +97,8 @@ def run_calibrate(args: argparse.Namespace) -> int:
     client = None
     try:
         try:
-            client = Client(args.rig, args.connect or [DEFAULT_ENDPOINT], user=user, password=password)
+            client = Client(args.rig, args.connect or ([] if args.listen else [DEFAULT_ENDPOINT]), args.listen,
+                            user=user, password=password)
         except PiezoHilError:  # bad endpoints, rig names; DaemonUnreachable
             raise
         except Exception as err:  # Zenoh could not open the session

@@ -11,7 +11,7 @@ import json
 import sys
 from pathlib import Path
 
-from piezo_hil.cli.options import add_auth_args, seconds
+from piezo_hil.cli.options import add_connection_args
 from piezo_hil.errors import PiezoHilError
 from piezo_hil.formatting import json_ready
 
@@ -27,12 +27,7 @@ def configure_learn(parser: argparse.ArgumentParser) -> None:
                           "to be played open-loop by the replay command. Exit status: 0 written, 1 refused or "
                           "failed, 2 no daemon.")
     parser.add_argument("name", metavar="NAME", help="name of the learned input (a plain file name)")
-    parser.add_argument("--rig", default="sim", help="daemon rig: key prefix piezo/<rig> (default: sim)")
-    parser.add_argument("--connect", action="append", metavar="ENDPOINT",
-                        help="Zenoh endpoint of the daemon, repeatable (default tcp/127.0.0.1:7447)")
-    parser.add_argument("--timeout", type=seconds, default=5.0, metavar="S",
-                        help="seconds to wait for each reply (default 5)")
-    add_auth_args(parser)
+    add_connection_args(parser)
     parser.add_argument("--runs", type=Path, metavar="DIR",
                         help="the daemon's runs folder as seen from here (default: the paths it reports)")
     parser.add_argument("--json", action="store_true", help="print the figures as one JSON object")
@@ -74,11 +69,11 @@ def run_learn(args: argparse.Namespace) -> int:
     except PiezoHilError as err:
         say(f"error: {err}")
         return EXIT_NO_DAEMON
-    endpoints = args.connect or [DEFAULT_ENDPOINT]
+    endpoints = args.connect or ([] if args.listen else [DEFAULT_ENDPOINT])
     client = None
     try:
         try:
-            client = Client(args.rig, endpoints, user=user, password=password)
+            client = Client(args.rig, endpoints, args.listen, user=user, password=password)
         except PiezoHilError:
             raise
         except Exception as err:  # Zenoh could not open the session
