@@ -1,56 +1,61 @@
-"""The shortest 2 % settling any shaper can reach on the lagged linear part, by linear programming.
+"""The shortest worst-case 2 % settling ANY input the loop can send reaches on the lagged linear part.
 
-    python tools/robust_bound.py [--lag-ms 0.395] [--signed]
+    python tools/robust_bound.py [--model configs/model_sim.json] [--config configs/daemon_sim.toml]
+                                 [--step-um 15] [--only NAME]
 
-Over the plants ``D(s) / (tau s + 1)`` with omega_n 3092 rad/s x0.9/1/1.1, zeta 0.029 x0.5/1/2 and
-tau x0.9/1.1: the smallest settling time T such that impulses on a 1/32-period grid up to T keep
-every step response under 1 % overshoot and within 2 % from T on (impulses within [0, 0.5] of
-the step; ``--signed``: within [-0.5, 0.5] with the staircase between 0 and 1.14 of the step,
-about 45 V for a 40 V step). A lower bound for the issue's target on the full chain, whose
-linear part this is.
+A thin front of :func:`piezo_hil.analysis.settling_bound.settling_bound` over the truths of
+``tools/robust_table.py`` (the simulator's omega_n, zeta and lag scaled by the issue's factors),
+the input a staircase at the config's sample rate within the deflection the model reaches inside
+the config's voltage limits and within its slew limit (times the model's largest slope). Rows:
+the issue's box (27 corners) at 1 % and 2 % overshoot, omega_n alone, positive changes only (a
+shaper of positive impulses); each with the smallest peak input that reaches it. A lower bound
+for the full chain, whose linear part this is.
 """
 
 from __future__ import annotations
 
 import argparse
-import math
+import time
 
-import numpy as np
-from scipy.optimize import linprog
+from piezo_hil.analysis.settling_bound import model_reach, plant_box, settling_bound
+from piezo_hil.apps.demo_robust import TRUTH
+from piezo_hil.edges.config import load_config
+from piezo_hil.edges.modelfile import load_model
+from piezo_hil.formatting import text_table
 
-from piezo_hil.numerics.dynamics import lagged_step
-
-
-def feasible(n: int, plants, signed: bool, per: int = 32) -> bool:
-    dt = 2 * math.pi / per
-    tk = np.arange(n + 1) * dt
-    t_s = n * dt
-    tj = np.arange(dt / 2, t_s + 2 * math.pi / 0.9 + 4 * max(p[2] for p in plants), dt / 2)
-    m = np.stack([lagged_step(tj[:, None] - tk[None, :], r, z, tau) for r, z, tau in plants]) - 1.0
-    up, low = m.reshape(-1, n + 1), -m[:, tj >= t_s, :].reshape(-1, n + 1)
-    rows, rhs = [up, low], [np.full(len(up), 0.01), np.full(len(low), 0.02)]
-    if signed:
-        tri = np.tril(np.ones((n + 1, n + 1)))
-        rows += [tri, -tri]
-        rhs += [np.full(n + 1, 1.14), np.zeros(n + 1)]
-    res = linprog(np.zeros(n + 1), A_ub=np.vstack(rows), b_ub=np.concatenate(rhs), A_eq=np.ones((1, n + 1)),
-                  b_eq=[1.0], bounds=[(-0.5 if signed else 0.0, 0.5)] * (n + 1), method="highs")
-    return res.status == 0
+ROWS = {  # name: (omega, zeta, lag factors, overshoot %, positive only)
+    "box": ((0.9, 1.0, 1.1), (0.5, 1.0, 2.0), (0.9, 1.0, 1.1), 1.0, False),
+    "box_overshoot_2": ((0.9, 1.0, 1.1), (0.5, 1.0, 2.0), (0.9, 1.0, 1.1), 2.0, False),
+    "omega_only": ((0.9, 1.0, 1.1), (1.0,), (1.0,), 1.0, False),
+    "box_positive": ((0.9, 1.0, 1.1), (0.5, 1.0, 2.0), (0.9, 1.0, 1.1), 1.0, True),
+}
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--lag-ms", type=float, default=0.395)
-    p.add_argument("--signed", action="store_true")
+    p.add_argument("--model", default="configs/model_sim.json")
+    p.add_argument("--config", default="configs/daemon_sim.toml")
+    p.add_argument("--step-um", type=float, default=15.0)
+    p.add_argument("--only", choices=tuple(ROWS), action="append")
     a = p.parse_args()
-    wn, zeta, tau = 3092.0, 0.029, a.lag_ms * 1e-3 * 3092.0
-    plants = [(r, zeta * zf, tau * lf) for r in (0.9, 1.0, 1.1) for zf in (0.5, 1.0, 2.0) for lf in (0.9, 1.1)]
-    lo, hi = 8, 128
-    while hi - lo > 1:
-        mid = (lo + hi) // 2
-        lo, hi = (lo, mid) if feasible(mid, plants, a.signed) else (mid, hi)
-    print(f"lag {a.lag_ms} ms, {'signed' if a.signed else 'positive'} impulses: shortest worst-case 2 % settling "
-          f"with <= 1 % overshoot = {hi * 2 * math.pi / 32 / wn * 1e3:.3f} ms (grid {2 * math.pi / 32 / wn * 1e6:.0f} us)")
+    model, config = load_model(a.model), load_config(a.config)
+    fs, lim = config.sample_rate_hz, config.limits
+    reach = model_reach(model, lim.v_min, lim.v_max)
+    span = (reach.low_um / a.step_um, reach.high_um / a.step_um)
+    slew = reach.slope_um_per_v * lim.slew_v_per_s / fs / a.step_um
+    body = []
+    for name in a.only or ROWS:
+        wf, zf, lf, over, positive = ROWS[name]
+        plants = plant_box(TRUTH["omega_n_rad_s"], TRUTH["zeta"], TRUTH["time_constant_s"], wf, zf, lf)
+        t0 = time.perf_counter()
+        b = settling_bound(plants, fs, overshoot_percent=over, input_range=span, max_increment=slew, positive=positive)
+        body.append((name, str(len(plants)), f"{over:g}", "yes" if positive else "no", f"{b.settle_s * 1e3:.3f}",
+                     f"{(b.settle_samples - 1) / fs * 1e3:.3f}", f"{100 * b.peak:.1f}", f"{time.perf_counter() - t0:.1f}"))
+    print(f"{a.step_um:g} um step at {fs:g} Hz; input within [{reach.low_um:.2f}, {reach.high_um:.2f}] um (the model "
+          f"within [{lim.v_min:g}, {lim.v_max:g}] V), changes <= {slew * a.step_um:.2f} um/sample "
+          f"({lim.slew_v_per_s / fs:g} V x {reach.slope_um_per_v:.3f} um/V); 2 % band")
+    print(text_table(("box", "plants", "overshoot %", "positive", "settled from ms", "step_metrics > ms",
+                      "peak input % of step", "s"), body, right_align=False))
 
 
 if __name__ == "__main__":
