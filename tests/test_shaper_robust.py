@@ -40,36 +40,53 @@ def robust():
     return shaper("robust", WN, ZETA, lag_s=LAG)
 
 
-def test_robust_meets_its_bound_over_the_band_on_an_independent_simulation(robust):
+def test_robust_meets_its_bounds_over_the_band_on_an_independent_simulation(robust):
     assert isinstance(robust, DesignedShaper)
     assert all(a > 0 for a in robust.amplitudes) and max(robust.amplitudes) <= R.MAX_IMPULSE + 1e-12
     assert robust.duration <= robust.settle_s + 1e-12
     t = np.arange(0.0, 0.03, 2e-6)
-    worst = 0.0
+    quiet = robust.settle_s + 2 * math.pi / (0.9 * WN)  # a period of the slowest mode later
+    over = band = residual = 0.0
     for r in (0.9, 1.0, 1.1):
         for zf in (0.5, 2.0):
             for lf in (0.9, 1.1):
                 y = _lsim_step(robust.amplitudes, robust.times, WN * r, ZETA * zf, LAG * lf, t)
-                after = t >= robust.settle_s
-                worst = max(worst, (y - 1).max(), np.abs(y[after] - 1).max())
-    # the design's bound (1 %) with the slack of its grid, and the check it reports agrees
-    assert worst < 0.0107, worst
-    assert robust.residual_percent == pytest.approx(100 * worst, abs=0.05)
+                over = max(over, (y - 1).max())
+                band = max(band, np.abs(y[t >= robust.settle_s] - 1).max())
+                residual = max(residual, over, np.abs(y[t >= quiet] - 1).max())
+    # the design's bounds (overshoot 0.8 % of the 1 %, the 2 % band, 1 % a period later) with
+    # the slack of its grid, and the check it reports agrees
+    assert over < 0.01 * R.OVERSHOOT_MARGIN + 0.0007, over
+    assert band < 0.0207, band
+    assert residual < 0.0107, residual
+    assert robust.residual_percent == pytest.approx(100 * residual, abs=0.05)
 
 
-def test_robust_is_shorter_than_any_feasible_design_one_grid_step_shorter(robust):
-    """Minimum time: the LP one grid step before the found settling time cannot meet the bound."""
-    wn_norm_settle = robust.settle_s * WN
-    n = round(wn_norm_settle / (2 * math.pi / R.GRID_PER_PERIOD))
-    assert n * 2 * math.pi / R.GRID_PER_PERIOD == pytest.approx(wn_norm_settle, rel=1e-9)
-    dt = 2 * math.pi / R.GRID_PER_PERIOD
+def test_robust_is_shorter_than_any_feasible_design_half_a_grid_step_shorter(robust):
+    """Minimum time: the LP half a grid step (a check point) before the settling time cannot meet the bounds."""
+    h = 2 * math.pi / R.GRID_PER_PERIOD / 2
+    m = round(robust.settle_s * WN / h)
+    assert m * h == pytest.approx(robust.settle_s * WN, rel=1e-9)
     r, z, t = R._plants(ZETA, LAG * WN, 0.1, (0.5, 2.0), 0.1, fine=False)
-    tail = 2 * math.pi / 0.9 + 4 * t.max()
-    j_tail = int(math.ceil(tail / (dt / 2)))
-    g = R._responses(r, z, t, np.arange(2 * (n + 1) + j_tail + 1) * dt / 2)
-    rows = R._robust_rows(g, n - 1, j_tail)
-    worst, _ = R._minimax(rows, np.ones(rows.shape[0]), R.MAX_IMPULSE, math.inf)
-    assert worst > 0.01
+    j_quiet = int(math.ceil(2 * math.pi / 0.9 / h))
+    j_tail = j_quiet + int(math.ceil((2 * math.pi / 0.9 + 4 * t.max()) / h))
+    g = R._responses(r, z, t, np.arange(m + j_tail + 2) * h)
+    for j, feasible in ((m, True), (m - 1, False)):
+        rows, scale = R._robust_rows(g, j, j_tail, j_quiet, 0.01)
+        worst, _ = R._minimax(rows, scale, R.MAX_IMPULSE, math.inf)
+        assert (worst <= 1.0) == feasible, (j, worst)
+
+
+def test_robust_settles_sooner_than_the_1_percent_band_design_would():
+    """The 2 % band with 1 % a period later is looser than 1 % from the settling time on: shorter."""
+    s = shaper("robust", WN, ZETA, lag_s=LAG)
+    t = np.arange(0.0, 0.03, 2e-6)
+    late = 0.0
+    for r in (0.9, 1.1):
+        y = _lsim_step(s.amplitudes, s.times, WN * r, ZETA * 0.5, LAG * 1.1, t)
+        outside = t[np.abs(y - 1) > 0.01]
+        late = max(late, outside[-1])
+    assert late > s.settle_s, (late, s.settle_s)  # it is the 1 % band it is not yet in at settle_s
 
 
 def test_robust_design_is_cached_and_scales_with_omega_n():
@@ -90,7 +107,7 @@ def test_robust_without_lag_reduces_to_the_second_order_band():
     for r in (0.9, 1.0, 1.1):
         y = _lsim_step(s.amplitudes, s.times, WN * r, ZETA, 0.0, t)
         assert np.abs(y[t >= s.settle_s] - 1).max() < 0.0205
-        assert (y - 1).max() < 0.0205
+        assert (y - 1).max() < 0.0205 * R.OVERSHOOT_MARGIN
 
 
 @pytest.mark.parametrize("kwargs, match", [

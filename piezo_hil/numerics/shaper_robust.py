@@ -10,10 +10,14 @@ length with a minimax linear programme (:func:`scipy.optimize.linprog`, HiGHS) a
     (:func:`piezo_hil.numerics.dynamics.lagged_step`), over every plant with ``omega_n`` within
     ``+- omega_band_percent``, ``zeta`` within ``zeta_band`` times the design's and the lag
     within ``+- lag_band_percent``: it never exceeds the final value by more than
-    ``vibration_percent`` of the step, and from the design's settling time ``settle_s`` on stays
-    within ``vibration_percent`` of it. The residual is measured on the response itself, so the
-    lag's own tail counts (the classic ratio of :func:`residual_vibration` ignores it). The
-    design minimises ``settle_s``; the last impulse is at or before it.
+    :data:`OVERSHOOT_MARGIN` times ``vibration_percent`` of the step (the rest of the bound is
+    left to what the full chain's nonlinearity adds on the simulator), from the design's settling
+    time ``settle_s`` on stays within the 2 % band (:data:`SETTLE_BAND`) and from one period of
+    the slowest mode later within ``vibration_percent``. The design minimises ``settle_s`` (the
+    issue's 2 % settling time, on a grid of half an impulse step); the last impulse is at or
+    before it. The response is measured on itself, so the lag's own tail counts (the classic
+    ratio of :func:`residual_vibration` ignores it). :mod:`piezo_hil.analysis.settling_bound`
+    gives the shortest settling any input could reach.
 ``si``
     Singhose's specified insensitivity: the classic residual-vibration ratio
     (:func:`~piezo_hil.numerics.shaper_response.residual_vibration`, no lag) stays under
@@ -40,8 +44,8 @@ from piezo_hil.numerics.dynamics import lagged_step
 from piezo_hil.numerics.shaper_base import Shaper
 from piezo_hil.numerics.shaper_response import residual_vibration
 
-__all__ = ["DesignedShaper", "robust_shaper", "si_shaper", "robust_residual", "GRID_PER_PERIOD",
-           "MAX_IMPULSE", "MAX_BAND_ZETA"]
+__all__ = ["DesignedShaper", "robust_shaper", "si_shaper", "robust_residual", "GRID_PER_PERIOD", "SETTLE_BAND",
+           "OVERSHOOT_MARGIN", "MAX_IMPULSE", "MAX_FIRST_IMPULSE", "MAX_BAND_ZETA"]
 
 GRID_PER_PERIOD = 32
 """Impulse-time grid: this many points per undamped design period (63 us at 492 Hz); a ``robust``
@@ -51,6 +55,12 @@ MAX_IMPULSE = 0.5
 """Largest impulse of a ``robust`` design (fraction of the step): a 40 V step's biggest jump
 stays within a 20 V per sample slew limit."""
 
+MAX_FIRST_IMPULSE = 0.25
+"""Largest first impulse of a ``robust`` design: it starts a new branch of the hysteresis, whose
+initial slope (the PI's first weight, 0.198 um/V on the simulator against a 0.375 um/V secant)
+asks about twice the voltage per um through the full chain's inverse: 0.266 of a 15 um step
+needed 20.07 V in one sample, over the 20 V slew limit."""
+
 MAX_BAND_ZETA = 0.95
 """Largest damping ratio a band may reach (``zeta_band[1] * zeta``): the designs use the
 underdamped response."""
@@ -58,6 +68,16 @@ underdamped response."""
 _ROBUST_PERIODS = 4  # longest robust design searched, design periods
 _SI_PERIODS = 6
 _CHECK_POINTS = 2  # response samples per impulse-grid step
+
+SETTLE_BAND = 0.02
+"""The settling band ``robust`` minimises the time into (fraction of the step; the issue's 2 %,
+or ``vibration_percent`` if wider)."""
+
+OVERSHOOT_MARGIN = 0.8
+"""The linear design's overshoot bound is this fraction of ``vibration_percent``: the rest is
+what the full chain's hysteresis model error, the fractional delays and the sensor add on the
+simulator (tools/robust_table.py over the issue's 27 corners: designed for 0.8 % it overshoots
+0.90 % at worst, for 0.85 % 0.96 %, for 1 % 1.03 %)."""
 _MAX_GRID = 192  # impulse-grid points a robust search spans at most
 
 
@@ -76,9 +96,10 @@ class DesignedShaper(Shaper):
     vibration_percent : float
         The bound (% of the step for ``robust``; classic ratio in % for ``si``).
     residual_percent : float
-        Worst case over the band, checked on a grid finer than the design's.
+        Worst case over the band of what ``vibration_percent`` bounds, on a grid finer than the
+        design's (``robust``: :func:`robust_residual`).
     settle_s : float
-        ``robust``: from here on the residual stays under the bound (s); ``si``: the duration.
+        ``robust``: from here on the response stays in the 2 % band (s); ``si``: the duration.
     """
 
     lag_s: float = 0.0
@@ -157,8 +178,10 @@ def _responses(r, z, t, times: np.ndarray) -> np.ndarray:
     return np.stack([lagged_step(times, ri, zi, ti) for ri, zi, ti in zip(r, z, t)])
 
 
-def _minimax(rows: np.ndarray, rhs_scale: np.ndarray, upper: float, give_up: float) -> tuple[float, np.ndarray | None]:
-    """``min w`` s.t. ``rows @ a <= w * rhs_scale``, ``sum a = 1``, ``0 <= a <= upper``: ``(w, a)``.
+def _minimax(rows: np.ndarray, rhs_scale: np.ndarray, upper: float, give_up: float,
+             first: float | None = None) -> tuple[float, np.ndarray | None]:
+    """``min w`` s.t. ``rows @ a <= w * rhs_scale``, ``sum a = 1``, ``0 <= a <= upper`` (``a[0] <=
+    first`` if given): ``(w, a)``.
 
     Cutting planes: solved on a subset of the rows, the most violated rows of the rest added
     until none is violated (the optimum over every row, found on a few hundred of them). A
@@ -173,7 +196,7 @@ def _minimax(rows: np.ndarray, rhs_scale: np.ndarray, upper: float, give_up: flo
     cost[-1] = 1.0
     a_eq = np.ones((1, n + 1))
     a_eq[0, -1] = 0.0
-    bounds = [(0.0, upper)] * n + [(0.0, None)]
+    bounds = [(0.0, upper if first is None else first)] + [(0.0, upper)] * (n - 1) + [(0.0, None)]
     w, a = math.inf, None
     for _ in range(50):
         sub = rows[active]
@@ -192,22 +215,28 @@ def _minimax(rows: np.ndarray, rhs_scale: np.ndarray, upper: float, give_up: flo
     return w, a
 
 
-def _robust_rows(g: np.ndarray, n: int, j_tail: int) -> np.ndarray:
-    """Rows ``y - 1`` (``y`` the response to impulses ``0..n``) until ``j_tail`` samples after the
-    settling time (the last impulse), then ``1 - y`` from the settling time; built plant by plant."""
-    j_settle = _CHECK_POINTS * n
+def _robust_rows(g: np.ndarray, j_settle: int, j_tail: int, j_quiet: int, v: float) -> tuple[np.ndarray, np.ndarray]:
+    """Rows and their bounds for the impulses at or before the settling time (check point
+    ``j_settle``; ``y`` the response): ``y - 1 <= OVERSHOOT_MARGIN * v`` until ``j_tail`` points
+    after it, ``1 - y <=`` the settling band from it on and ``1 - y <= v`` from ``j_quiet``
+    points after it; built plant by plant."""
+    n = j_settle // _CHECK_POINTS
     j = np.arange(1, j_settle + j_tail)
     idx = j[:, None] - _CHECK_POINTS * np.arange(n + 1)[None, :]
     neg = idx < 0
     idx[neg] = 0
-    late = j >= j_settle
-    ups, lows = [], []
+    late, quiet = j >= j_settle, j >= j_settle + j_quiet
+    ups, lows, rests = [], [], []
     for gp in g:
         y = gp[idx] - 1.0  # (j, k): y - 1 per unit impulse
         y[neg] = -1.0
         ups.append(y)
         lows.append(-y[late])
-    return np.vstack(ups + lows)
+        rests.append(-y[quiet])
+    band = max(SETTLE_BAND, v)
+    scale = np.concatenate([np.full(sum(len(x) for x in ups), OVERSHOOT_MARGIN * v),
+                            np.full(sum(len(x) for x in lows), band), np.full(sum(len(x) for x in rests), v)])
+    return np.vstack(ups + lows + rests), scale
 
 
 def _shortest(solve, n_max: int, v: float, start: int):
@@ -239,16 +268,18 @@ def _robust_normalised(zeta: float, lag: float, b: float, zband: tuple[float, fl
     dt = max(2.0 * math.pi / GRID_PER_PERIOD, reach / _MAX_GRID)
     h = dt / _CHECK_POINTS
     n_max = math.ceil(reach / dt)
-    tail = 2.0 * math.pi / (1.0 - b) + 4.0 * float(t.max())  # a period of the slowest mode and the lag's decay
-    j_tail = int(math.ceil(tail / h))
+    slow = 2.0 * math.pi / (1.0 - b)  # a period of the slowest mode
+    j_quiet = int(math.ceil(slow / h))
+    j_tail = j_quiet + int(math.ceil((slow + 4.0 * float(t.max())) / h))  # then another and the lag's decay
     g = _responses(r, z, t, np.arange(_CHECK_POINTS * n_max + j_tail + 1) * h)
     longest = f"{n_max * dt / (2.0 * math.pi):.3g} periods"
 
-    def solve(n: int):
-        rows = _robust_rows(g, n, j_tail)
-        return _minimax(rows, np.ones(rows.shape[0]), MAX_IMPULSE, v)
+    def solve(m: int):  # settled from check point m (half a grid step: the band's edge is finer than the impulses')
+        rows, scale = _robust_rows(g, m, j_tail, j_quiet, v)
+        w, a = _minimax(rows, scale, MAX_IMPULSE, 1.0, MAX_FIRST_IMPULSE)
+        return v * w, a  # w: the fraction of its bound the worst row uses
 
-    hi, best = _shortest(solve, n_max, v, GRID_PER_PERIOD)
+    hi, best = _shortest(solve, _CHECK_POINTS * n_max, v, _CHECK_POINTS * GRID_PER_PERIOD)
     if hi is None:
         raise ModelError(
             f"robust: no design within {longest} keeps the residual under vibration_percent = "
@@ -256,10 +287,10 @@ def _robust_normalised(zeta: float, lag: float, b: float, zband: tuple[float, fl
             f"{list(zband)}, lag +-{100 * lb:g} %; raise vibration_percent or narrow the band")
     amps = np.asarray(best[1])
     keep = amps > 1e-9
-    times = np.arange(hi + 1)[keep] * dt
+    times = np.arange(amps.size)[keep] * dt
     amps = amps[keep] / amps[keep].sum()
     first = float(times[0])
-    times, settle = times - first, hi * dt - first
+    times, settle = times - first, hi * h - first
     worst = robust_residual(amps, times, 1.0, zeta, lag, settle, omega_band_percent=100.0 * b, zeta_band=zband,
                             lag_band_percent=100.0 * lb)
     return tuple(amps.tolist()), tuple(times.tolist()), float(settle), worst
@@ -269,11 +300,13 @@ def robust_residual(amplitudes, times, omega_n: float, zeta: float, lag_s: float
                     omega_band_percent: float = 10.0, zeta_band=(0.5, 2.0), lag_band_percent: float = 10.0) -> float:
     """Worst residual (% of the step) of an impulse sequence over a band of lagged plants.
 
-    The largest of ``y - 1`` at any time and ``|y - 1|`` from ``settle_s`` on, over plants
+    The largest of ``y - 1`` at any time and ``|y - 1|`` from a period of the slowest mode
+    (``2 pi / (omega_n (1 - omega_band_percent / 100))``) after ``settle_s`` on, over plants
     ``D(s) / (tau s + 1)`` with ``omega_n`` in ``+- omega_band_percent``, ``zeta`` in
     ``zeta_band`` times ``zeta`` and ``tau`` in ``lag_s +- lag_band_percent`` (a grid finer
     than the design's: 2.5 % steps of ``omega_n``, damping factors 1.41 apart, 3 lags), sampled every 1/128 of a period
-    until a period and 6 lag time constants after ``settle_s``.
+    until two periods and 6 lag time constants after ``settle_s``. What ``robust``'s
+    ``vibration_percent`` bounds (its overshoot bound is tighter: :data:`OVERSHOOT_MARGIN`).
 
     Returns
     -------
@@ -287,12 +320,13 @@ def robust_residual(amplitudes, times, omega_n: float, zeta: float, lag_s: float
     a = np.asarray(amplitudes, dtype=float)
     tk = np.asarray(times, dtype=float) * wn
     settle = float(settle_s) * wn
-    end = settle + 2.0 * math.pi / (1.0 - b) + 6.0 * float(t.max())
+    quiet = settle + 2.0 * math.pi / (1.0 - b)
+    end = quiet + 2.0 * math.pi / (1.0 - b) + 6.0 * float(t.max())
     tt = np.arange(0.0, end, 2.0 * math.pi / 128.0)
     worst = 0.0
     for ri, zi, ti in zip(r, z, t):
         y = lagged_step(tt[:, None] - tk[None, :], ri, zi, ti) @ a - 1.0
-        worst = max(worst, float(y.max()), float(np.max(np.abs(y[tt >= settle]), initial=0.0)))
+        worst = max(worst, float(y.max()), float(np.max(np.abs(y[tt >= quiet]), initial=0.0)))
     return 100.0 * worst
 
 
@@ -320,8 +354,8 @@ def robust_shaper(omega_n: float, zeta: float, lag_s: float = 0.0, *, omega_band
     Returns
     -------
     DesignedShaper
-        Named ``robust``; ``settle_s`` its design settling time, ``residual_percent`` the
-        worst case on a finer grid (:func:`robust_residual`).
+        Named ``robust``; ``settle_s`` its design 2 % settling time, ``residual_percent`` the
+        worst case of what ``vibration_percent`` bounds, on a finer grid (:func:`robust_residual`).
 
     Raises
     ------
@@ -332,7 +366,7 @@ def robust_shaper(omega_n: float, zeta: float, lag_s: float = 0.0, *, omega_band
     Examples
     --------
     >>> s = robust_shaper(3092.0, 0.029, 0.395e-3)
-    >>> s.settle_s < 3e-3, s.residual_percent < 1.1
+    >>> s.settle_s < 3.2e-3, s.residual_percent < 1.0
     (True, True)
     """
     wn, zeta = _mode("robust", omega_n, zeta)
