@@ -117,7 +117,8 @@ def test_robust_without_lag_reduces_to_the_second_order_band():
     ({"zeta_band": (2.0, 1.0)}, r"zeta_band"),
     ({"lag_s": -1e-3}, r"lag_s = -0.001 is outside \[0.0, 1"),
     ({"lag_s": 0.0, "omega_band_percent": 50.0, "vibration_percent": 0.1},
-     r"no design within 4 periods .*\(the longest leaves at least 0\.1"),
+     r"no design within 4 periods keeps the overshoot under 0.8 x and the residual under vibration_percent = "
+     r"0.1 % \(the longest exceeds these bounds by a factor of at least [1-9]"),
 ])
 def test_robust_refuses_bad_options_and_infeasible_bands(kwargs, match):
     with pytest.raises(ModelError, match=match):

@@ -8,7 +8,8 @@ A thin front of :func:`piezo_hil.analysis.settling_bound.settling_bound` over th
 the input a staircase at the config's sample rate within the deflection the model reaches inside
 the config's voltage limits and within its slew limit (times the model's largest slope). Rows:
 the issue's box (27 corners) at 1 % and 2 % overshoot, omega_n alone, positive changes only (a
-shaper of positive impulses); each with the smallest peak input that reaches it. A lower bound
+shaper of positive impulses) at 1 % and at the 0.8 % ``robust`` designs for (its
+OVERSHOOT_MARGIN); each with the smallest peak input that reaches it. A lower bound
 for the full chain, whose linear part this is.
 """
 
@@ -28,6 +29,7 @@ ROWS = {  # name: (omega, zeta, lag factors, overshoot %, positive only)
     "box_overshoot_2": ((0.9, 1.0, 1.1), (0.5, 1.0, 2.0), (0.9, 1.0, 1.1), 2.0, False),
     "omega_only": ((0.9, 1.0, 1.1), (1.0,), (1.0,), 1.0, False),
     "box_positive": ((0.9, 1.0, 1.1), (0.5, 1.0, 2.0), (0.9, 1.0, 1.1), 1.0, True),
+    "box_positive_overshoot_0.8": ((0.9, 1.0, 1.1), (0.5, 1.0, 2.0), (0.9, 1.0, 1.1), 0.8, True),
 }
 
 

@@ -282,8 +282,9 @@ def _robust_normalised(zeta: float, lag: float, b: float, zband: tuple[float, fl
     hi, best = _shortest(solve, _CHECK_POINTS * n_max, v, _CHECK_POINTS * GRID_PER_PERIOD)
     if hi is None:
         raise ModelError(
-            f"robust: no design within {longest} keeps the residual under vibration_percent = "
-            f"{100 * v:g} % (the longest leaves at least {100 * best[0]:.3g} %) over omega_n +-{100 * b:g} %, zeta_band = "
+            f"robust: no design within {longest} keeps the overshoot under {OVERSHOOT_MARGIN:g} x and the residual "
+            f"under vibration_percent = {100 * v:g} % (the longest exceeds these bounds by a factor of at least "
+            f"{best[0] / v:.3g}) over omega_n +-{100 * b:g} %, zeta_band = "
             f"{list(zband)}, lag +-{100 * lb:g} %; raise vibration_percent or narrow the band")
     amps = np.asarray(best[1])
     keep = amps > 1e-9
@@ -361,7 +362,7 @@ def robust_shaper(omega_n: float, zeta: float, lag_s: float = 0.0, *, omega_band
     ------
     ModelError
         For an argument out of its bound, or when no design within 4 design periods plus 8 lag
-        time constants meets the bound (the message gives the lower bound found).
+        time constants meets the bounds (the message gives the factor by which the longest misses them).
 
     Examples
     --------
