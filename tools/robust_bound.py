@@ -52,7 +52,8 @@ def main() -> None:
         t0 = time.perf_counter()
         b = settling_bound(plants, fs, overshoot_percent=over, input_range=span, max_increment=slew, positive=positive)
         body.append((name, str(len(plants)), f"{over:g}", "yes" if positive else "no", f"{b.settle_s * 1e3:.3f}",
-                     f"{(b.settle_samples - 1) / fs * 1e3:.3f}", f"{100 * b.peak:.1f}", f"{time.perf_counter() - t0:.1f}"))
+                     f"{(b.settle_samples - 1) / fs * 1e3:.3f}", f"{100 * b.peak:.1f}",
+                     f"{time.perf_counter() - t0:.1f}"))
     print(f"{a.step_um:g} um step at {fs:g} Hz; input within [{reach.low_um:.2f}, {reach.high_um:.2f}] um (the model "
           f"within [{lim.v_min:g}, {lim.v_max:g}] V), changes <= {slew * a.step_um:.2f} um/sample "
           f"({lim.slew_v_per_s / fs:g} V x {reach.slope_um_per_v:.3f} um/V); 2 % band")

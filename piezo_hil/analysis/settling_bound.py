@@ -173,8 +173,10 @@ def _cutting_planes(a, b, rows, active, a_fixed, b_fixed, bounds, peak: bool, ma
         a_ub = sub if fa is None else np.vstack([sub, fa])
         b_ub = b[use] if fb is None else np.concatenate([b[use], fb])
         res = linprog(cost, A_ub=a_ub, b_ub=b_ub, bounds=box, method="highs-ds")
-        if res.status != 0:
+        if res.status == 2:  # proven infeasible; anything else unproven would raise the bound wrongly
             return False, None
+        if res.status != 0:
+            raise ModelError(f"settling_bound: the linear programme failed ({res.message}); the bound is unknown")
         x = res.x[:n]
         excess = a @ x - b
         if not np.any((excess > 1e-9) & rows & ~active):
@@ -239,7 +241,8 @@ def settling_bound(plants, sample_rate_hz: float, *, overshoot_percent: float = 
     period = max(2.0 * math.pi / (w * math.sqrt(1.0 - z * z)) for w, z, _ in plants)
     lag = max(t for _, _, t in plants)
     settle = 2.0 * period if max_settle_s is None else _positive("max_settle_s", max_settle_s, 0.0, 10.0)
-    after = 3.0 * period + 6.0 * lag if horizon_s is None else _positive("horizon_s", horizon_s, 0.0, 10.0, strict=False)
+    after = (3.0 * period + 6.0 * lag if horizon_s is None
+             else _positive("horizon_s", horizon_s, 0.0, 10.0, strict=False))
     n_max, n_h = (int(math.ceil(x * fs - 1e-6)) for x in (settle, after))  # whole samples stay whole
     if n_max + n_h > 4000:
         raise ModelError(f"settling_bound: (max_settle_s + horizon_s) * sample_rate_hz = {n_max + n_h} samples "
