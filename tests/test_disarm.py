@@ -5,16 +5,25 @@ The loop runs in a thread (unpaced unless said) with the simulated cantilever an
 sink, as in ``tests/test_loop.py``; commands go through ``submit_nowait`` as the daemon's
 do. The daemon-level tests (real Zenoh, a flooding client) are in
 ``tests/test_emergency_stop.py``.
+
+A disarm and re-arm lose none of the actuator's state (paced, so both histories last as long):
+the same 10 um -> 0 V -> 2 um history armed throughout ends the 2 um hold within 1.5 nm of the
+one through disarm, ramp, idle and arm, on the shipped truth and on one the model was not fitted to.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 
+import numpy as np
 import pytest
 
 from drivers.sim import create as create_sim
+from piezo_hil.edges.modelfile import load_model
+from piezo_hil.numerics.creep import CreepModel
+from piezo_hil.paths import config_path
 from piezo_hil.edges.commands import parse_command
 from tests.test_loop import FS, N, MemorySink, PreparingSink, make_loop, running, send
 
@@ -217,3 +226,54 @@ def test_disarm_overtakes_a_full_queue_of_other_commands(flood):
     assert sum(x.get("shed") == "queue_full" for x in replies) == 10
     assert sum(x["error"].startswith("cancelled by disarm") for x in replies if not x["ok"]) >= 48
     assert st["state"] == "disarmed" and st["output_v"] == 0.0
+
+
+# ----------------------------------------------------------------------------- re-arm keeps the actuator's state
+
+_CREEP_10X = {"fractions": [0.01, 0.01], "time_constants_s": [1.0, 20.0]}
+_TRUTHS = {  # the shipped model on its truth; on ten times its creep (modelled) and seven times its asymmetry (not)
+    "shipped": ({}, None),
+    "creep10x-asym7x": ({"hysteresis": {"quadratic_per_um": 0.0105}, "creep": _CREEP_10X}, CreepModel(**_CREEP_10X)),
+}
+
+
+def _hold_error_um(loop, sink: MemorySink, target: float, hold_s: float) -> float:
+    k0 = send(loop, {"type": "step", "target_um": target})["sample"]
+    n = int(hold_s * FS)
+    sink.wait_for_sample(k0 + n, timeout_s=30)
+    sig = sink.signals()
+    i = int(np.searchsorted(sig["sample"], k0 + n))
+    return float(np.mean(sig["deflection_um"][i - int(0.1 * FS):i])) - target
+
+
+def _history(case: str, through_disarm: bool, rest_um: float | None = None) -> tuple[float, float]:
+    """10 um, then 0 V (a disarm: the ramp, 0.5 s idle, arm; or armed: a step to ``rest_um``, where the
+    model says the actuator rests at 0 V, held as long), then 2 um. Returns (the 2 um hold's error, the arm's reference)."""
+    truth, creep = _TRUTHS[case]
+    model = load_model(config_path("model_sim.json"))
+    model = model if creep is None else dataclasses.replace(model, creep=creep)
+    loop, sink = make_loop({"pacing": {"enabled": True}, "overrun": {"buffer_ms": 500.0},
+                            "watchdog": {"io_timeout_ms": 30_000.0}}, model=model, driver=create_sim(truth))
+    with running(loop):
+        send(loop, {"type": "arm"})
+        _hold_error_um(loop, sink, 10.0, 0.5)
+        if through_disarm:
+            k = send(loop, {"type": "disarm"})["sample"]
+            sink.wait_for_sample(k + int(0.52 * FS), timeout_s=30)
+            rest_um = send(loop, {"type": "arm"})["reference_um"]
+        else:
+            _hold_error_um(loop, sink, rest_um, 0.52)
+        return _hold_error_um(loop, sink, 2.0, 1.0), rest_um
+
+
+@pytest.mark.parametrize("case", sorted(_TRUTHS))
+def test_a_disarm_and_re_arm_lose_no_state_of_hysteresis_or_creep(case):
+    """The same history armed throughout or through disarm, ramp, 0 V and re-arm ends a step alike:
+    the tracker follows the ramp and the idle, the arm starts from it (a static error left after a
+    re-arm is the model's, not the re-arm's: the 2 um step after 10 um -> 0 V is a minor loop)."""
+    via_disarm, rest_um = _history(case, through_disarm=True)
+    armed = _history(case, through_disarm=False, rest_um=rest_um)[0]
+    assert rest_um > 1.0, f"the arm's reference {rest_um:.4f} um: 10 um -> 0 V rests on the descending branch"
+    assert abs(via_disarm - armed) < 1.5e-3, (
+        f"2 um after a re-arm {via_disarm * 1e3:+.2f} nm, armed throughout {armed * 1e3:+.2f} nm: the disarm, "
+        "the idle or the arm lost state")
