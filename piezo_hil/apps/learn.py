@@ -14,7 +14,8 @@ Through a running daemon (like ``calibrate``: Zenoh commands, the finished run f
    ``learn-NAME``), so that every trial starts from the state the motion leaves the actuator in. The deflection is read from the run file from the
    trajectory's start sample (its reply's ``sample``) on; its error against the target
    updates the input (:func:`~piezo_hil.numerics.learning.ilc_update`).
-4. It stops after ``iterations`` updates, or early when a trial is worse than the best; the best
+4. It stops after ``iterations`` updates, or early when a trial is more than :data:`DIVERGED` times
+   worse than the best (learning diverges; a trial a little worse, at the noise, goes on); the best
    input is written next to the model file (:mod:`piezo_hil.edges.learnedfile`), atomically.
 
 An input that would leave the model's output range, or whose voltage (the model's compensator
@@ -42,6 +43,8 @@ from piezo_hil.flags import FLAG_VOLTAGE_CLAMPED
 __all__ = ["LearnPlan", "Learned", "learn", "points_spec", "sine_spec"]
 
 _LIMITED = FLAG_VOLTAGE_CLAMPED | FLAG_SLEW_LIMITED | FLAG_REFERENCE_LIMITED
+DIVERGED = 1.25
+"""A trial this many times the best trial's rms error stops the learning (diverging); below, it goes on."""
 _APPROACH_S = 0.02  # the voltage check approaches the input's first value from rest over this
 
 
@@ -190,11 +193,12 @@ def learn(client, name: str, spec: dict[str, Any], plan: LearnPlan | None = None
             rms, peak = error_percent(e, span)
             rows.append({"iteration": k, "rms_error_percent": rms, "max_error_percent": peak, "run": run.name})
             log(f"trial {k}: rms error {rms:.4f} %, max {peak:.4f} % of the target's range ({run.name})")
-            if best is not None and rms > best[0]:
-                stopped = f"trial {k} ({rms:.4f} %) is worse than trial {best[1]} ({best[0]:.4f} %)"
+            if best is not None and rms > DIVERGED * best[0]:
+                stopped = f"trial {k} ({rms:.4f} %) is more than {DIVERGED:g} x trial {best[1]} ({best[0]:.4f} %)"
                 log(f"stopped: {stopped}; keeping trial {best[1]}")
                 break
-            best = (rms, k, u)
+            if best is None or rms < best[0]:
+                best = (rms, k, u)
             if k < plan.iterations:
                 u = np.round(ilc_update(u, e, here.chain, here.band, plan.gain), 9)
     finally:
