@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from piezo_hil.apps.calibrate.rig import _Rig, _local_run
+from piezo_hil.apps.rig import Rig, local_run
 from piezo_hil.apps.learn import LearnPlan, learn, sine_spec
 from piezo_hil.edges.runfile import RunFile
 from piezo_hil.formatting import text_table
@@ -48,7 +48,7 @@ def _daemon(tmp: Path, truth: str) -> DaemonProcess:
 
 
 def _replay_percent(client, name: str, u: np.ndarray, target: np.ndarray) -> float:
-    rig = _Rig(client, 10.0, lambda line: None)
+    rig = Rig(client, 10.0, lambda line: None)
     rig.send({"type": "arm", "label": "replay"})
     for _ in range(2):
         rig.motion({"type": "step", "target_um": float(u[0])}, 0.02, "step")
@@ -56,7 +56,7 @@ def _replay_percent(client, name: str, u: np.ndarray, target: np.ndarray) -> flo
     run = rig.send({"type": "disarm"})["run"]
     rig.wait_rest("disarm")
     k0 = int(reply["sample"])
-    y = RunFile(_local_run(run, None)).read_samples(k0, k0 + u.size)["deflection_um"]
+    y = RunFile(local_run(run, None)).read_samples(k0, k0 + u.size)["deflection_um"]
     e = target - np.asarray(y, dtype=np.float64)
     return 100.0 * float(np.sqrt(np.mean(e * e))) / float(np.ptp(target))
 
