@@ -81,8 +81,11 @@ def compensate(ref: np.ndarray, model: CompensationModel, chain: str, sample_rat
 
 
 def identify_full(rig, fs: float, u_sine: np.ndarray, y_sine: np.ndarray,
-                  hold_s: float = CREEP_IDENT_HOLD_S) -> CompensationModel:
-    """The asymmetric PI and the creep from the sine and a 40 V step held ``hold_s`` (fresh cantilever)."""
+                  hold_s: float = CREEP_IDENT_HOLD_S, **options) -> CompensationModel:
+    """The asymmetric PI and the creep from the sine and a 40 V step held ``hold_s`` (fresh cantilever).
+
+    ``options`` go to :func:`~piezo_hil.apps.identify.identify_model` (e.g. ``threshold_exponent``).
+    """
     k0 = int(round(_PRE_S * fs))
     u_step = step_drive(40.0, _PRE_S + hold_s, fs, pre_s=_PRE_S)
     y_step = rig.voltage(u_step)
@@ -91,7 +94,8 @@ def identify_full(rig, fs: float, u_sine: np.ndarray, y_sine: np.ndarray,
     start = float(np.mean(y_step[:k0]))
     return identify_model(u_sine, y_sine, t[:m], y_step[k0:k0 + m], u_step=u_step[k0:k0 + m], asymmetric=True,
                           creep_hold=(t, y_step[k0:], start),
-                          provenance={"source": "piezo-hil demo, simulated cantilever", "sample_rate_hz": fs})
+                          provenance={"source": "piezo-hil demo, simulated cantilever", "sample_rate_hz": fs},
+                          **options)
 
 
 def _staircase(rig, model: CompensationModel, chain: str, fs: float, name: str) -> list[dict]:

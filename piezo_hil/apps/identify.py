@@ -23,6 +23,7 @@ from piezo_hil.numerics.gpi import identify_asymmetric_pi
 from piezo_hil.numerics.hysteresis import hysteresis_percent
 from piezo_hil.numerics.hysteresis import identify_pi
 from piezo_hil.numerics.lag_refit import refit_through_hysteresis
+from piezo_hil.numerics.pi_identify import THRESHOLD_EXPONENT
 from piezo_hil.edges.modelfile import CompensationModel
 
 __all__ = ["sine_drive", "step_drive", "identify_model", "creep_settle_s", "amplifier_lagged",
@@ -78,17 +79,19 @@ def _filled(y: np.ndarray, ok: np.ndarray) -> np.ndarray:
     return np.interp(k, k[ok], y[ok])
 
 
-def _hysteresis(u_sine, y_static, ok, lag_s: float, dt: float, asymmetric: bool, n_operators: int, degree: int):
+def _hysteresis(u_sine, y_static, ok, lag_s: float, dt: float, asymmetric: bool, n_operators: int, degree: int,
+                p: float):
     """``(asym, pi, u_fit)``: the classical PI on ``u_sine``, or the asymmetric PI on it through the lag."""
     if not asymmetric:
-        return None, identify_pi(u_sine[ok], y_static[ok], n_operators=n_operators), u_sine
+        return None, identify_pi(u_sine[ok], y_static[ok], n_operators=n_operators, threshold_exponent=p), u_sine
     # the actuator sees the voltage through the amplifier's lag: 0.4 ms at 1 Hz / 40 V is 0.1 V
     # of apparent loop width, which a static model fitted to u would add to its hysteresis
     u_fit = amplifier_lagged(u_sine, lag_s, dt)
     # every 10th sample of a 20 kHz sine is still a fine path for the play operators (they
     # depend on the extrema) and makes the constrained fit ten times cheaper
     keep = np.flatnonzero(ok)[::max(1, int(ok.sum()) // _ASYM_FIT_SAMPLES)]
-    asym = identify_asymmetric_pi(u_fit[keep], y_static[keep], n_operators=n_operators, degree=degree)
+    asym = identify_asymmetric_pi(u_fit[keep], y_static[keep], n_operators=n_operators, degree=degree,
+                                  threshold_exponent=p)
     return asym, asym.pi, u_fit
 
 
@@ -100,7 +103,8 @@ def creep_settle_s(omega_n: float, zeta: float) -> float:
 def identify_model(u_sine: np.ndarray, y_sine: np.ndarray, t_step: np.ndarray, y_step: np.ndarray,
                    *, u_step: np.ndarray, n_operators: int = 15, provenance: dict | None = None, asymmetric: bool = False,
                    degree: int = 3, creep_hold: tuple | None = None,
-                   creep_horizon_s: float = CREEP_HORIZON_S) -> CompensationModel:
+                   creep_horizon_s: float = CREEP_HORIZON_S,
+                   threshold_exponent: float = THRESHOLD_EXPONENT) -> CompensationModel:
     """Identify the PI model from a sine sweep and the dynamics from a step response.
 
     Parameters
@@ -129,6 +133,8 @@ def identify_model(u_sine: np.ndarray, y_sine: np.ndarray, t_step: np.ndarray, y
         have settled (:func:`creep_settle_s`) on.
     creep_horizon_s : float
         The hold the creep model must predict (s).
+    threshold_exponent : float
+        ``p`` of the PI thresholds ``r_i = A (i / n)^p`` (:func:`~piezo_hil.numerics.pi_identify.pi_thresholds`).
 
     Returns
     -------
@@ -165,16 +171,19 @@ def identify_model(u_sine: np.ndarray, y_sine: np.ndarray, t_step: np.ndarray, y
     # (the exact inverse of the identified elements, from rest), or 1 % creep at 1 s looks like
     # 0.15 % of extra loop width
     y_static = y_sine if creep is None else creep_inverse_run(_filled(y_sine, ok), dt, creep)
-    asym, pi, u_fit = _hysteresis(u_sine, y_static, ok, float(fit.tau_s), dt, asymmetric, n_operators, degree)
+    asym, pi, u_fit = _hysteresis(u_sine, y_static, ok, float(fit.tau_s), dt, asymmetric, n_operators, degree,
+                                  threshold_exponent)
     refit = refit_through_hysteresis(pi if asym is None else asym, u_step, y_step, 1.0 / dt, float(fit.omega_n),
                                      float(fit.zeta), float(fit.tau_s), linear_rms_um=float(fit.residual_rms))
     if asymmetric:  # the sine seen through the refitted lag
-        asym, pi, u_fit = _hysteresis(u_sine, y_static, ok, refit.lag_s, dt, asymmetric, n_operators, degree)
+        asym, pi, u_fit = _hysteresis(u_sine, y_static, ok, refit.lag_s, dt, asymmetric, n_operators, degree,
+                                  threshold_exponent)
     y_model = pi.run(u_fit) if asym is None else asym.run(u_fit)
     residual = y_static[ok] - y_model[ok]
     record = {
         "tool": "piezo_hil.identify.identify_model",
         "n_operators": int(n_operators),
+        "threshold_exponent": float(threshold_exponent),
         "hysteresis_model": "classical PI" if asym is None else f"asymmetric PI, output polynomial degree {degree}",
         "sine": {"amplitude_v": float(np.ptp(u_sine) / 2), "samples": int(len(u_sine))},
         "pi_fit_rms_um": float(np.sqrt(np.mean(residual**2))),

@@ -30,7 +30,7 @@ import numpy as np
 from scipy.optimize import minimize
 
 from piezo_hil.errors import ModelError
-from piezo_hil.numerics.pi_identify import fit_pi
+from piezo_hil.numerics.pi_identify import THRESHOLD_EXPONENT, fit_pi
 from piezo_hil.numerics.pi_model import DEFAULT_N_OPERATORS, PIModel, _as_vector, _readonly, play_operators
 
 __all__ = ["AsymmetricPIModel", "identify_asymmetric_pi", "poly_inverse"]
@@ -251,11 +251,12 @@ def identify_asymmetric_pi(
     *,
     min_slope: float = 0.1,
     range_margin: float = 0.1,
+    threshold_exponent: float = THRESHOLD_EXPONENT,
 ) -> AsymmetricPIModel:
     """Identify ``y = P(Gamma[u])`` from a sweep by constrained least squares.
 
     Parametrised by ``Gamma``'s partial sums ``S_i`` (as :func:`~piezo_hil.numerics.pi_identify.fit_pi`,
-    whose classical fit is the starting point, thresholds ``r_i = i A / n``) and ``a_2..a_d``;
+    whose classical fit is the starting point, thresholds ``r_i = A (i / n)^p``) and ``a_2..a_d``;
     ``sum (P(Gamma[u]) - y)^2`` is minimised (SLSQP, analytic gradient) subject to the bounds
     ``S_i >= eps`` (``h_0 > 0`` and positive partial sums: ``Gamma^{-1}`` exists) and the linear
     constraints ``P'(q_g) >= min_slope`` on 64 points ``q_g`` spanning the classical fit's output
@@ -274,6 +275,8 @@ def identify_asymmetric_pi(
         Lower bound on ``P'`` over the range, in ``(0, 1]``.
     range_margin : float
         Widening of the constrained range, fraction of its span, ``>= 0``.
+    threshold_exponent : float
+        ``p`` of the thresholds (:func:`~piezo_hil.numerics.pi_identify.pi_thresholds`).
 
     Returns
     -------
@@ -291,7 +294,7 @@ def identify_asymmetric_pi(
         raise ModelError(f"min_slope: must be in (0, 1], got {min_slope!r}")
     if not (np.isfinite(range_margin) and range_margin >= 0):
         raise ModelError(f"range_margin: must be finite and >= 0, got {range_margin!r}")
-    base = fit_pi(u, y, n_operators)
+    base = fit_pi(u, y, n_operators, threshold_exponent=threshold_exponent)
     u = _as_vector("u", u)
     y = _as_vector("y", y)
     r = np.array(base.model.thresholds)

@@ -17,7 +17,30 @@ from scipy.optimize import lsq_linear
 from piezo_hil.errors import ModelError
 from piezo_hil.numerics.pi_model import DEFAULT_N_OPERATORS, PIModel, _as_vector, play_operators
 
-__all__ = ["PIFit", "fit_pi", "identify_pi", "hysteresis_percent"]
+__all__ = ["PIFit", "fit_pi", "identify_pi", "hysteresis_percent", "pi_thresholds", "THRESHOLD_EXPONENT"]
+
+THRESHOLD_EXPONENT = 1.0
+"""Default exponent ``p`` of the identified thresholds ``r_i = A (i / n)^p`` (1: uniform)."""
+
+
+def pi_thresholds(half_range: float, n_operators: int, exponent: float = THRESHOLD_EXPONENT) -> np.ndarray:
+    """Thresholds ``r_i = A (i / n)^p``, ``i = 0 .. n - 1``, for a drive of half-range ``A``.
+
+    ``p = 1`` spaces them uniformly (``A / n`` apart); ``p > 1`` packs them near 0, where a
+    reversal's small excursions live (the first threshold is ``A / n^p``), and spreads them
+    towards ``A``.
+
+    Raises
+    ------
+    ModelError
+        For a half-range that is not finite and > 0, or an exponent outside ``[1, 4]``.
+    """
+    if not (np.isfinite(half_range) and half_range > 0):
+        raise ModelError(f"half_range: must be finite and > 0, got {half_range!r}")
+    if not (np.isfinite(exponent) and 1.0 <= exponent <= 4.0):
+        raise ModelError(f"threshold_exponent: must be in [1, 4], got {exponent!r}")
+    n = int(n_operators)
+    return half_range * (np.arange(n) / n) ** float(exponent)
 
 
 @dataclass(frozen=True)
@@ -48,6 +71,7 @@ def fit_pi(
     n_operators: int = DEFAULT_N_OPERATORS,
     *,
     thresholds=None,
+    threshold_exponent: float = THRESHOLD_EXPONENT,
     min_partial_sum: float | None = None,
     fit_offset: bool = False,
 ) -> PIFit:
@@ -68,9 +92,12 @@ def fit_pi(
     n_operators : int
         Number of operators ``n`` including the linear one (paper: 15).
     thresholds : array_like, shape (n,), optional
-        Explicit thresholds (``r_0 = 0``, increasing). Default ``r_i = i A / n`` with ``A``
-        the drive's half-range ``(max u - min u) / 2``, so every operator moves on both
-        branches whether the drive is bipolar (``+-A``) or unipolar (``0 .. 2A``).
+        Explicit thresholds (``r_0 = 0``, increasing). Default :func:`pi_thresholds`,
+        ``r_i = A (i / n)^p`` with ``A`` the drive's half-range ``(max u - min u) / 2``, so
+        every operator moves on both branches whether the drive is bipolar (``+-A``) or
+        unipolar (``0 .. 2A``).
+    threshold_exponent : float
+        ``p`` of the default thresholds (ignored with explicit ``thresholds``).
     min_partial_sum : float, optional
         Lower bound on every ``S_i`` (um/V). Default ``1e-3`` times the loop's mean slope
         ``ptp(y) / ptp(u)``: the inverse's local gain stays below 1000x the mean inverse gain.
@@ -107,7 +134,7 @@ def fit_pi(
     if not half_range > 0:
         raise ModelError(f"u: drive range max - min = {2 * half_range} must be > 0")
     if thresholds is None:
-        r = np.arange(n) * (half_range / n)
+        r = pi_thresholds(half_range, n, threshold_exponent)
     else:
         r = _as_vector("thresholds", thresholds)
         if r.shape[0] != n:
@@ -164,6 +191,7 @@ def identify_pi(
     n_operators: int = DEFAULT_N_OPERATORS,
     *,
     thresholds=None,
+    threshold_exponent: float = THRESHOLD_EXPONENT,
     min_partial_sum: float | None = None,
     fit_offset: bool = False,
 ) -> PIModel:
@@ -177,6 +205,7 @@ def identify_pi(
         y,
         n_operators,
         thresholds=thresholds,
+        threshold_exponent=threshold_exponent,
         min_partial_sum=min_partial_sum,
         fit_offset=fit_offset,
     ).model
