@@ -277,3 +277,12 @@ def test_a_disarm_and_re_arm_lose_no_state_of_hysteresis_or_creep(case):
     assert abs(via_disarm - armed) < 1.5e-3, (
         f"2 um after a re-arm {via_disarm * 1e3:+.2f} nm, armed throughout {armed * 1e3:+.2f} nm: the disarm, "
         "the idle or the arm lost state")
+
+
+def test_a_small_step_after_a_reversal_rests_on_target():
+    """The shipped model's minor loops: 2 um after 10 um -> 0 V (a disarm's ramp) ends its hold within
+    10 nm of the target (issue 11: 0.2 % or 10 nm). Uniform PI thresholds (2.67 V apart) left only the
+    linear operator moving for 5 V after a reversal, 8 % too steep: -11.6 nm (tools/minor_loops.py)."""
+    err, rest_um = _history("shipped", through_disarm=True)
+    assert rest_um > 1.0, rest_um  # 0 V after 10 um: the descending branch, so the 2 um step reverses
+    assert abs(err) < 0.010, f"2 um after 10 um -> 0 V rests {err * 1e3:+.2f} nm off the target"

@@ -1,8 +1,8 @@
 """The identified hysteresis against the simulator's truth on minor loops, and the demo's staircase.
 
 For each threshold exponent ``p`` (the identified PI's thresholds ``r_i = A (i / n)^p``; 1 is the
-uniform grid) and each truth (the shipped one, and issue 11's rehearsal truth the model was never
-fitted to), the full model is identified as ``tools/make_sim_model.py`` does (the demo's sine and
+uniform grid) and each truth (the shipped one; issue 11's rehearsal truth the model was never
+fitted to; the truth's play operators on other grids and densities), the full model is identified as ``tools/make_sim_model.py`` does (the demo's sine and
 step through the simulated sensor, :func:`piezo_hil.apps.demo_accuracy.identify_full`), then:
 
 - minor loops: from several turning points, an excursion of ``dV`` back the other way; the
@@ -34,15 +34,20 @@ TRUTHS = {  # as tests/test_demo_accuracy.py's: the shipped truth and issue 11's
                "creep": {"fractions": [0.01, 0.01], "time_constants_s": [1.0, 20.0]},
                "dynamics": {"omega_n_rad_s": 8000.0, "zeta": 0.05}, "amplifier": {"time_constant_s": 2.0e-4}},
 }
+# the truth's own play operators regridded (the identification must not rely on the shipped p = 1.5):
+# uniform, 24 of them, a flatter density; and p = 2.5, 48, a steeper one
+TRUTHS["uniform"] = {"hysteresis": {"operators": {"threshold_exponent": 1.0, "n_operators": 24, "weight_decay_v": 40.0}}}
+TRUTHS["dense"] = {"hysteresis": {"operators": {"threshold_exponent": 2.5, "n_operators": 48, "weight_decay_v": 10.0}}}
 #: the history to each turning point (V, from rest) and the excursion's direction from it
 TURNS = {
+    "rest, up (virgin curve)": ([0.0], +1),
     "0 -> 28.8 -> 0 V, up": ([28.8, 0.0], +1),
     "0 -> 40 V, down": ([40.0], -1),
     "0 -> -40 V, up": ([-40.0], +1),
     "0 -> 30 -> 10 V, up": ([30.0, 10.0], +1),
     "0 -> -30 -> 20 V, down": ([-30.0, 20.0], -1),
 }
-EXCURSIONS_V = (0.25, 0.5, 0.925, 1.5, 2.5, 4.0, 6.0, 10.0, 16.0)
+EXCURSIONS_V = (0.25, 0.5, 0.925, 1.5, 2.5, 4.0, 6.0, 10.0, 16.0, 24.0)
 
 
 def _path(points) -> np.ndarray:
@@ -93,10 +98,13 @@ def _summary(res: dict) -> str:
     m = res["minor"]
     def worst(lo, hi, key):
         return max(abs(r[key]) for r in m if lo <= r["excursion_v"] <= hi)
+    def rms(key):
+        return float(np.sqrt(np.mean([r[key] ** 2 for r in m])))
     st = res["staircase"]
-    return (f"{res['truth']:8s} p={res['exponent']:<4g} fit rms {res['fit_rms_um'] * 1e3:6.1f} nm | max |delta| nm "
-            f"<=1 V {worst(0, 1, 'delta_nm'):5.1f}, 1.5-4 V {worst(1.5, 4, 'delta_nm'):5.1f}, 6-16 V {worst(6, 16, 'delta_nm'):5.1f}"
-            f" | max |abs| nm <=1 V {worst(0, 1, 'absolute_nm'):5.1f}, all {worst(0, 99, 'absolute_nm'):5.1f}"
+    return (f"{res['truth']:8s} p={res['exponent']:<4g} fit rms {res['fit_rms_um'] * 1e3:4.1f} nm | max |delta| nm "
+            f"<=1 V {worst(0, 1, 'delta_nm'):4.1f}, 1.5-4 V {worst(1.5, 4, 'delta_nm'):4.1f}, 6-24 V {worst(6, 24, 'delta_nm'):4.1f}"
+            f", rms {rms('delta_nm'):4.1f} | max |absolute| nm <=1 V {worst(0, 1, 'absolute_nm'):4.1f}, 1.5-4 V "
+            f"{worst(1.5, 4, 'absolute_nm'):4.1f}, 6-24 V {worst(6, 24, 'absolute_nm'):4.1f}, rms {rms('absolute_nm'):4.1f}"
             f" | staircase max |err| {max(abs(r['error_um']) for r in st) * 1e3:5.1f} nm"
             f" ({max(abs(r['error_percent']) for r in st):.3f} %) | sine peak {res['sine']['tracking_peak_percent']:.3f} %")
 
@@ -104,7 +112,7 @@ def _summary(res: dict) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--exponents", type=float, nargs="+", default=[1.0, 1.5, 2.0])
-    ap.add_argument("--truth", nargs="+", choices=sorted(TRUTHS), default=sorted(TRUTHS))
+    ap.add_argument("--truth", nargs="+", choices=sorted(TRUTHS), default=["shipped", "unseen"])
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--table", action="store_true", help="also print every minor-loop row")
     ap.add_argument("--json", help="write every result to this file")
