@@ -19,8 +19,16 @@ from piezo_hil.numerics.pi_model import DEFAULT_N_OPERATORS, PIModel, _as_vector
 
 __all__ = ["PIFit", "fit_pi", "identify_pi", "hysteresis_percent", "pi_thresholds", "THRESHOLD_EXPONENT"]
 
-THRESHOLD_EXPONENT = 1.0
-"""Default exponent ``p`` of the identified thresholds ``r_i = A (i / n)^p`` (1: uniform)."""
+THRESHOLD_EXPONENT = 1.25
+"""Default exponent ``p`` of the identified thresholds ``r_i = A (i / n)^p`` (1: uniform).
+
+With uniform thresholds (2.67 V apart for 15 operators over 40 V) only the linear operator moves
+for the first 2.67 V after a reversal, and the model's branch is 8 % too steep there: a 2 um step
+after 10 um -> 0 V rested 11 nm off. ``p = 1.25`` (first threshold 1.5 V) halves the sim's
+minor-loop errors from 0.25 to 24 V excursions and the staircase's, on four truths
+(``python tools/minor_loops.py --exponents 1 1.25 1.5 --truth shipped unseen uniform dense``);
+``p = 1.5`` fits the smallest excursions better but the 20-50 V ones worse.
+"""
 
 
 def pi_thresholds(half_range: float, n_operators: int, exponent: float = THRESHOLD_EXPONENT) -> np.ndarray:
