@@ -8,6 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from piezo_hil.errors import ModelError
+from piezo_hil.numerics.pi_identify import pi_thresholds
 from piezo_hil.numerics.hysteresis import (
     PIModel,
     fit_pi,
@@ -30,7 +31,7 @@ def paper_like_model(n: int = 15, seed: int = 3) -> PIModel:
     rng = np.random.default_rng(seed)
     h = np.concatenate(([0.25], rng.uniform(0.0, 0.04, n - 1)))
     h[5] = -0.01
-    return PIModel(np.arange(n) * A_V / n, h)
+    return PIModel(pi_thresholds(A_V, n), h)
 
 
 def reachable_state(model: PIModel, seed: int) -> np.ndarray:
@@ -362,7 +363,8 @@ def test_hysteresis_percent_one_period_from_rest():
 
 
 def test_hysteresis_percent_fifteen_operators_closed_form():
-    m = paper_like_model()
+    # on the uniform grid the gap's kinks fall on the metric's bin centres: exact to 1e-6
+    m = PIModel(np.arange(15) * A_V / 15, paper_like_model().weights)
     r, h = m.thresholds, m.weights
     # steady +-A loop: descending z_i = min(A - r_i, u + r_i), ascending z_i = max(r_i - A, u - r_i)
     grid = np.linspace(-A_V, A_V, 400_001)[:, None]
@@ -406,3 +408,12 @@ def test_hysteresis_percent_validation():
     with pytest.raises(ModelError, match=r"n_bins: must be an integer >= 1, got 0"):
         _, s = sine_sweep(2.0)
         hysteresis_percent(s, s, n_bins=0)
+
+
+def test_pi_thresholds_grid():
+    np.testing.assert_allclose(pi_thresholds(40.0, 15, 1.0), np.arange(15) * 40.0 / 15, rtol=1e-15)
+    r = pi_thresholds(40.0, 15)  # the default, p = 1.25: dense at 0, spreading towards A
+    assert r[0] == 0.0 and r[1] == pytest.approx(40.0 / 15**1.25) and np.all(np.diff(np.diff(r)) > 0)
+    for bad in ((0.0, 15, 1.25), (40.0, 15, 0.5), (40.0, 15, float("nan"))):
+        with pytest.raises(ModelError):
+            pi_thresholds(*bad)

@@ -7,6 +7,7 @@ from piezo_hil.apps.demo import identify_simulated
 from piezo_hil.numerics.dynamics import SecondOrder
 from piezo_hil.errors import ModelError
 from piezo_hil.numerics.hysteresis import PIModel
+from piezo_hil.numerics.pi_identify import pi_thresholds
 from piezo_hil.apps.identify import identify_model
 from piezo_hil.apps.identify import sine_drive
 from piezo_hil.apps.identify import step_drive
@@ -25,7 +26,7 @@ def test_drives():
 
 
 def test_recovers_a_known_pi_model_and_second_order():
-    truth = PIModel(np.arange(15) * 40.0 / 15, np.r_[0.2, np.full(14, 0.02)])
+    truth = PIModel(pi_thresholds(40.0, 15), np.r_[0.2, np.full(14, 0.02)])  # on the identification's grid
     u = sine_drive(40.0, 1.0, 2.0, FS)
     y = truth.run(u)
     t = np.arange(2400) / FS
