@@ -13,8 +13,9 @@ corrected, see ``paper/NOTES.md``); it exists when ``h_0 > 0`` and every partial
 The model acts on the drive ``u`` directly (no centring), so the all-zero state is the
 actuator at rest at 0 V. Identification therefore assumes the recorded sweep starts from
 that rest state (e.g. the daemon's bipolar +-40 V sine from 0 V, or a unipolar sweep from
-0 V); thresholds are spread over the drive's half-range so every operator moves on both
-branches of the loop, whether the drive is bipolar or unipolar.
+0 V); thresholds are spread over the drive's half-range (``r_i = A (i / n)^p``, denser near 0
+where the small moves after a reversal live; :func:`pi_thresholds`) so every operator moves on
+both branches of the loop, whether the drive is bipolar or unipolar.
 
 The model is in :mod:`piezo_hil.numerics.pi_model`; identification and the loop measurement
 in :mod:`piezo_hil.numerics.pi_identify`; every name is importable from here.
@@ -29,7 +30,7 @@ functions themselves are unit-agnostic.
 
 from __future__ import annotations
 
-from piezo_hil.numerics.pi_identify import PIFit, fit_pi, hysteresis_percent, identify_pi
+from piezo_hil.numerics.pi_identify import PIFit, fit_pi, hysteresis_percent, identify_pi, pi_thresholds
 from piezo_hil.numerics.pi_model import DEFAULT_N_OPERATORS, PIModel, play_operators
 
 __all__ = [
@@ -39,5 +40,6 @@ __all__ = [
     "identify_pi",
     "fit_pi",
     "hysteresis_percent",
+    "pi_thresholds",
     "DEFAULT_N_OPERATORS",
 ]
