@@ -113,10 +113,13 @@ def test_switching_paper_and_full_while_moving_is_bumpless(shipped_asymmetry_mod
         first = np.abs(np.diff(v[i - 1:i + 5]))
         assert first.max() <= 1.25 * usual, (first, usual)  # no jump: about the usual change
         # then the fade bends the voltage smoothly: no more than the same chain bends it one sine period
-        # later, with no switch (a reversal of the sine inside the window bends both: the PI inverse's cusp)
+        # later, with no switch (a reversal of the sine inside the window bends both: the PI inverse's cusp).
+        # The fading offset moves the chain input's reversal by up to offset rate / (A w^2): 76 samples for
+        # 0.12 um over 400 samples on this 10 um, 2 Hz sine, so a reversal just past the window can be pulled
+        # into it; the window one period later is widened by that much on both sides
         curvature = np.abs(np.diff(v[i + 3:i + 400], 2)).max()
-        period = 10_000  # samples of the 2 Hz sine
-        later = np.abs(np.diff(v[i + 3 + period:i + 400 + period], 2)).max()
+        period, moved = 10_000, 200  # samples of the 2 Hz sine; of a reversal's shift, with margin
+        later = np.abs(np.diff(v[i + 3 + period - moved:i + 400 + period + moved], 2)).max()
         fastest = np.abs(np.diff(v[i - period:i])).max()  # the sine's largest change per sample
         assert curvature <= 0.05 * fastest + 2.0 * later, (curvature, later, fastest)  # a reversal inside the fade bends a little more
 
