@@ -112,7 +112,7 @@ def replay_error_percent(d: DaemonProcess, name: str) -> float:
 def test_learning_beats_the_preview_on_a_truth_off_the_model_and_replays_within_noise(daemon, learned):
     rows = learned["iterations"]
     first, best = rows[0]["rms_error_percent"], learned["best_rms_error_percent"]
-    # measured: the preview's trial 0.165 %, learned 0.078 % (0.47 x; the rest: the sensor's 0.033 % noise and
+    # measured: the preview's trial 0.151 %, learned 0.053 % (0.35 x; the rest: the sensor's 0.033 % noise and
     # the mode's ringing above the band, which learning leaves alone by design); doing nothing keeps 1.0 x
     assert first > 0.12, rows
     assert best < 0.6 * first, rows
