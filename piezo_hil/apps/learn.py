@@ -152,13 +152,7 @@ def learn(client, name: str, spec: dict[str, Any], plan: LearnPlan | None = None
         raise CommandError(f"name = {name!r}: at most {64 - len(f'learn--{plan.iterations}')} characters (the "
                            "runs are labelled learn-NAME-k, 64 characters at most)")
     rig = Rig(client, timeout_s, log)
-    st = rig.status()
-    if st["state"] == "fault":
-        raise CommandError(f"the daemon is in fault ({(st.get('fault') or {}).get('cause', '')}): clear it "
-                           "(piezo-hil send disarm) and learn again")
-    if st["state"] != "disarmed" or st.get("ramping"):
-        raise CommandError(f"the daemon is {st['state']}{' (ramping)' if st.get('ramping') else ''}: learn needs the "
-                           "rig to itself; disarm it first (piezo-hil send disarm)")
+    st = rig.free_status("learn")
     here = _RigModel(st)
     out = lf.learned_path(here.model_path, name)
     try:

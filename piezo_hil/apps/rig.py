@@ -37,6 +37,17 @@ class Rig:
             raise CommandError(f"status: {st.get('error')}")
         return st
 
+    def free_status(self, who: str) -> dict[str, Any]:
+        """The status of a daemon ``who`` (a procedure: calibrate, learn) may take over: disarmed, at rest, no fault."""
+        st = self.status()
+        if st["state"] == "fault":
+            raise CommandError(f"the daemon is in fault ({(st.get('fault') or {}).get('cause', '')}): see what "
+                               f"happened, then clear it (piezo-hil send disarm) and {who} again")
+        if st["state"] != "disarmed" or st.get("ramping"):
+            raise CommandError(f"the daemon is {st['state']}{' (ramping)' if st.get('ramping') else ''}: {who} needs "
+                               "the rig to itself; disarm it first (piezo-hil send disarm)")
+        return st
+
     def _observe(self, st: dict[str, Any]) -> None:
         k, t = int(st["sample"]), time.monotonic()
         k0, t0 = self._last

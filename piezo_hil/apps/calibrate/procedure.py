@@ -68,13 +68,7 @@ def calibrate(client, plan: CalibrationPlan | None = None, thresholds: Threshold
     thresholds = thresholds or Thresholds()
     log = log or (lambda line: None)
     rig = Rig(client, timeout_s, log)
-    st = rig.status()
-    if st["state"] == "fault":
-        raise CommandError(f"the daemon is in fault ({(st.get('fault') or {}).get('cause', '')}): see what happened, "
-                           "then clear it (piezo-hil send disarm) and calibrate again")
-    if st["state"] != "disarmed" or st.get("ramping"):
-        raise CommandError(f"the daemon is {st['state']}{' (ramping)' if st.get('ramping') else ''}: calibrate needs "
-                           "the rig to itself; disarm it first (piezo-hil send disarm)")
+    st = rig.free_status("calibrate")
     # the daemon reloads models only from its model folder (commands.model_dir), seen from here
     model_dir = (st.get("limits") or {}).get("model_dir")
     if out is not None and model_dir is not None and not Path(out).resolve().is_relative_to(Path(model_dir)):
