@@ -77,7 +77,7 @@ OVERSHOOT_MARGIN = 0.8
 """The linear design's overshoot bound is this fraction of ``vibration_percent``: the rest is
 what the full chain's hysteresis model error, the fractional delays and the sensor add on the
 simulator (tools/robust_table.py over the issue's 27 corners: designed for 0.8 % it overshoots
-0.90 % at worst, for 0.85 % 0.96 %, for 1 % 1.03 %)."""
+0.94 % at worst on the shipped model; on the one before it 0.90 %, for 0.85 % 0.96 %, for 1 % 1.03 %)."""
 _MAX_GRID = 192  # impulse-grid points a robust search spans at most
 
 
