@@ -21,6 +21,7 @@ Skipped, with the reason, where network namespaces cannot be made (not root, no 
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import shutil
@@ -33,7 +34,7 @@ from typing import Any
 
 import pytest
 
-from tests.conftest import ROOT, daemon_config
+from tests.conftest import ROOT, daemon_config, wait_for
 
 USERS = {"operator": "op-pw", "viewer": "view-pw", "rig1": "rig1-pw", "rig2": "rig2-pw"}
 RIGS = ("rig1", "rig2")
@@ -150,15 +151,7 @@ def _gaps(blocks: list[list[int]]) -> list[tuple[int, int]]:
     return out
 
 
-def _wait(predicate, timeout_s: float, what: str, step_s: float = 0.2):
-    deadline = time.monotonic() + timeout_s
-    while True:
-        value = predicate()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(step_s)
+_wait = functools.partial(wait_for, step_s=0.2)  # each poll asks every namespace's client: a slower pace
 
 
 @pytest.fixture

@@ -8,8 +8,7 @@ import numpy as np
 import pytest
 
 from piezo_hil.errors import CommandError
-from piezo_hil.numerics.preview import LinearChain, smoothstep
-from piezo_hil.numerics.shaping import discretize_shaper, shaper
+from piezo_hil.numerics.preview import smoothstep
 from piezo_hil.stages.reference import (
     KIND_PREVIEW_SINE,
     KIND_SINE,
@@ -19,16 +18,9 @@ from piezo_hil.stages.reference import (
     sine_program,
     trajectory_program,
 )
-from tests.test_preview import run_chain
+from tests.test_preview import FS, chain_for, run_chain
 
-FS = 20_000.0
-WN, ZETA, TAU = 3092.0, 0.029, 3.955e-4
 RANGE = (-15.0, 15.0)
-
-
-def zvd_chain(tau: float = TAU) -> LinearChain:
-    d, w = discretize_shaper(shaper("zvd", WN, ZETA), FS)
-    return LinearChain(WN, ZETA, tau, FS, d, w)
 
 
 def generate(program, n: int) -> np.ndarray:
@@ -59,7 +51,7 @@ def faded_sine(j, offset, amplitude, f_hz, n, ramp, delay):
 
 @pytest.mark.parametrize("f_hz", [10.0, 50.0, 150.0])
 def test_a_previewed_sine_is_followed_in_time_then_settles_at_its_end(f_hz):
-    ch = zvd_chain()
+    ch = chain_for()
     cycles = 6.25  # ends a quarter period past a whole cycle: at offset + amplitude
     prog = sine_program(7.5, f_hz, 1.0, cycles, FS, preview=ch, range_um=RANGE)
     n = int(round(cycles * FS / f_hz))
@@ -95,7 +87,7 @@ def test_a_previewed_sine_is_followed_in_time_then_settles_at_its_end(f_hz):
 
 
 def test_the_previewed_kernel_in_blocks_equals_sample_by_sample_and_python():
-    prog = sine_program(5.0, 80.0, 2.0, 3.3, FS, preview=zvd_chain(), range_um=RANGE)
+    prog = sine_program(5.0, 80.0, 2.0, 3.3, FS, preview=chain_for(), range_um=RANGE)
     n = prog.n_samples + 50
     whole, whole_pre = generate_both(prog, n)
     one = np.array([prog.value_at(j) for j in range(n)])
@@ -114,7 +106,7 @@ def test_the_previewed_kernel_in_blocks_equals_sample_by_sample_and_python():
 
 
 def test_the_range_clips_the_target_and_the_shaper_input_and_flags_either():
-    prog = sine_program(5.0, 150.0, 0.0, 3.0, FS, preview=zvd_chain(), range_um=RANGE)
+    prog = sine_program(5.0, 150.0, 0.0, 3.0, FS, preview=chain_for(), range_um=RANGE)
     target, pre = generate_both(prog, prog.n_samples)
     lo = 0.5 * (np.max(target) + np.max(pre))  # between the target's peak and r_pre's (which is larger)
     assert np.max(target) < lo < np.max(pre)
@@ -128,7 +120,7 @@ def test_the_range_clips_the_target_and_the_shaper_input_and_flags_either():
 
 
 def test_preview_never_leaves_the_range_it_refuses_naming_field_value_and_bound():
-    ch = zvd_chain()
+    ch = chain_for()
     with pytest.raises(CommandError, match=r"amplitude_um = 14\.0 um at 150\.0 Hz.*\[-15\.0, 15\.0\] um.*at most"):
         sine_program(14.0, 150.0, 0.0, 3.0, FS, preview=ch, range_um=RANGE)
     ok = sine_program(11.0, 150.0, 0.0, 3.0, FS, preview=ch, range_um=RANGE)
@@ -138,14 +130,14 @@ def test_preview_never_leaves_the_range_it_refuses_naming_field_value_and_bound(
 
 
 def test_above_the_band_a_sine_runs_unpreviewed_and_says_why():
-    prog = sine_program(1.0, 400.0, 0.0, 3.0, FS, preview=zvd_chain(), range_um=RANGE)
+    prog = sine_program(1.0, 400.0, 0.0, 3.0, FS, preview=chain_for(), range_um=RANGE)
     assert prog.kind == KIND_SINE
     assert not prog.description["preview"]["enabled"]
     assert "frequency_hz = 400.0 Hz is above the preview band's edge" in prog.description["preview"]["reason"]
 
 
 def test_a_previewed_trajectory_is_followed_from_its_lead_in():
-    ch = zvd_chain()
+    ch = chain_for()
     points = [0.0, 0.0, 4.0, 6.0, -3.0, -3.0, 2.0, 2.0]  # every 10 ms, linear in between
     prog = trajectory_program(points, 0.01, FS, preview=ch, range_um=RANGE)
     plain = trajectory_program(points, 0.01, FS)
@@ -171,12 +163,12 @@ def test_a_path_too_fast_at_the_range_edge_is_refused_with_preview_only():
     points = [15.0 * (-1) ** i for i in range(40)]  # a square wave across the whole range
     with pytest.raises(CommandError, match=r"points_um: with preview the pre-compensated reference reaches .* um "
                                            r"at .* s into the path, outside .*\[-15\.0, 15\.0\] um"):
-        trajectory_program(points, 0.004, FS, preview=zvd_chain(), range_um=RANGE)
+        trajectory_program(points, 0.004, FS, preview=chain_for(), range_um=RANGE)
     assert not trajectory_program(points, 0.004, FS).description["preview"]["enabled"]
 
 
 def test_a_fade_whose_correction_leaves_the_range_is_refused_where_the_steady_sine_fits():
-    ch = zvd_chain()
+    ch = chain_for()
     with pytest.raises(CommandError, match=r"amplitude_um = 12\.16 um at 150\.0 Hz: with preview the pre-compensated "
                                            r"sine's fade reaches 15\.\d+ um at sample \d+, beyond .*\[-15\.0, 15\.0\] um"):
         sine_program(12.16, 150.0, 0.0, 6.25, FS, preview=ch, range_um=RANGE)
